@@ -1,0 +1,73 @@
+"""Numerical configuration: float64 JAX and the persistent compilation cache.
+
+aortaiga computes all geometry in float64 (millimetres, DICOM patient coordinates LPS).
+JAX defaults to float32, so importing :mod:`aortaiga` switches JAX to 64-bit mode with
+``jax.config.update("jax_enable_x64", True)``. This is a process-wide JAX setting; it is
+done on import so that a user who calls aortaiga with no setup gets float64 results. If
+somebody turns x64 off again afterwards, :func:`require_x64` (called by the numerical entry
+points) raises :class:`aortaiga.errors.PrecisionError` instead of silently computing in
+float32.
+
+The persistent XLA compilation cache is *not* switched on by importing the library (it writes
+to disk); the CLI switches it on, and library users may call :func:`enable_compilation_cache`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from .errors import PrecisionError
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["require_x64", "enable_compilation_cache", "default_cache_dir"]
+
+
+def require_x64() -> None:
+    """Raise :class:`PrecisionError` unless JAX computes in float64."""
+    if not jax.config.read("jax_enable_x64"):
+        raise PrecisionError(
+            "JAX is in 32-bit mode (jax_enable_x64 is False); aortaiga needs float64. "
+            "Do not disable x64 after importing aortaiga, or call "
+            "jax.config.update('jax_enable_x64', True)."
+        )
+
+
+def default_cache_dir() -> Path:
+    """Where the persistent compilation cache lives (``$AORTAIGA_JAX_CACHE`` overrides)."""
+    env = os.environ.get("AORTAIGA_JAX_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
+    return Path(base) / "aortaiga" / "jax"
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Switch on JAX's persistent compilation cache so a cold start reuses compiled code.
+
+    Every compiled function is cached (minimum compile time 0 s). Functions with host
+    callbacks are never cached by JAX, which is why aortaiga's solver calls use
+    ``throw=False`` and check the result themselves. Set ``AORTAIGA_JAX_CACHE=off`` to
+    disable. Returns the cache directory, or ``None`` when disabled or not writable.
+    """
+    if os.environ.get("AORTAIGA_JAX_CACHE", "").lower() in {"off", "0", "none"}:
+        return None
+    directory = Path(path) if path is not None else default_cache_dir()
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return directory
+
+
+def float_dtype():
+    """The floating dtype used for geometry (always float64)."""
+    require_x64()
+    return jnp.float64

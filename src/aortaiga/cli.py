@@ -1,0 +1,213 @@
+"""Command-line interface: ``aortaiga <command> ...``.
+
+This module only parses arguments, reports progress and turns errors into one-line messages
+with a non-zero exit code; the work is done by library functions (mostly in
+:mod:`aortaiga.pipeline`). Exit codes: 0 success, 2 bad input (an
+:class:`aortaiga.errors.AortaigaError`), 3 a feature that is not implemented yet, 1 anything
+unexpected.
+
+Each subcommand has an ``_add_<name>`` (parser) and a ``_run_<name>`` (handler) pair below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def _progress(args):
+    """A progress printer: ``print``-like, silent with ``--quiet``, timestamps on stderr."""
+    t0 = time.perf_counter()
+    quiet = getattr(args, "quiet", False)
+
+    def report(message: str) -> None:
+        if not quiet:
+            print(f"[{time.perf_counter() - t0:7.2f} s] {message}", file=sys.stderr, flush=True)
+
+    return report
+
+
+def _floats(text: str) -> list[float]:
+    """Parse ``"0.25,0.5"`` or ``"0.25 0.5"`` into floats."""
+    parts = [t for t in text.replace(",", " ").split() if t]
+    try:
+        return [float(t) for t in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+
+
+# === refine / extract / info FILE (NURBS files) ============================================
+def _add_refine(sub) -> None:
+    p = sub.add_parser("refine", help="exact knot insertion / h-, p-, k-refinement of an aortaiga.nurbs file")
+    p.add_argument("input", help="aortaiga.nurbs JSON file")
+    p.add_argument("-o", "--output", required=True, help="output aortaiga.nurbs JSON file")
+    for d in "uvw":
+        p.add_argument(f"--insert-{d}", type=_floats, default=None, metavar="KNOTS",
+                       help=f"knots to insert in direction {d} (comma separated; repeat a value to insert it several times)")
+        p.add_argument(f"--elevate-{d}", type=int, default=0, metavar="K", help=f"raise the degree in direction {d} by K")
+    p.add_argument("--h", type=int, default=1, metavar="N", help="uniform h-refinement: split every element into N")
+    p.add_argument("--k-refine", action="store_true",
+                   help="elevate first, then insert (k-refinement: higher continuity); the default is "
+                        "insert first, then elevate (p-refinement)")
+
+
+def _run_refine(args) -> int:
+    from .pipeline import refine_file
+
+    out = refine_file(
+        args.input,
+        args.output,
+        insert={d: getattr(args, f"insert_{d}") for d in "uvw"},
+        elevate={d: getattr(args, f"elevate_{d}") for d in "uvw"},
+        h=args.h,
+        k_refine=args.k_refine,
+    )
+    print(out)
+    return 0
+
+
+def _add_extract(sub) -> None:
+    p = sub.add_parser("extract", help="Bézier extraction of an aortaiga.nurbs file -> aortaiga.bezier JSON")
+    p.add_argument("input")
+    p.add_argument("-o", "--output", required=True)
+
+
+def _run_extract(args) -> int:
+    from .pipeline import extract_file
+
+    print(extract_file(args.input, args.output))
+    return 0
+
+
+# === info: a NURBS file or a DICOM folder ==================================================
+def _add_info(sub) -> None:
+    p = sub.add_parser("info", help="describe an aortaiga.nurbs file or a DICOM folder")
+    p.add_argument("path", help="aortaiga.nurbs/bezier JSON file, or a folder of DICOM files")
+
+
+def _run_info(args) -> int:
+    from .pipeline import describe
+
+    print(describe(args.path))
+    return 0
+
+
+# === export ================================================================================
+def _add_export(sub) -> None:
+    p = sub.add_parser("export", help="write an aortaiga.nurbs surface in a solver's format")
+    p.add_argument("input", help="aortaiga.nurbs JSON file")
+    p.add_argument("--to", required=True, dest="format",
+                   help="mfem | iga | gismo | kratos | vtu | iges | stl")
+    p.add_argument("-o", "--output", required=True)
+
+
+def _run_export(args) -> int:
+    from .pipeline import export_file
+
+    print(export_file(args.input, args.format, args.output))
+    return 0
+
+
+# === reconstruct / demo ====================================================================
+def _add_reconstruct(sub) -> None:
+    p = sub.add_parser("reconstruct", help="DICOM series -> NURBS lumen surface and solver files")
+    p.add_argument("dicom_dir")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    seed = p.add_mutually_exclusive_group()
+    seed.add_argument("--seed", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                      help="a point inside the descending aorta, LPS mm")
+    seed.add_argument("--seed-voxel", type=int, nargs=3, metavar=("I", "J", "K"),
+                      help="a voxel inside the descending aorta (column, row, slice)")
+    p.add_argument("--first-slice", type=int, default=None)
+    p.add_argument("--last-slice", type=int, default=None)
+    p.add_argument("--sections", type=int, default=None, help="number of perpendicular sections")
+    p.add_argument("--points-per-section", type=int, default=20)
+    p.add_argument("--degree", type=int, default=3)
+    p.add_argument("--series", default=None, help="SeriesInstanceUID when the folder holds several")
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
+def _run_reconstruct(args) -> int:
+    from .pipeline import reconstruct
+
+    result = reconstruct(
+        args.dicom_dir,
+        args.output,
+        seed_lps=args.seed,
+        seed_voxel=args.seed_voxel,
+        first_slice=args.first_slice,
+        last_slice=args.last_slice,
+        n_sections=args.sections,
+        points_per_section=args.points_per_section,
+        degree=args.degree,
+        series=args.series,
+        progress=_progress(args),
+    )
+    print(result.summary())
+    return 0
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="write the synthetic thoracic phantom as DICOM and reconstruct it")
+    p.add_argument("-o", "--output", default="demo-out", help="output folder (default: demo-out)")
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
+def _run_demo(args) -> int:
+    from .pipeline import demo
+
+    result = demo(args.output, progress=_progress(args))
+    print(result.summary())
+    return 0
+
+
+# === main ==================================================================================
+_COMMANDS = ["demo", "reconstruct", "refine", "extract", "export", "info"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="aortaiga",
+        description="Thoracic-aorta DICOM series to analysis-ready NURBS (all geometry in mm, LPS).",
+    )
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _COMMANDS:
+        globals()[f"_add_{name}"](sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from . import __version__
+
+        print(__version__)
+        return 0
+    if not args.command:
+        parser.print_help()
+        return 2
+    from . import enable_compilation_cache
+    from .errors import AortaigaError
+
+    enable_compilation_cache()
+    try:
+        return globals()[f"_run_{args.command}"](args)
+    except AortaigaError as exc:
+        print(f"aortaiga {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except NotImplementedError as exc:
+        print(f"aortaiga {args.command}: not implemented yet: {exc}", file=sys.stderr)
+        return 3
+    except FileNotFoundError as exc:
+        print(f"aortaiga {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"aortaiga {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

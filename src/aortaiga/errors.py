@@ -1,0 +1,112 @@
+"""Typed exceptions. Every invalid input raises one of these with a message that names the
+problem and says what to do; the CLI turns them into a one-line message and exit code 2.
+
+All subclass :class:`AortaigaError`; input problems also subclass :class:`ValueError` so that
+generic ``except ValueError`` code keeps working.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "AortaigaError",
+    "InputError",
+    "PrecisionError",
+    "KnotVectorError",
+    "ShapeError",
+    "WeightError",
+    "FileFormatError",
+    "FittingError",
+    "DicomError",
+    "NoDicomFilesError",
+    "MissingDecoderError",
+    "SeriesGeometryError",
+    "VolumeFormatError",
+    "SegmentationError",
+    "SeedError",
+    "TrackingError",
+    "GeometryError",
+    "ExportError",
+    "PipelineError",
+]
+
+
+class AortaigaError(Exception):
+    """Base class of every error aortaiga raises on purpose."""
+
+
+class InputError(AortaigaError, ValueError):
+    """An argument has the wrong value, shape or type."""
+
+
+class PrecisionError(AortaigaError, RuntimeError):
+    """JAX is not computing in float64."""
+
+
+# --- splines -------------------------------------------------------------------------------
+class KnotVectorError(InputError):
+    """A knot vector is not non-decreasing, not finite, has too high a multiplicity, or does
+    not match the number of control points and the degree."""
+
+
+class ShapeError(InputError):
+    """Arrays (control net, weights, knots, parameters) have inconsistent shapes."""
+
+
+class WeightError(InputError):
+    """NURBS weights are not finite and strictly positive."""
+
+
+class FileFormatError(AortaigaError, ValueError):
+    """A file is not a valid aortaiga.nurbs / aortaiga.bezier (or other) file."""
+
+
+# --- fitting -------------------------------------------------------------------------------
+class FittingError(InputError):
+    """Data cannot be fitted: too few points, duplicates, NaN, collinear points, sections that
+    cross or are inconsistently oriented."""
+
+
+# --- imaging -------------------------------------------------------------------------------
+class DicomError(AortaigaError):
+    """A DICOM series cannot be read into a volume."""
+
+
+class NoDicomFilesError(DicomError, FileNotFoundError):
+    """A folder holds no readable DICOM image files."""
+
+
+class MissingDecoderError(DicomError, ImportError):
+    """Pixel data use a compressed transfer syntax for which no decoder plugin is installed."""
+
+
+class SeriesGeometryError(DicomError, ValueError):
+    """Slices are missing, unevenly spaced, not parallel, or of different sizes."""
+
+
+class VolumeFormatError(AortaigaError, ValueError):
+    """A NIfTI/MetaImage/NRRD volume is unreadable or has an unsupported layout."""
+
+
+class SegmentationError(AortaigaError):
+    """A cross-section could not be segmented."""
+
+
+class SeedError(SegmentationError, ValueError):
+    """A seed point lies outside the volume, outside the body, or outside any bright region."""
+
+
+class TrackingError(SegmentationError):
+    """Slice-by-slice tracking of the aorta failed."""
+
+
+# --- geometry / export / pipeline ----------------------------------------------------------
+class GeometryError(AortaigaError):
+    """Centerline or cross-section construction failed."""
+
+
+class ExportError(AortaigaError):
+    """A spline cannot be written in the requested solver format."""
+
+
+class PipelineError(AortaigaError):
+    """The reconstruction pipeline failed at a named stage."""

@@ -1,0 +1,17 @@
+"""B-spline / NURBS core in JAX (float64). Imports nothing of aortaiga's but ``errors`` and
+``_config``. See the submodules for the conventions."""
+
+from .knots import (
+    domain,
+    knot_multiplicities,
+    n_control_points,
+    open_knot_vector,
+    open_uniform_knot_vector,
+    periodic_knot_vector,
+    uniform_periodic_knot_vector,
+    unique_knots,
+    validate_knot_vector,
+)
+from .spline import NURBS, curve, surface, volume
+
+# Further names (basis, evaluate, refine, bezier, construct) are added below as they land.
