@@ -1,0 +1,1 @@
+"""aortaiga.fitting"""
