@@ -11,7 +11,7 @@ import tempfile
 from pathlib import Path
 from typing import IO, Iterator
 
-__all__ = ["atomic_write", "atomic_write_text", "atomic_write_bytes", "atomic_path"]
+__all__ = ["atomic_write", "atomic_write_text", "atomic_write_bytes", "atomic_path", "StagedOutputs"]
 
 
 @contextlib.contextmanager
@@ -74,3 +74,48 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+class StagedOutputs:
+    """Collect a run's output files in a hidden staging folder inside ``out_dir`` and move them
+    to their final names only when the whole run succeeded.
+
+    Use as a context manager; ``path(name)`` gives the staging path for an output file. On an
+    exception the staging folder is deleted and no output file appears in ``out_dir`` (files of
+    an earlier successful run with the same names are left as they were).
+    """
+
+    def __init__(self, out_dir: str | os.PathLike):
+        self.out_dir = Path(out_dir)
+        self._stage: Path | None = None
+        self.names: list[str] = []
+
+    def __enter__(self) -> "StagedOutputs":
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._stage = Path(tempfile.mkdtemp(prefix=".aortaiga-staging-", dir=self.out_dir))
+        return self
+
+    def path(self, name: str) -> Path:
+        """Staging path of output ``name`` (a plain file name inside the output folder)."""
+        if self._stage is None:
+            raise RuntimeError("StagedOutputs used outside its with-block")
+        if name not in self.names:
+            self.names.append(name)
+        return self._stage / name
+
+    def final(self, name: str) -> Path:
+        """Where output ``name`` will be once the run succeeds."""
+        return self.out_dir / name
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        import shutil
+
+        stage, self._stage = self._stage, None
+        try:
+            if exc_type is None:
+                for name in self.names:
+                    src = stage / name
+                    if src.exists():
+                        os.replace(src, self.out_dir / name)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
