@@ -1,0 +1,211 @@
+"""Figures and the HTML report of a reconstruction (matplotlib, Agg backend).
+
+Plain arrays in, PNG/HTML files out; all coordinates LPS mm. Used by :mod:`aortaiga.pipeline`.
+The HTML file embeds its figures (base64 PNG), so it is one self-contained file.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ._atomic import atomic_write_bytes, atomic_write_text
+
+__all__ = [
+    "signals_figure",
+    "sections_overlay_figure",
+    "orthogonal_views_figure",
+    "write_html_report",
+]
+
+_SEGMENT_COLOURS = {"ascending": "tab:red", "arch": "tab:orange", "descending": "tab:blue"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    _pyplot().close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def signals_figure(
+    s_mm: np.ndarray,
+    d_min_mm: np.ndarray,
+    d_max_mm: np.ndarray,
+    centres_lps: np.ndarray,
+    segments: Sequence[str],
+    path: str | Path,
+    convergence: np.ndarray | None = None,
+    convergence_index: np.ndarray | None = None,
+    arch_index: int | None = None,
+) -> Path:
+    """Diameters and centroid coordinates along the vessel (the reference's Figs. 5.1-5.4) and
+    the tracker's convergence signal (distance between consecutive centroids).
+
+    Args:
+        s_mm: arclength of each section from the ascending end, shape ``(S,)``.
+        d_min_mm, d_max_mm: section diameters, ``(S,)``.
+        centres_lps: section centres, ``(S, 3)`` LPS mm.
+        segments: ``S`` labels (ascending/arch/descending).
+        convergence: per-slice centroid distance (mm) and ``convergence_index`` its slice index.
+        arch_index: the first arch slice K (marked on the convergence plot).
+    """
+    plt = _pyplot()
+    n_rows = 3 if convergence is not None else 2
+    fig, axes = plt.subplots(n_rows, 1, figsize=(8, 3.0 * n_rows))
+    seg = np.asarray(segments)
+    ax = axes[0]
+    for name, colour in _SEGMENT_COLOURS.items():
+        sel = seg == name
+        if np.any(sel):
+            ax.plot(s_mm[sel], d_max_mm[sel], "o", ms=3, color=colour, label=f"{name} d_max")
+            ax.plot(s_mm[sel], d_min_mm[sel], "x", ms=3, color=colour, label=f"{name} d_min")
+    ax.set_xlabel("arclength from the ascending end s [mm]")
+    ax.set_ylabel("diameter [mm]")
+    ax.legend(fontsize=7, ncol=3)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    for k, name in enumerate("xyz"):
+        ax.plot(s_mm, centres_lps[:, k], label=f"{name} (LPS)")
+    ax.set_xlabel("s [mm]")
+    ax.set_ylabel("centre [mm]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    if convergence is not None:
+        ax = axes[2]
+        idx = np.arange(len(convergence)) if convergence_index is None else convergence_index
+        ax.plot(idx, convergence, ".-")
+        if arch_index is not None:
+            ax.axvline(arch_index, color="tab:orange", ls="--", label=f"first arch slice K={arch_index}")
+            ax.legend(fontsize=7)
+        ax.set_xlabel("axial slice index")
+        ax.set_ylabel("centroid step [mm]")
+        ax.set_title("convergence signal")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def sections_overlay_figure(
+    image: np.ndarray,
+    affine: np.ndarray,
+    section_points_lps: np.ndarray,
+    path: str | Path,
+    n_panels: int = 6,
+) -> Path:
+    """Sections drawn over the axial slices they lie closest to.
+
+    Args:
+        image: axial stack ``(n_slices, n_rows, n_cols)`` (axis 0 inferior -> superior).
+        affine: its ``(4, 4)`` index -> LPS affine.
+        section_points_lps: ``(S, N, 3)`` resampled section points.
+    """
+    plt = _pyplot()
+    inv = np.linalg.inv(affine)
+    pts = section_points_lps
+    idx = pts @ inv[:3, :3].T + inv[:3, 3]  # (S, N, 3) fractional (slice, row, col)
+    # Prefer sections that are nearly axial (small spread in slice index) so the overlay is honest.
+    spread = idx[..., 0].max(axis=1) - idx[..., 0].min(axis=1)
+    order = np.argsort(spread)
+    chosen = np.sort(order[: max(1, min(n_panels, len(order)))])
+    cols = min(3, len(chosen))
+    rows = int(np.ceil(len(chosen) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, s in zip(axes.ravel(), chosen):
+        k = int(np.clip(np.rint(idx[s, :, 0].mean()), 0, image.shape[0] - 1))
+        r, c = idx[s, :, 1], idx[s, :, 2]
+        pad = max(10.0, 1.5 * (r.max() - r.min()))
+        r0, r1 = int(max(0, r.min() - pad)), int(min(image.shape[1], r.max() + pad))
+        c0, c1 = int(max(0, c.min() - pad)), int(min(image.shape[2], c.max() + pad))
+        ax.imshow(image[k, r0:r1, c0:c1], cmap="gray", extent=(c0 - 0.5, c1 - 0.5, r1 - 0.5, r0 - 0.5))
+        ax.plot(np.r_[c, c[:1]], np.r_[r, r[:1]], "-", color="tab:red", lw=1)
+        ax.plot(c[0], r[0], "o", color="yellow", ms=4)
+        ax.set_title(f"section {s} on slice {k} (spread {spread[s]:.1f} slices)", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def orthogonal_views_figure(
+    image: np.ndarray,
+    affine: np.ndarray,
+    surface_points_lps: np.ndarray,
+    path: str | Path,
+) -> Path:
+    """Maximum-intensity projections of the axial stack in the three LPS planes with the NURBS
+    surface sample points projected on top."""
+    plt = _pyplot()
+    inv = np.linalg.inv(affine)
+    idx = surface_points_lps.reshape(-1, 3) @ inv[:3, :3].T + inv[:3, 3]
+    sp = np.linalg.norm(affine[:3, :3], axis=0)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5))
+    views = [
+        ("axial MIP (x right->left, y)", image.max(axis=0), idx[:, 2], idx[:, 1], sp[1] / sp[2], False),
+        ("coronal MIP (x, z)", image.max(axis=1), idx[:, 2], idx[:, 0], sp[0] / sp[2], True),
+        ("sagittal MIP (y, z)", image.max(axis=2), idx[:, 1], idx[:, 0], sp[0] / sp[1], True),
+    ]
+    for ax, (title, mip, px, py, aspect, flip) in zip(axes, views):
+        ax.imshow(mip, cmap="gray", aspect=aspect, origin="lower" if flip else "upper")
+        ax.plot(px, py, ",", color="tab:red", alpha=0.5)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def _img_tag(path: Path) -> str:
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    return f'<img alt="{html.escape(Path(path).name)}" src="data:image/png;base64,{data}" style="max-width:100%">'
+
+
+def write_html_report(path: str | Path, report: Mapping, figures: Mapping[str, Path]) -> Path:
+    """One self-contained HTML page: the quality table from ``report`` and the figures."""
+    quality = report.get("quality", {})
+    rows = []
+
+    def flatten(prefix: str, obj) -> None:
+        for k, v in obj.items():
+            if isinstance(v, Mapping):
+                flatten(f"{prefix}{k}.", v)
+            else:
+                rows.append((f"{prefix}{k}", v))
+
+    flatten("", quality)
+    table = "\n".join(
+        f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(_fmt(v))}</td></tr>" for k, v in rows
+    )
+    parts = [
+        "<!DOCTYPE html><html><head><meta charset='utf-8'><title>aortaiga reconstruction report</title>",
+        "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}td{padding:2px 8px;border-bottom:1px solid #ddd}</style>",
+        "</head><body><h1>aortaiga reconstruction report</h1>",
+        f"<p>aortaiga {html.escape(str(report.get('software', {}).get('aortaiga', '')))}; "
+        "all coordinates in mm, DICOM patient coordinates (LPS).</p>",
+        "<h2>Quality</h2><table>", table, "</table>",
+    ]
+    for title, fig in figures.items():
+        parts.append(f"<h2>{html.escape(title)}</h2>{_img_tag(fig)}")
+    parts.append("<h2>report.json</h2><pre>" + html.escape(json.dumps(report, indent=1)[:20000]) + "</pre>")
+    parts.append("</body></html>")
+    return atomic_write_text(path, "\n".join(parts))
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
