@@ -1,0 +1,353 @@
+"""B-spline basis functions: span search, the ``p + 1`` non-zero functions and their
+derivatives, and collocation (design) matrices.
+
+Everything here is JAX (float64), ``jit``/``vmap``/``grad`` friendly, and vectorized over
+parameter arrays of any shape. The degree ``p`` and the number of derivatives are static
+(Python ints); knot vectors are JAX arrays, so derivatives with respect to knot values work
+wherever the span of a parameter does not change (i.e. away from knots).
+
+Conventions (see :mod:`aortaiga.splines.knots`): a knot vector ``U`` of length ``n + p + 1``
+carries ``n`` basis functions ``N_0 .. N_{n-1}`` on the domain ``[U[p], U[n]]``.
+
+* **Span.** The span of ``u`` is the index ``i`` with ``U[i] <= u < U[i+1]`` and
+  ``U[i] < U[i+1]`` (Piegl & Tiller, *The NURBS Book*, A2.1). The right end of the domain,
+  ``u = U[n]``, belongs to the last non-empty span (so the basis there is the left limit,
+  and e.g. an open curve interpolates its last control point). Parameters outside the domain
+  are given the first/last non-empty span, i.e. the end polynomial pieces are *extrapolated*;
+  in a periodic direction they are first wrapped into the domain (see below).
+* **Non-zero functions.** On span ``i`` only ``N_{i-p} .. N_i`` can be non-zero; the arrays
+  returned hold these ``p + 1`` values in that order (local index ``j`` <-> global ``i-p+j``).
+* **Periodic.** With ``periodic=True`` the knot vector is the unclamped periodic one of
+  :func:`~aortaiga.splines.knots.periodic_knot_vector` and the net is wrapped (its last ``p``
+  functions are the first ``p``). Parameters are wrapped into the domain with
+  ``u -> U[p] + (u - U[p]) mod T``, ``T = U[n] - U[p]`` (so ``U[n]`` maps to ``U[p]``, the same
+  point of the closed curve), and design matrices fold column ``n - p + k`` onto column ``k``,
+  giving the ``n - p`` distinct periodic functions.
+
+Algorithms: span search by binary search (``jnp.searchsorted(..., method="scan_unrolled")``,
+the fastest variant on CPU); values by the triangular scheme of P&T A2.2 and derivatives by
+P&T A2.3, written out for static ``p`` as flat lists of arrays (structure of arrays), which is
+faster than stacked ``(M, p + 1)`` intermediates. Every denominator the scheme divides by is a
+knot difference ``U[k + q] - U[k]`` over an interval that contains the (non-empty) span, hence
+positive: repeated knots never produce ``0/0``, and the terms that Cox-de Boor's convention
+sets to ``0/0 := 0`` are exactly the ones the scheme never forms.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._config import require_x64
+from ..errors import InputError, ShapeError
+
+__all__ = [
+    "find_span",
+    "basis_functions",
+    "design_matrix",
+    "design_matrix_sparse",
+    "design_matrix_csr",
+    "wrap_periodic_parameter",
+]
+
+
+def _check_degree(degree) -> int:
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 0:
+        raise InputError(f"degree must be a non-negative Python int (static), got {degree!r}")
+    return int(degree)
+
+
+def _check_n_derivs(n_derivs) -> int:
+    if isinstance(n_derivs, bool) or not isinstance(n_derivs, (int, np.integer)) or n_derivs < 0:
+        raise InputError(f"n_derivs must be a non-negative Python int (static), got {n_derivs!r}")
+    return int(n_derivs)
+
+
+def _as_knots(knots, degree: int) -> jax.Array:
+    require_x64()
+    U = jnp.asarray(knots, dtype=jnp.float64)
+    if U.ndim != 1:
+        raise ShapeError(f"knot vector must be one-dimensional, got shape {tuple(U.shape)}")
+    if U.shape[0] < 2 * (degree + 1):
+        raise ShapeError(
+            f"a knot vector of degree {degree} needs at least {2 * (degree + 1)} knots, "
+            f"got {U.shape[0]}"
+        )
+    return U
+
+
+def _as_params(u) -> jax.Array:
+    u = jnp.asarray(u)
+    if not jnp.issubdtype(u.dtype, jnp.floating):
+        u = u.astype(jnp.float64)
+    return u.astype(jnp.float64)
+
+
+def wrap_periodic_parameter(knots, degree: int, u) -> jax.Array:
+    """Wrap parameters into the domain of a periodic knot vector.
+
+    ``u -> U[p] + (u - U[p]) mod T`` with period ``T = U[n] - U[p]``; the result lies in
+    ``[U[p], U[n])``. Same shape as ``u``. The map has derivative 1, so gradients pass through.
+    """
+    p = _check_degree(degree)
+    U = _as_knots(knots, p)
+    u = _as_params(u)
+    n = U.shape[0] - p - 1
+    lo, hi = U[p], U[n]
+    period = hi - lo
+    return lo + jnp.mod(u - lo, period)
+
+
+def _span_bounds(U: jax.Array, p: int) -> tuple[jax.Array, jax.Array]:
+    """First and last non-empty span index of the domain ``[U[p], U[n]]``.
+
+    For an open (clamped) knot vector these are ``p`` and ``n - 1``; they differ only when the
+    domain's end knots are repeated inside it (possible in unclamped knot vectors).
+    """
+    n = U.shape[0] - p - 1
+    first = jnp.searchsorted(U, U[p], side="right", method="scan_unrolled") - 1
+    last = jnp.searchsorted(U, U[n], side="left", method="scan_unrolled") - 1
+    return first, last
+
+
+def _find_span(U: jax.Array, p: int, u: jax.Array) -> jax.Array:
+    first, last = _span_bounds(U, p)
+    span = jnp.searchsorted(U, u, side="right", method="scan_unrolled") - 1
+    return jnp.clip(span, first, last).astype(jnp.int32)
+
+
+def find_span(knots, degree: int, u) -> jax.Array:
+    """Knot span index of each parameter (Piegl & Tiller A2.1, vectorized).
+
+    Args:
+        knots: knot vector ``U``, shape ``(n + p + 1,)``.
+        degree: ``p`` (static).
+        u: parameters, any shape ``S``.
+
+    Returns:
+        int32 array of shape ``S``: the ``i`` with ``U[i] <= u < U[i+1]``, ``U[i] < U[i+1]``,
+        clamped to the non-empty spans of the domain (``[p, n - 1]`` for an open knot vector),
+        so ``u = U[n]`` gets the last span and parameters outside the domain the end spans.
+    """
+    p = _check_degree(degree)
+    U = _as_knots(knots, p)
+    return _find_span(U, p, _as_params(u))
+
+
+def _ndu_table(U: jax.Array, p: int, u: jax.Array, span: jax.Array):
+    """P&T A2.2's table for flat ``u``/``span`` of shape ``(M,)``.
+
+    Returns ``ndu`` as a nested list: ``ndu[j][r]`` for ``r >= j`` (upper triangle) is the
+    value of the degree-``r`` function ``N_{span-r+j, r}``; for ``r < j`` (lower triangle) the
+    knot difference ``U[span+r+1] - U[span+r+1-j]`` (> 0).
+    """
+    # Knots U[span-p+1 .. span+p] gathered once (a 2p-wide window) as separate flat arrays.
+    window = [U[span + k] for k in range(-p + 1, p + 1)]  # window[k + p - 1] = U[span + k]
+    left = [None] + [u - window[1 - j + p - 1] for j in range(1, p + 1)]  # u - U[span+1-j]
+    right = [None] + [window[j + p - 1] - u for j in range(1, p + 1)]  # U[span+j] - u
+    one = jnp.ones_like(u)
+    ndu = [[None] * (p + 1) for _ in range(p + 1)]
+    ndu[0][0] = one
+    for j in range(1, p + 1):
+        saved = None
+        for r in range(j):
+            ndu[j][r] = right[r + 1] + left[j - r]
+            temp = ndu[r][j - 1] / ndu[j][r]
+            term = right[r + 1] * temp
+            ndu[r][j] = term if saved is None else saved + term
+            saved = left[j - r] * temp
+        ndu[j][j] = saved
+    return ndu
+
+
+def _basis_flat(U: jax.Array, p: int, u: jax.Array, span: jax.Array, nd: int) -> list[list[jax.Array]]:
+    """``ders[k][j]``: k-th derivative of ``N_{span-p+j}`` at ``u`` (flat arrays, P&T A2.3)."""
+    ndu = _ndu_table(U, p, u, span)
+    zero = jnp.zeros_like(u)
+    ders = [[None] * (p + 1) for _ in range(nd + 1)]
+    for j in range(p + 1):
+        ders[0][j] = ndu[j][p]
+    kmax = min(nd, p)
+    for r in range(p + 1):
+        a_prev = [1.0] + [None] * kmax  # a[s1]
+        for k in range(1, kmax + 1):
+            a_cur = [None] * (kmax + 1)
+            d = None
+            rk, pk = r - k, p - k
+            if r >= k:
+                a_cur[0] = a_prev[0] / ndu[pk + 1][rk]
+                d = a_cur[0] * ndu[rk][pk]
+            j1 = 1 if rk >= -1 else -rk
+            j2 = k - 1 if r - 1 <= pk else p - r
+            for j in range(j1, j2 + 1):
+                a_cur[j] = (a_prev[j] - a_prev[j - 1]) / ndu[pk + 1][rk + j]
+                t = a_cur[j] * ndu[rk + j][pk]
+                d = t if d is None else d + t
+            if r <= pk:
+                a_cur[k] = -a_prev[k - 1] / ndu[pk + 1][r]
+                t = a_cur[k] * ndu[r][pk]
+                d = t if d is None else d + t
+            ders[k][r] = zero if d is None else d
+            a_prev = a_cur
+    fac = float(p)
+    for k in range(1, kmax + 1):
+        for j in range(p + 1):
+            ders[k][j] = ders[k][j] * fac
+        fac *= p - k
+    for k in range(kmax + 1, nd + 1):  # derivatives beyond the degree vanish
+        for j in range(p + 1):
+            ders[k][j] = zero
+    return ders
+
+
+@functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
+def _basis_functions(U, u, p: int, nd: int, periodic: bool):
+    shape = u.shape
+    uf = u.reshape(-1)
+    if periodic:
+        n = U.shape[0] - p - 1
+        uf = U[p] + jnp.mod(uf - U[p], U[n] - U[p])
+    span = _find_span(U, p, uf)
+    ders = _basis_flat(U, p, uf, span, nd)
+    vals = jnp.stack([jnp.stack(row, axis=-1) for row in ders], axis=-2)  # (M, nd+1, p+1)
+    return span.reshape(shape), vals.reshape(shape + (nd + 1, p + 1))
+
+
+def basis_functions(knots, degree: int, u, n_derivs: int = 0, periodic: bool = False):
+    """The ``p + 1`` non-zero basis functions and their derivatives (P&T A2.2 / A2.3).
+
+    Args:
+        knots: knot vector ``U``, shape ``(n + p + 1,)`` (JAX or NumPy; differentiable).
+        degree: ``p`` (static).
+        u: parameters, any shape ``S`` (differentiable).
+        n_derivs: highest derivative order ``k`` (static); orders above ``p`` are zero.
+        periodic: wrap ``u`` into the domain first (periodic knot vectors; module docstring).
+
+    Returns:
+        ``(span, values)``: ``span`` int32 of shape ``S`` (see :func:`find_span`), ``values``
+        float64 of shape ``S + (k + 1, p + 1)`` with ``values[..., d, j]`` the ``d``-th
+        derivative of ``N_{span - p + j}`` at ``u``.
+    """
+    p = _check_degree(degree)
+    nd = _check_n_derivs(n_derivs)
+    U = _as_knots(knots, p)
+    return _basis_functions(U, _as_params(u), p, nd, bool(periodic))
+
+
+def _columns(span: jax.Array, p: int, n: int, periodic: bool) -> jax.Array:
+    """Global column of each local function: shape ``span.shape + (p + 1,)``."""
+    cols = span[..., None] - p + jnp.arange(p + 1, dtype=jnp.int32)
+    if periodic:
+        cols = jnp.mod(cols, n - p)
+    return cols
+
+
+@functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
+def _design_matrix_dense(U, u, p: int, nd: int, periodic: bool):
+    n = U.shape[0] - p - 1
+    n_cols = n - p if periodic else n
+    span, vals = _basis_functions(U, u.reshape(-1), p, nd, periodic)
+    m = span.shape[0]
+    cols = _columns(span, p, n, periodic)  # (M, p+1)
+    rows = jnp.broadcast_to(jnp.arange(m)[:, None], cols.shape)
+    out = jnp.zeros((nd + 1, m, n_cols), dtype=jnp.float64)
+    # scatter-add: in a periodic direction with n - p < p + 1 one column can receive two terms.
+    out = out.at[:, rows, cols].add(jnp.moveaxis(vals, 1, 0))
+    return out.reshape((nd + 1,) + u.shape + (n_cols,))
+
+
+def _n_functions(U, p, periodic):
+    n = int(U.shape[0]) - p - 1
+    if periodic and n - p < 1:
+        raise ShapeError(f"a periodic knot vector of degree {p} needs more than {p} functions")
+    return n - p if periodic else n
+
+
+def design_matrix(knots, degree: int, u, n_derivs: int = 0, periodic: bool = False) -> jax.Array:
+    """Dense collocation matrix ``B[..., m, i] = N_i^{(d)}(u_m)``.
+
+    Args:
+        knots: ``U``, shape ``(n + p + 1,)``; degree ``p`` (static); u: shape ``S`` (usually
+            ``(M,)``); n_derivs: ``k`` (static); periodic: see module docstring.
+
+    Returns:
+        float64, shape ``S + (n_f,)`` if ``n_derivs == 0``, else ``(k + 1,) + S + (n_f,)``
+        (derivative order first), where ``n_f = n`` or, with ``periodic=True``, ``n - p``
+        (the last ``p`` columns folded onto the first ``p``).
+    """
+    p = _check_degree(degree)
+    nd = _check_n_derivs(n_derivs)
+    U = _as_knots(knots, p)
+    _n_functions(U, p, periodic)
+    out = _design_matrix_dense(U, _as_params(u), p, nd, bool(periodic))
+    return out[0] if nd == 0 else out
+
+
+@functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
+def _design_matrix_coo(U, u, p: int, nd: int, periodic: bool):
+    n = U.shape[0] - p - 1
+    span, vals = _basis_functions(U, u.reshape(-1), p, nd, periodic)
+    m = span.shape[0]
+    cols = _columns(span, p, n, periodic).reshape(-1)
+    rows = jnp.repeat(jnp.arange(m, dtype=jnp.int32), p + 1)
+    data = jnp.moveaxis(vals, 1, 0).reshape(nd + 1, m * (p + 1))
+    return rows, cols, data
+
+
+def design_matrix_sparse(knots, degree: int, u, n_derivs: int = 0, periodic: bool = False,
+                         format: str = "coo"):
+    """Sparse collocation matrix with exactly ``p + 1`` stored entries per row.
+
+    Args:
+        knots, degree, u, n_derivs, periodic: as :func:`design_matrix`; ``u`` is flattened to
+            ``(M,)`` (row ``m`` is ``u.ravel()[m]``).
+        format: ``"coo"`` returns plain arrays ``(rows, cols, data)`` (jit/grad friendly):
+            ``rows``/``cols`` int32 of shape ``(M (p + 1),)``, row-major (row ``m`` holds
+            entries ``m (p + 1) .. m (p + 1) + p``, i.e. CSR order), and ``data`` of shape
+            ``(M (p + 1),)`` for ``n_derivs == 0`` else ``(k + 1, M (p + 1))``.
+            ``"bcoo"`` returns a :class:`jax.experimental.sparse.BCOO` of shape ``(M, n_f)``
+            (``(k + 1, M, n_f)`` with derivatives, sharing the index pattern).
+
+    In a periodic direction with fewer than ``p + 1`` distinct functions a row may hold the
+    same column twice; the entries are then to be summed (COO semantics).
+    """
+    p = _check_degree(degree)
+    nd = _check_n_derivs(n_derivs)
+    U = _as_knots(knots, p)
+    n_f = _n_functions(U, p, periodic)
+    rows, cols, data = _design_matrix_coo(U, _as_params(u), p, nd, bool(periodic))
+    if format == "coo":
+        return rows, cols, (data[0] if nd == 0 else data)
+    if format == "bcoo":
+        from jax.experimental import sparse
+
+        m = rows.shape[0] // (p + 1)
+        idx = jnp.stack([rows, cols], axis=-1)
+        if nd == 0:
+            return sparse.BCOO((data[0], idx), shape=(m, n_f))
+        # batch dimension first: indices shared by every derivative order
+        idx_b = jnp.broadcast_to(idx, (nd + 1,) + idx.shape)
+        return sparse.BCOO((data, idx_b), shape=(nd + 1, m, n_f))
+    raise InputError(f"format must be 'coo' or 'bcoo', got {format!r}")
+
+
+def design_matrix_csr(knots, degree: int, u, derivative: int = 0, periodic: bool = False):
+    """Host-side :class:`scipy.sparse.csr_array` of shape ``(M, n_f)`` for the
+    ``derivative``-th derivatives (``u`` flattened; duplicates, if any, summed)."""
+    import scipy.sparse as sps
+
+    d = _check_n_derivs(derivative)
+    rows, cols, data = design_matrix_sparse(knots, degree, u, n_derivs=d, periodic=periodic)
+    p = _check_degree(degree)
+    U = _as_knots(knots, p)
+    n_f = _n_functions(U, p, periodic)
+    data = np.array(data if d == 0 else data[d])  # writable copies: scipy sorts in place
+    cols = np.array(cols)
+    m = cols.shape[0] // (p + 1)
+    indptr = np.arange(0, m * (p + 1) + 1, p + 1, dtype=np.int64)
+    out = sps.csr_array((data, cols, indptr), shape=(m, n_f))
+    out.sum_duplicates()
+    return out
