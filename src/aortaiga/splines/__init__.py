@@ -15,3 +15,11 @@ from .knots import (
 from .spline import NURBS, curve, surface, volume
 
 # Further names (basis, evaluate, refine, bezier, construct) are added below as they land.
+from .basis import (
+    basis_functions,
+    design_matrix,
+    design_matrix_csr,
+    design_matrix_sparse,
+    find_span,
+    wrap_periodic_parameter,
+)
