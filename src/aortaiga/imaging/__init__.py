@@ -3,3 +3,7 @@
 Stands alone (imports nothing of aortaiga's but ``errors`` and ``_atomic``)."""
 
 from .volume import Volume
+from .dicom import SeriesInfo, describe_series, list_series, load_series, orientation_label, rgb_to_gray
+from .formats import load_volume, read_metaimage, read_nifti, read_nrrd, write_nifti
+from .reformat import lps_permutation, minmax_to_uint8, permute_axes, resample_to_grid, to_axial, uint8_to_intensity
+from .dicom_write import write_dicom_series
