@@ -1,0 +1,33 @@
+import numpy as np
+import pytest
+
+from aortaiga.errors import SeedError
+from aortaiga.imaging import Volume
+from aortaiga.imaging.phantom import make_phantom
+from aortaiga.imaging.reformat import to_axial
+from aortaiga.imaging.seed import find_descending_aorta_seed
+
+
+@pytest.mark.parametrize(
+    "modality, orientation, spacing",
+    [("MR", "axial", (2.0, 1.6, 1.6)), ("CT", "coronal", (1.8, 1.4, 2.2))],
+)
+def test_automatic_seed_lies_in_the_descending_aorta(modality, orientation, spacing):
+    shape = (120, 160, 160) if orientation == "axial" else (int(256 / 1.8), int(240 / 1.4), int(256 / 2.2))
+    vol, truth = make_phantom(shape=shape, spacing=spacing, modality=modality, orientation=orientation, seed=3)
+    seed = find_descending_aorta_seed(to_axial(vol))
+    d, s, seg = truth.closest(seed[None])
+    # Well inside the lumen (radius ~10-12 mm there), on the descending segment, on the path.
+    assert d[0] < -5.0
+    assert truth.aorta.segment_at(s)[0] == truth.aorta.segment_at(
+        np.array([truth.path_range[1] - 20.0])
+    )[0]
+    # Below the arch (the tracker moves upwards from the seed).
+    assert s[0] > truth.segment_ranges["descending"][0]
+
+
+def test_no_vessel_gives_seed_error():
+    rng = np.random.default_rng(0)
+    vol = Volume(rng.normal(100, 5, size=(20, 64, 64)).astype(np.float32), np.diag([2.0, 1.0, 1.0, 1.0]))
+    with pytest.raises(SeedError, match="--seed"):
+        find_descending_aorta_seed(vol)
