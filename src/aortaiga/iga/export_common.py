@@ -21,7 +21,15 @@ import numpy as np
 from ..errors import ExportError
 from ..splines.spline import NURBS
 
-__all__ = ["OpenPatch", "PatchGrid", "check_surface", "split_into_patches", "seam_parameters"]
+__all__ = [
+    "OpenPatch",
+    "PatchGrid",
+    "BezierData",
+    "check_surface",
+    "split_into_patches",
+    "seam_parameters",
+    "bezier_data",
+]
 
 
 def check_surface(spline, what: str = "this format") -> NURBS:
@@ -197,9 +205,9 @@ def _insert_to_multiplicity(spline: NURBS, axis: int, cuts: np.ndarray) -> NURBS
         todo += [c] * max(0, p - have)
     if not todo:
         return spline
-    from ..splines import refine as _refine
+    from ..splines.refine import insert_knots
 
-    return _refine.insert_knots(spline, axis, np.asarray(todo, dtype=np.float64))
+    return insert_knots(spline, axis, np.asarray(todo, dtype=np.float64))
 
 
 def _open_pieces_1d(U: np.ndarray, p: int, periodic: bool, cuts: np.ndarray):
@@ -284,3 +292,86 @@ def split_into_patches(spline: NURBS, min_segments: int = 3) -> PatchGrid:
             )
         grid.append(col)
     return PatchGrid(grid, tuple(bool(x) for x in s.periodic))
+
+
+@dataclasses.dataclass(frozen=True)
+class BezierData:
+    """Bézier extraction of a surface in plain NumPy (Borden et al. 2011), as the exporters use it.
+
+    Attributes:
+        degrees: ``(p, q)``.
+        control_points: unique global control points, ``(N, 3)`` (periodic duplicates merged).
+        weights: ``(N,)``.
+        ien: ``(E, (p+1)(q+1))`` global function indices of each element, local index
+            ``a = i + (p+1) j`` (``u`` fastest).
+        operators: ``(E, (p+1)(q+1), (p+1)(q+1))``: ``N^e_a = sum_b C[e, a, b] B_b`` with ``B_b``
+            the tensor-product Bernstein polynomials on the element, same ``u``-fastest order.
+        param_bounds: ``(E, 2, 2)``: ``[[u0, u1], [v0, v1]]`` of each element.
+        element_grid: ``(E, 2)``: element index ``(i_u, i_v)`` in the tensor grid of elements.
+        grid_shape: ``(n_elements_u, n_elements_v)``.
+        periodic: ``(bool, bool)``.
+    """
+
+    degrees: tuple[int, int]
+    control_points: np.ndarray
+    weights: np.ndarray
+    ien: np.ndarray
+    operators: np.ndarray
+    param_bounds: np.ndarray
+    element_grid: np.ndarray
+    grid_shape: tuple[int, int]
+    periodic: tuple[bool, bool]
+
+    def bezier_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rational Bézier control points of every element.
+
+        Returns:
+            ``(points, weights)``: ``points`` ``(E, (p+1)(q+1), 3)``, ``weights``
+            ``(E, (p+1)(q+1))``, local Bernstein index ``b = i + (p+1) j``. From
+            ``sum_a P^w_a N^e_a = sum_b (sum_a C[e, a, b] P^w_a) B_b`` in homogeneous
+            coordinates ``P^w = (w P, w)``.
+        """
+        hom = np.concatenate([self.control_points * self.weights[:, None], self.weights[:, None]], 1)
+        he = hom[self.ien]  # (E, n_loc, 4)
+        hb = np.einsum("eab,eak->ebk", self.operators, he)
+        return hb[..., :3] / hb[..., 3:], hb[..., 3]
+
+
+def bezier_data(spline: NURBS) -> BezierData:
+    """Bézier extraction of a surface via :func:`aortaiga.splines.bezier.bezier_extraction`,
+    converted to NumPy and checked for the shapes the writers rely on."""
+    from ..splines.bezier import bezier_extraction
+
+    check_surface(spline)
+    ex = bezier_extraction(spline)
+    p, q = spline.degrees
+    cp = np.asarray(ex.control_points, dtype=np.float64).reshape(-1, 3)
+    w = np.asarray(ex.weights, dtype=np.float64).reshape(-1)
+    ien = np.asarray(ex.ien, dtype=np.int64)
+    ops = np.asarray(ex.operators, dtype=np.float64)
+    bounds = np.asarray(ex.param_bounds, dtype=np.float64)
+    n_loc = (p + 1) * (q + 1)
+    n_el = ien.shape[0]
+    if ien.shape != (n_el, n_loc) or ops.shape != (n_el, n_loc, n_loc):
+        raise ExportError(
+            f"internal error: Bézier extraction has ien {ien.shape} / operators {ops.shape}, "
+            f"expected ({n_el}, {n_loc}) / ({n_el}, {n_loc}, {n_loc})"
+        )
+    bounds = bounds.reshape(n_el, 2, 2)
+    # element grid position from the bounds (elements of a tensor product are a grid)
+    ub = np.unique(bounds[:, 0, 0])
+    vb = np.unique(bounds[:, 1, 0])
+    grid = np.stack(
+        [np.searchsorted(ub, bounds[:, 0, 0]), np.searchsorted(vb, bounds[:, 1, 0])], axis=1
+    )
+    return BezierData(
+        degrees=(p, q),
+        control_points=cp,
+        weights=w,
+        ien=ien,
+        operators=ops,
+        param_bounds=bounds,
+        element_grid=grid,
+        grid_shape=(int(ub.size), int(vb.size)),
+        periodic=tuple(bool(x) for x in spline.periodic),
+    )

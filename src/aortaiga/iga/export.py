@@ -1,0 +1,82 @@
+"""One entry point for every solver format: :func:`export`.
+
+=========  ==========================================  =======================================
+format     file                                        read by
+=========  ==========================================  =======================================
+mfem       MFEM NURBS mesh v1.0 (``patches``)          MFEM / PyMFEM ``mfem.ser.Mesh``
+iga        Bézier extraction text (Scott et al. 2011)  T-spline/IGA codes (GeoPDEs, own codes)
+bezier     ``aortaiga.bezier`` JSON v1                 any code: global points + C^e per element
+gismo      G+Smo XML (``TensorNurbs2``, MultiPatch)    G+Smo / pygismo ``gsFileData``
+kratos     Kratos IgaApplication CAD json + physics    KratosMultiphysics IgaApplication
+vtu        VTK rational Bézier quadrilaterals          ParaView / vtk >= 9
+iges       IGES 5.3 entity 128                          CAD tools
+stl        binary STL triangulation                    anything
+=========  ==========================================  =======================================
+
+See ``docs/exports.md`` for the details of each format and of the seam handling.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ..errors import ExportError
+
+__all__ = ["FORMATS", "export", "default_suffix"]
+
+#: format name -> (module, writer function, default file suffix)
+FORMATS: dict[str, tuple[str, str, str]] = {
+    "mfem": ("export_mfem", "write_mfem", ".mesh"),
+    "iga": ("export_iga", "write_iga", ".iga"),
+    "bezier": ("export_iga", "write_bezier_json", ".bezier.json"),
+    "gismo": ("export_gismo", "write_gismo", ".xml"),
+    "kratos": ("export_kratos", "write_kratos", ".cad.json"),
+    "vtu": ("export_vtu", "write_vtu", ".vtu"),
+    "iges": ("export_iges", "write_iges", ".igs"),
+    "stl": ("export_stl", "write_stl", ".stl"),
+}
+
+
+def default_suffix(format: str) -> str:
+    """The usual file suffix of a format (``".mesh"`` for ``"mfem"``...)."""
+    return FORMATS[_check_format(format)][2]
+
+
+def _check_format(format: str) -> str:
+    name = str(format).strip().lower()
+    if name not in FORMATS:
+        raise ExportError(
+            f"unknown export format {format!r}; choose one of: {', '.join(FORMATS)}"
+        )
+    return name
+
+
+def export(spline, format: str, path: str | os.PathLike, **options) -> Path:
+    """Write a NURBS surface in a solver's format.
+
+    Args:
+        spline: :class:`aortaiga.splines.NURBS` surface in 3-D (mm, LPS for anatomy).
+        format: one of :data:`FORMATS` (case-insensitive).
+        path: output file (written atomically; for ``kratos`` the physics template is written
+            next to it, see :func:`aortaiga.iga.export_kratos.write_kratos`).
+        **options: passed to the format's writer (e.g. ``min_segments`` for ``mfem``/``gismo``,
+            ``tolerance`` for ``stl``).
+
+    Returns:
+        The path written.
+
+    Raises:
+        ExportError: unknown format, unsupported spline (not a 3-D surface...), bad option.
+    """
+    import importlib
+
+    name = _check_format(format)
+    module, func, _ = FORMATS[name]
+    writer = getattr(importlib.import_module(f"{__package__}.{module}"), func)
+    try:
+        return Path(writer(spline, path, **options))
+    except TypeError as exc:
+        if "unexpected keyword argument" in str(exc):
+            raise ExportError(f"format {name!r} does not take option(s): {exc}") from None
+        raise
