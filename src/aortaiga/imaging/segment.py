@@ -334,6 +334,24 @@ class SectionProperties:
     n_pixels: int
 
 
+def _solidity(mask: np.ndarray) -> float:
+    """Pixel count / area of the convex hull of the pixel centres, at most 1 (~1 for a
+    digitised convex region; two touching discs give ~0.8)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    edge = mask & ~ndimage.binary_erosion(mask)
+    pts = np.argwhere(edge).astype(np.float64)
+    if len(pts) < 3:
+        return 1.0
+    try:
+        hull = ConvexHull(pts)
+    except QhullError:
+        return 1.0
+    # Pick's theorem: lattice points in a lattice polygon = area + perimeter/2 + 1.
+    lattice = hull.volume + 0.5 * hull.area + 1.0
+    return float(min(1.0, mask.sum() / lattice))
+
+
 def section_properties(mask, spacing=(1.0, 1.0)) -> SectionProperties:
     """Centroid, area and the two diameters of a binary cross-section (mm with ``spacing``).
 
@@ -356,15 +374,7 @@ def section_properties(mask, spacing=(1.0, 1.0)) -> SectionProperties:
     d_min, d_max = 4.0 * np.sqrt(np.maximum(evals, 0.0))
     major = evecs[:, 1]
     orientation = float(np.arctan2(major[0], major[1]))
-    solidity = 1.0
-    if len(pts) >= 3:
-        from skimage.morphology import convex_hull_image
-
-        rmin, cmin = np.min(pts, axis=0).astype(int)
-        rmax, cmax = np.max(pts, axis=0).astype(int)
-        sub = m[rmin : rmax + 1, cmin : cmax + 1]
-        if min(sub.shape) >= 2:
-            solidity = float(sub.sum() / max(convex_hull_image(sub).sum(), 1))
+    solidity = _solidity(m)
     return SectionProperties(
         centroid_rc=centroid,
         area_mm2=float(len(pts) * sp[0] * sp[1]),

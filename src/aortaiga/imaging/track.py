@@ -1,0 +1,733 @@
+"""Tracking the thoracic aorta from one seed (the reference's §4.1.3, then better).
+
+Two stages:
+
+1. **The reference's descending pass, on axial slices** (kept for its signals): from the seed
+   slice upwards, each slice's seed is the previous cross-section's centroid; centroid, area and
+   two diameters are recorded, and the in-plane distance between consecutive centroids is the
+   *convergence signal*. The first slice where it jumps (or the area jumps: the descending and
+   ascending sections merge into one band) is the first arch slice ``K``. The reference would
+   now seed the ascending aorta by reflecting the previous centroid through the centroid on
+   slice ``K`` and label the arch contours; it admits that the arch step often fails, because
+   axial slices see the arch edge-on (open, non-elliptical contours).
+2. **Oblique-plane tube tracking** (what this module does instead for the geometry): from the
+   seed, the vessel is followed in both directions in planes *perpendicular to the running
+   centerline* (resampled from the volume), so every cross-section, including those of the
+   arch, is a near-ellipse. Each plane is segmented with *local* thresholds (the lumen and
+   background intensities measured on the previous planes: works for MR, blood bright / bone
+   dark, and for CT, bone brighter than blood, through an upper threshold), a morphological
+   opening whose radius is a fraction of the local vessel radius (cuts partial-volume bridges
+   to touching vessels and branch stubs), and a distance-to-centre constraint. Tracking stops
+   at the field's end, where the section is lost or splits (bifurcation, diaphragm), or where
+   it opens into a chamber (heart: the bright region fills the annulus around the vessel).
+
+The 3D mask is then the set of voxels that are brighter than the local lumen level *and* lie
+inside the measured polar radius profile ``r_j(theta)`` (+ a margin of one voxel) of the nearest
+tracked plane, between the two end planes: supra-aortic branches, the pulmonary artery and the
+heart stay out however they touch the aorta.
+
+Coordinates: LPS mm throughout (see :mod:`aortaiga.imaging.volume`); the tracking runs on the
+axial stack (``to_axial``), and the mask is returned on the grid of the volume that was given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import InputError, SeedError, TrackingError
+from .segment import _solidity, section_properties
+from .volume import Volume
+
+__all__ = ["SectionRecord", "TrackingResult", "track_aorta"]
+
+_N_ANGLES = 48
+import os as _os
+
+_DEBUG = bool(_os.environ.get("AORTAIGA_TRACK_DEBUG"))
+
+
+@dataclasses.dataclass(frozen=True)
+class SectionRecord:
+    """One tracked cross-section (a plane perpendicular to the path).
+
+    Attributes:
+        index: position of the plane along :attr:`TrackingResult.path_lps` (0 = ascending root).
+        segment: ``"ascending"``, ``"arch"`` or ``"descending"``.
+        centroid_lps: ``(3,)`` centroid of the section, LPS mm.
+        normal_lps: ``(3,)`` unit plane normal, pointing along the path order (root -> distal).
+        area_mm2: section area in mm^2 (in the oblique plane).
+        d_min_mm, d_max_mm: minor/major axes of the moment-equivalent ellipse, mm.
+        lumen_intensity, background_intensity: medians inside the section core and in the ring
+            around it (image units); their mean is the local lumen iso-level.
+        slice_index: fractional axial slice index (axis 0 of :attr:`TrackingResult.volume`) of the
+            centroid.
+    """
+
+    index: int
+    segment: str
+    centroid_lps: np.ndarray
+    normal_lps: np.ndarray
+    area_mm2: float
+    d_min_mm: float
+    d_max_mm: float
+    lumen_intensity: float
+    background_intensity: float
+    slice_index: float
+
+    @property
+    def level(self) -> float:
+        """Local lumen iso-level (image units): midway between lumen and background."""
+        return 0.5 * (self.lumen_intensity + self.background_intensity)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrackingResult:
+    """What :func:`track_aorta` found.
+
+    Attributes:
+        mask: boolean aorta lumen mask, shape of the *given* volume, on its grid.
+        records: tuple of :class:`SectionRecord`, ordered like ``path_lps`` (ascending root ->
+            arch -> distal descending end).
+        path_lps: ``(P, 3)`` section centroids in LPS mm, in the same order (P = len(records)).
+        radius_mm: ``(P,)`` equivalent radius ``sqrt(area / pi)`` of each section, mm.
+        convergence: ``(S,)`` the reference's convergence signal: in-plane distance (mm) between
+            the centroids of consecutive axial slices of the descending pass, for the slices in
+            ``convergence_slices`` (``convergence[0] = 0``).
+        convergence_slices: ``(S,)`` axial slice indices (axis 0 of ``volume``) of that pass.
+        arch_slice: the first arch slice ``K`` (axial index of ``volume``), or None when the
+            descending pass reached the field's end without an arch (e.g. an abdominal scan).
+        lumen_level: the lumen/background intensity iso-level (image units): median of the
+            records' local levels; use it for sub-voxel surfaces.
+        volume: the axial volume the tracking ran on.
+        stop_reasons: ``(proximal, distal)``: why each end stopped (``"field end"``,
+            ``"chamber"``, ``"lost"``, ``"split"``, ``"size jump"``, ``"steps"``).
+    """
+
+    mask: np.ndarray
+    records: tuple
+    path_lps: np.ndarray
+    radius_mm: np.ndarray
+    convergence: np.ndarray
+    convergence_slices: np.ndarray
+    arch_slice: Optional[int]
+    lumen_level: float
+    volume: Volume
+    stop_reasons: tuple
+
+
+# ---------------------------------------------------------------------------------------------
+# volume preparation
+# ---------------------------------------------------------------------------------------------
+def _is_axial(volume: Volume) -> bool:
+    d = volume.directions
+    return bool(
+        np.allclose(d[:, 0], [0, 0, 1], atol=1e-6)
+        and np.allclose(d[:, 1], [0, 1, 0], atol=1e-6)
+        and np.allclose(d[:, 2], [1, 0, 0], atol=1e-6)
+    )
+
+
+def _axial(volume: Volume) -> Volume:
+    if _is_axial(volume):
+        return volume
+    from .reformat import to_axial  # helper module of the loader stage
+
+    return to_axial(volume)
+
+
+def _noise_sigma(arr: np.ndarray) -> float:
+    """Robust noise std: MAD of the difference of neighbouring voxels along the last axis."""
+    d = np.diff(arr[:: max(1, arr.shape[0] // 16)], axis=-1).ravel()
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# plane sampling and per-plane segmentation
+# ---------------------------------------------------------------------------------------------
+class _Sampler:
+    """Samples planes from the (smoothed) axial volume in LPS mm."""
+
+    def __init__(self, vol: Volume, image: np.ndarray, step_mm: float):
+        self.vol = vol
+        self.image = image
+        self.inv = np.linalg.inv(vol.affine)
+        self.step = step_mm
+        self.shape = np.asarray(image.shape)
+
+    def plane(self, centre, normal, u_hint, half_width_mm):
+        t = normal / np.linalg.norm(normal)
+        u = u_hint - np.dot(u_hint, t) * t
+        if np.linalg.norm(u) < 1e-6:
+            u = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        w = np.cross(t, u)
+        n = int(np.ceil(half_width_mm / self.step))
+        a = np.arange(-n, n + 1) * self.step
+        pts = centre + a[:, None, None] * u + a[None, :, None] * w  # (2n+1, 2n+1, 3): [i_u, i_w]
+        idx = pts @ self.inv[:3, :3].T + self.inv[:3, 3]
+        out = np.any((idx < -0.5) | (idx > self.shape - 0.5), axis=-1)
+        vals = ndimage.map_coordinates(
+            self.image, idx.reshape(-1, 3).T, order=1, mode="nearest"
+        ).reshape(out.shape)
+        return vals, out, u, w, n
+
+    def to_lps(self, centre, u, w, n, rc):
+        return centre + (rc[0] - n) * self.step * u + (rc[1] - n) * self.step * w
+
+
+def _disk(radius_px: int) -> np.ndarray:
+    r = max(int(radius_px), 1)
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+    return (yy**2 + xx**2) <= r * r + 0.25 * r
+
+
+@dataclasses.dataclass
+class _Section:
+    ok: bool
+    reason: str
+    centroid: np.ndarray = None
+    area: float = 0.0
+    d_min: float = 0.0
+    d_max: float = 0.0
+    solidity: float = 1.0
+    profile: np.ndarray = None  # (_N_ANGLES,) mm, radius along angle theta in the (u, w) basis
+    lumen: float = 0.0
+    background: float = 0.0
+    u: np.ndarray = None
+    w: np.ndarray = None
+    occupancy: float = 0.0
+
+
+def _polar_profile(mask: np.ndarray, vals: np.ndarray, level: float, centre_rc, step_mm: float) -> np.ndarray:
+    """Radius (mm) of the section along ``_N_ANGLES`` rays from ``centre_rc``: where the
+    intensity first falls below ``level`` (linear interpolation between ray samples: sub-pixel),
+    but no farther than half a pixel past the section mask's edge (the mask excludes what the
+    watershed/opening cut away: touching vessels, branch stubs)."""
+    theta = np.arange(_N_ANGLES) * (2 * np.pi / _N_ANGLES)
+    rmax = 0.5 * max(mask.shape)
+    ds = 0.25
+    s = np.arange(0.0, rmax, ds)
+    rr = centre_rc[0] + s[None, :] * np.cos(theta)[:, None]
+    cc = centre_rc[1] + s[None, :] * np.sin(theta)[:, None]
+    ri = np.clip(np.rint(rr).astype(int), 0, mask.shape[0] - 1)
+    ci = np.clip(np.rint(cc).astype(int), 0, mask.shape[1] - 1)
+    inside = mask[ri, ci]
+    first_out = np.argmax(~inside, axis=1)
+    first_out[inside.all(axis=1)] = len(s) - 1
+    r_mask = s[np.maximum(first_out - 1, 0)] + 0.5
+    prof = ndimage.map_coordinates(vals, [rr.ravel(), cc.ravel()], order=1, mode="nearest").reshape(rr.shape)
+    below = prof < level
+    k = np.argmax(below, axis=1)
+    has = below[np.arange(_N_ANGLES), k] & (k > 0)
+    k1 = np.maximum(k - 1, 0)
+    v0, v1 = prof[np.arange(_N_ANGLES), k1], prof[np.arange(_N_ANGLES), k]
+    frac = np.clip((v0 - level) / np.maximum(v0 - v1, 1e-12), 0.0, 1.0)
+    r_int = np.where(has, s[k1] + frac * ds, r_mask)
+    r = np.minimum(r_int, r_mask)
+    # Shape prior: a vessel section is a smooth near-ellipse, so narrow outward bumps (a branch
+    # ostium, a partial-volume contact) are clipped to a circular running median over ~100
+    # degrees plus half a pixel. An ellipse of axis ratio 1.3 loses < 0.05 r at its tips.
+    win = _N_ANGLES // 4 + 1
+    wrapped = np.concatenate([r[-(win // 2) :], r, r[: win // 2]])
+    med = ndimage.median_filter(wrapped, size=win, mode="nearest")[win // 2 : win // 2 + _N_ANGLES]
+    return np.minimum(r, med + 0.25) * step_mm
+
+
+def _open_by_disc(inside: np.ndarray, radius_px: float) -> np.ndarray:
+    """Morphological opening by a Euclidean disc of ``radius_px`` through two distance
+    transforms (much faster than a structuring element of that size)."""
+    if radius_px < 1.0:
+        return inside
+    eroded = ndimage.distance_transform_edt(inside) > radius_px
+    if not eroded.any():
+        return eroded
+    return ndimage.distance_transform_edt(~eroded) <= radius_px
+
+
+def _segment_plane(vals, outside, lo, hi, r_ref_mm, step_mm, centre_rc=None) -> _Section:
+    """Segment the vessel around the plane centre (see module docstring)."""
+    n = vals.shape[0] // 2
+    c0 = np.array([n, n], float) if centre_rc is None else np.asarray(centre_rc, float)
+    inside = (vals >= lo) & (vals <= hi) & ~outside
+    r_px = r_ref_mm / step_mm
+    yy, xx = np.ogrid[: vals.shape[0], : vals.shape[1]]
+    dist_c = np.sqrt((yy - c0[0]) ** 2 + (xx - c0[1]) ** 2)
+    # Touching vessels (partial volume bridges the gap) are split by a watershed of the distance
+    # map from the cores (points deeper than 0.55 r inside the bright region); branch stubs and
+    # bridges narrower than 1.1 r are removed by the opening by a disc of 0.55 r (dilating the
+    # cores back); finally a distance-to-centre constraint (no wider than 1.5 r_ref here).
+    from skimage.segmentation import watershed
+
+    edt = ndimage.distance_transform_edt(inside)
+    cores = edt > 0.55 * r_px
+    markers, nlab = ndimage.label(cores)
+    if nlab == 0:
+        return _Section(False, "lost")
+    opened_full = ndimage.distance_transform_edt(~cores) <= 0.55 * r_px
+    basins = watershed(-edt, markers, mask=inside)
+    ci = min(max(int(round(c0[0])), 0), vals.shape[0] - 1)
+    cj = min(max(int(round(c0[1])), 0), vals.shape[1] - 1)
+    if basins[ci, cj] > 0:
+        label_c = basins[ci, cj]
+    else:
+        near = (dist_c <= 0.6 * r_px) & opened_full
+        counts = np.bincount(basins[near].ravel(), minlength=nlab + 1)
+        counts[0] = 0
+        if counts.max() == 0:
+            return _Section(False, "lost")
+        label_c = int(np.argmax(counts))
+    basin = basins == label_c
+    comp = basin & opened_full & (dist_c <= 1.5 * r_px)
+    lab, n2 = ndimage.label(comp)
+    if n2 == 0:
+        return _Section(False, "lost")
+    if n2 > 1:
+        sizes = ndimage.sum(comp, lab, index=np.arange(1, n2 + 1))
+        comp = lab == (1 + int(np.argmax(sizes)))
+    # Chamber test: how much of the annulus (1.2-1.5) r_ref around the centre belongs to the
+    # section's basin (heart: most; a branch: a narrow sector; a touching vessel: nothing).
+    ann = (dist_c > 1.2 * r_px) & (dist_c <= 1.5 * r_px) & ~outside
+    occupancy = float(basin[ann].mean()) if ann.any() else 0.0
+    comp = ndimage.binary_fill_holes(comp)
+    props = section_properties(comp, (step_mm, step_mm))
+    sec = _Section(True, "")
+    sec.centroid = props.centroid_rc
+    sec.area, sec.d_min, sec.d_max = props.area_mm2, props.d_min_mm, props.d_max_mm
+    sec.solidity = _solidity(comp)
+    r_eq = np.sqrt(sec.area / np.pi) / step_mm
+    d_cen = np.sqrt((yy - sec.centroid[0]) ** 2 + (xx - sec.centroid[1]) ** 2)
+    core = comp & (d_cen <= 0.5 * r_eq)
+    sec.lumen = float(np.median(vals[core])) if core.any() else float(np.median(vals[comp]))
+    d_out = ndimage.distance_transform_edt(~comp)
+    ring = (d_out > max(2.0, 0.15 * r_eq)) & (d_cen <= 1.6 * r_eq + 3) & ~outside
+    sec.background = float(np.median(vals[ring])) if ring.sum() > 8 else float(lo)
+    sec.occupancy = occupancy
+    sec.profile = _polar_profile(comp, vals, 0.5 * (sec.lumen + sec.background), sec.centroid, step_mm)
+    if outside.any() and (d_out[outside].min() <= 1.5):
+        sec.ok, sec.reason = False, "field end"
+    return sec
+
+
+# ---------------------------------------------------------------------------------------------
+# the tracking passes
+# ---------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Plane:
+    centre: np.ndarray
+    normal: np.ndarray
+    sec: _Section
+
+
+def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float):
+    """Lumen/background levels and radius from the axial slice through the seed.
+
+    The threshold is local: Otsu's on a window of radius ``2 * max_radius_mm`` around the seed,
+    then refined to the midpoint between the lumen and the background around it."""
+    from skimage.filters import threshold_otsu
+
+    t = np.array([0.0, 0.0, 1.0])
+    vals, outside, u, w, n = sampler.plane(seed_lps, t, np.array([0.0, 1.0, 0.0]), 2.0 * max_radius_mm)
+    good = vals[~outside]
+    if good.size < 16 or float(good.max()) == float(good.min()):
+        raise SeedError("the region around the seed is empty or uniform; put the seed inside the bright aorta")
+    level = float(threshold_otsu(good))
+    seed_val = float(vals[n, n])
+    if seed_val < level:
+        raise SeedError(
+            f"the seed is not in a bright region (intensity {seed_val:.4g} below the local threshold "
+            f"{level:.4g}): put it inside the contrast-filled descending aorta"
+        )
+    inside = (vals >= level) & ~outside
+    lab, _ = ndimage.label(inside)
+    comp = lab == lab[n, n]
+    edt = ndimage.distance_transform_edt(comp) * sampler.step
+    r = float(edt.max())
+    # Refine: lumen from the core, background around it, level midway; upper level for CT bone.
+    lo, hi = level, np.inf
+    sec = None
+    for _ in range(3):
+        sec = _segment_plane(vals, outside, lo, hi, max(r, 2 * sampler.step), sampler.step)
+        if not sec.ok and sec.reason != "field end":
+            raise SeedError("no vessel cross-section could be segmented at the seed; move the seed into the aorta")
+        r = float(np.sqrt(sec.area / np.pi))
+        contrast = sec.lumen - sec.background
+        if contrast <= 0:
+            raise SeedError("the seed region is not brighter than its surroundings; move it into the aorta")
+        lo = sec.background + 0.5 * contrast
+        hi = sec.lumen + 0.75 * contrast
+    if r > max_radius_mm:
+        raise SeedError(
+            f"the bright region at the seed is {2 * r:.0f} mm wide, larger than an aorta "
+            f"(max_radius_mm={max_radius_mm}); move the seed into the descending aorta"
+        )
+    centre = sampler.to_lps(seed_lps, u, w, n, sec.centroid)
+    return centre, r, sec.lumen, sec.background
+
+
+def _levels(lumen, background, hi_factor=0.75):
+    contrast = lumen - background
+    return background + 0.5 * contrast, lumen + hi_factor * contrast
+
+
+def _descending_pass(sampler: _Sampler, vol: Volume, centre, r, lumen, bg, last_slice):
+    """The reference's axial pass upwards: convergence signal and the first arch slice K."""
+    k0 = int(round(vol.lps_to_index(centre)[0]))
+    cen = centre.copy()
+    slices, conv, areas = [k0], [0.0], []
+    arch = None
+    t = np.array([0.0, 0.0, 1.0])
+    prev_xy = centre[:2].copy()
+    for k in range(k0, last_slice + 1):
+        z = vol.index_to_lps([k, 0.0, 0.0])[2]
+        p = np.array([prev_xy[0], prev_xy[1], z])
+        lo, hi = _levels(lumen, bg)
+        vals, outside, u, w, n = sampler.plane(p, t, np.array([0.0, 1.0, 0.0]), 3.0 * r)
+        sec = _segment_plane(vals, outside, lo, hi, r, sampler.step)
+        if not sec.ok:
+            break
+        q = sampler.to_lps(p, u, w, n, sec.centroid)
+        d = float(np.hypot(*(q[:2] - prev_xy)))
+        if k > k0:
+            slices.append(k)
+            conv.append(d)
+        med_d = float(np.median(conv[1:-1])) if len(conv) > 3 else None
+        med_a = float(np.median(areas)) if len(areas) >= 3 else None
+        # K: the centroid jumps (the two limbs of the arch merge into one band) or the area does.
+        if med_d is not None and (d > 3.0 * med_d + 0.25 * r or sec.area > 1.6 * med_a):
+            arch = k
+            break
+        areas.append(sec.area)
+        prev_xy = q[:2]
+    return np.asarray(conv), np.asarray(slices), arch
+
+
+def _rejection(sec: _Section, ref_area: float) -> str | None:
+    """Why a segmented plane is not a continuation of the tracked tube (None: it is)."""
+    if not sec.ok:
+        return sec.reason
+    if sec.occupancy > 0.25:
+        return "chamber"
+    if sec.area < 0.45 * ref_area:
+        return "lost"
+    if sec.area > 1.35 * ref_area:
+        return "size jump"
+    if sec.d_max / max(sec.d_min, 1e-9) > 1.8 or sec.solidity < 0.85:
+        return "split"
+    return None
+
+
+def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max_steps, progress=None):
+    """Oblique-plane tracking from ``centre`` along ``direction``; returns (planes, stop reason)."""
+    planes: list[_Plane] = []
+    t = direction / np.linalg.norm(direction)
+    c = np.asarray(centre, float)
+    u_hint = np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    areas, rmaxs = [], []
+    reason = "steps"
+    for step in range(max_steps):
+        h = max(sampler.step, 0.2 * r)
+        p = c + h * t if planes else c
+        r_ref = float(np.median(rmaxs[-5:])) if rmaxs else r
+        lo, hi = _levels(lumen, bg)
+        vals, outside, u, w, n = sampler.plane(p, t, u_hint, 1.9 * r_ref + 4 * sampler.step)
+        sec = _segment_plane(vals, outside, lo, hi, r_ref, sampler.step)
+        med_a = float(np.median(areas[-8:])) if areas else np.pi * r * r
+        ratio = sec.d_max / max(sec.d_min, 1e-9) if sec.ok else 0.0
+        why = _rejection(sec, med_a)
+        if why is not None:
+            reason = why
+            break
+        q = sampler.to_lps(p, u, w, n, sec.centroid)
+        sec.u, sec.w = u, w
+        if planes:
+            chord = q - planes[-1].centre
+            if np.linalg.norm(chord) > 1e-9:
+                t_new = chord / np.linalg.norm(chord)
+                t = t + t_new
+                t /= np.linalg.norm(t)
+        planes.append(_Plane(q, t.copy(), sec))
+        c = q
+        u_hint = u
+        r = float(np.sqrt(sec.area / np.pi))
+        areas.append(sec.area)
+        rmaxs.append(float(np.max(sec.profile)))
+        # Running local levels (exponential average: slow MR coil-sensitivity drift is followed).
+        lumen = 0.7 * lumen + 0.3 * sec.lumen
+        bg = 0.7 * bg + 0.3 * sec.background
+        if _DEBUG:
+            print(f"{q.round(1)} A={sec.area:.0f} occ={sec.occupancy:.2f} sol={sec.solidity:.2f} "
+                  f"ratio={ratio:.2f} lum={sec.lumen:.0f} bg={sec.background:.0f}")
+        if progress is not None:
+            progress(step, q)
+    return planes, reason
+
+
+def _refine(sampler: _Sampler, planes: list[_Plane], iterations: int = 2) -> list[_Plane]:
+    """Re-segment every plane perpendicular to the *centred* tangent of the path.
+
+    While tracking, the plane normal is extrapolated from the planes behind, so it lags on
+    curves (the arch): a tilted plane shifts the section's centroid. The chord between the two
+    neighbours of a centroid is parallel to the tangent at it (exactly on a circular arc), so
+    re-cutting each plane with that normal removes the lag. Planes that no longer segment
+    (partial planes at the field's end) are dropped."""
+    for _ in range(iterations):
+        C = np.array([p.centre for p in planes])
+        if len(C) < 3:
+            return planes
+        T = np.empty_like(C)
+        T[1:-1] = C[2:] - C[:-2]
+        T[0] = C[1] - C[0]
+        T[-1] = C[-1] - C[-2]
+        T /= np.linalg.norm(T, axis=1, keepdims=True)
+        A = np.array([p.sec.area for p in planes])
+        out = []
+        for i, (p, t) in enumerate(zip(planes, T)):
+            r_ref = float(np.max(p.sec.profile))
+            vals, outside, u, w, n = sampler.plane(p.centre, t, p.sec.u, 1.9 * r_ref + 4 * sampler.step)
+            lo, hi = _levels(p.sec.lumen, p.sec.background)
+            sec = _segment_plane(vals, outside, lo, hi, r_ref, sampler.step)
+            ref_area = float(np.median(A[max(0, i - 4) : i + 5]))
+            if _rejection(sec, ref_area) is not None:
+                if i == 0 or i == len(planes) - 1:
+                    continue
+                sec = p.sec  # keep the tracked cut rather than open a hole in the path
+                out.append(p)
+                continue
+            sec.u, sec.w = u, w
+            out.append(_Plane(sampler.to_lps(p.centre, u, w, n, sec.centroid), t, sec))
+        planes = out
+    return planes
+
+
+# ---------------------------------------------------------------------------------------------
+# the mask from the tracked planes
+# ---------------------------------------------------------------------------------------------
+def _build_mask(vol: Volume, image: np.ndarray, planes: list[_Plane], margin_mm: float) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    C = np.array([p.centre for p in planes])
+    T = np.array([p.normal for p in planes])
+    U = np.array([p.sec.u for p in planes])
+    W = np.array([p.sec.w for p in planes])
+    R = np.array([p.sec.profile for p in planes])  # (P, A)
+    L = np.array([0.5 * (p.sec.lumen + p.sec.background) for p in planes])
+    # Densify along the path (nearest-point lookups then see a near-continuous centreline).
+    seg = np.linalg.norm(np.diff(C, axis=0), axis=1)
+    fine = 0.25 * float(np.min(vol.spacing))
+    rows = []
+    for i in range(len(C) - 1):
+        m = max(1, int(np.ceil(seg[i] / fine)))
+        f = np.arange(m) / m
+        rows.append((np.full(m, i), f))
+    rows.append((np.array([len(C) - 1]), np.array([0.0])))
+    I = np.concatenate([r[0] for r in rows])
+    F = np.concatenate([r[1] for r in rows])
+    J = np.minimum(I + 1, len(C) - 1)
+    lerp = lambda A: (1 - F)[:, None] * A[I] + F[:, None] * A[J] if A.ndim == 2 else (1 - F) * A[I] + F * A[J]
+    Cd, Td, Ud, Rd, Ld = lerp(C), lerp(T), lerp(U), lerp(R), lerp(L)
+    Td /= np.linalg.norm(Td, axis=1, keepdims=True)
+    Ud -= np.sum(Ud * Td, axis=1, keepdims=True) * Td
+    Ud /= np.linalg.norm(Ud, axis=1, keepdims=True)
+    Wd = np.cross(Td, Ud)
+    reach = float(R.max()) + margin_mm + fine
+    # Candidate voxels: bright ones in the bounding box of the tube.
+    lo_pts = vol.lps_to_index(C.min(axis=0) - reach)
+    hi_pts = vol.lps_to_index(C.max(axis=0) + reach)
+    a = np.floor(np.minimum(lo_pts, hi_pts)).astype(int)
+    b = np.ceil(np.maximum(lo_pts, hi_pts)).astype(int) + 1
+    a = np.clip(a, 0, np.asarray(image.shape))
+    b = np.clip(b, 0, np.asarray(image.shape))
+    sub = image[a[0] : b[0], a[1] : b[1], a[2] : b[2]]
+    cand = np.argwhere(sub >= float(L.min()))
+    mask = np.zeros(image.shape, bool)
+    if len(cand) == 0:
+        return mask
+    idx = cand + a
+    pts = vol.index_to_lps(idx.astype(np.float64))
+    tree = cKDTree(Cd)
+    dist, j = tree.query(pts, distance_upper_bound=reach)
+    ok = np.isfinite(dist)
+    idx, pts, j = idx[ok], pts[ok], j[ok]
+    d = pts - Cd[j]
+    along = np.sum(d * Td[j], axis=1)
+    du, dw = np.sum(d * Ud[j], axis=1), np.sum(d * Wd[j], axis=1)
+    rho = np.hypot(du, dw)
+    theta = np.mod(np.arctan2(dw, du), 2 * np.pi) * (_N_ANGLES / (2 * np.pi))
+    k0 = np.floor(theta).astype(int) % _N_ANGLES
+    k1 = (k0 + 1) % _N_ANGLES
+    ft = theta - np.floor(theta)
+    r_th = (1 - ft) * Rd[j, k0] + ft * Rd[j, k1]
+    keep = (rho <= r_th + margin_mm) & (image[tuple(idx.T)] >= Ld[j])
+    # Beyond the end planes nothing belongs to the tracked aorta.
+    end = len(Cd) - 1
+    keep &= ~((j == 0) & (along < -0.5 * fine)) & ~((j == end) & (along > 0.5 * fine))
+    mask[tuple(idx[keep].T)] = True
+    # One connected lumen, holes (noise dips below the level) filled.
+    sl = tuple(slice(lo, hi) for lo, hi in zip(a, b))
+    lab, nlab = ndimage.label(mask[sl])
+    if nlab > 1:
+        sizes = ndimage.sum(mask[sl], lab, index=np.arange(1, nlab + 1))
+        mask[sl] = lab == (1 + int(np.argmax(sizes)))
+    mask[sl] = ndimage.binary_fill_holes(mask[sl])
+    return mask
+
+
+def _to_given_grid(mask_ax: np.ndarray, ax: Volume, given: Volume) -> np.ndarray:
+    if ax is given:
+        return mask_ax
+    # Voxel centres of the given grid looked up in the axial grid (nearest: to_axial is a
+    # permutation/flip of axes for axis-aligned data, or a resampling otherwise).
+    idx = np.indices(given.shape).reshape(3, -1).T.astype(np.float64)
+    ax_idx = ax.lps_to_index(given.index_to_lps(idx))
+    out = ndimage.map_coordinates(mask_ax.astype(np.float32), ax_idx.T, order=1, mode="constant", cval=0.0)
+    return (out >= 0.5).reshape(given.shape)
+
+
+# ---------------------------------------------------------------------------------------------
+# public entry point
+# ---------------------------------------------------------------------------------------------
+def track_aorta(
+    volume: Volume,
+    seed_lps=None,
+    seed_index=None,
+    first_slice: int | None = None,
+    last_slice: int | None = None,
+    progress: Callable[[int, np.ndarray], None] | None = None,
+    max_radius_mm: float = 25.0,
+    smoothing_mm: float | None = None,
+) -> TrackingResult:
+    """Track the aorta from one seed in the descending aorta (see module docstring).
+
+    Args:
+        volume: the image (any orientation: non-axial volumes are reformatted with
+            :func:`aortaiga.imaging.reformat.to_axial`).
+        seed_lps: ``(3,)`` a point inside the descending aorta, LPS mm; or
+        seed_index: ``(3,)`` the same as an array index of ``volume`` (axis order).
+        first_slice, last_slice: optional axial slice range (indices of the axial stack, axis 0,
+            inferior -> superior) outside which nothing is tracked.
+        progress: optional callback ``progress(step, centre_lps)`` per tracked plane.
+        max_radius_mm: largest plausible aortic radius (a seed region wider than this is not
+            the aorta).
+        smoothing_mm: Gaussian smoothing (mm) of the image before tracking; default derived
+            from the noise (none for clean images, ~0.5-1 voxel for noisy ones).
+
+    Returns:
+        :class:`TrackingResult`.
+
+    Raises:
+        SeedError: the seed is missing, outside the volume, outside the body or not in a
+            bright region.
+        TrackingError: the volume is too small, or no vessel could be followed from the seed.
+    """
+    if not isinstance(volume, Volume):
+        raise InputError(f"track_aorta needs an aortaiga Volume, got {type(volume).__name__}")
+    if (seed_lps is None) == (seed_index is None):
+        raise SeedError("give exactly one of seed_lps (LPS mm) or seed_index (array index)")
+    if seed_lps is None:
+        seed_lps = volume.index_to_lps(np.asarray(seed_index, np.float64).reshape(3))
+    seed = np.asarray(seed_lps, np.float64).reshape(-1)
+    if seed.shape != (3,) or not np.all(np.isfinite(seed)):
+        raise SeedError(f"the seed must be 3 finite numbers, got {seed_lps!r}")
+    if min(volume.shape) < 5:
+        raise TrackingError(
+            f"the volume {volume.shape} is too small to track a vessel (need >= 5 voxels along every "
+            "axis); load the whole series"
+        )
+    if not volume.contains_index(volume.lps_to_index(seed)):
+        raise SeedError(
+            f"the seed {np.round(seed, 1).tolist()} (LPS mm) lies outside the volume; give a point inside "
+            "the descending aorta"
+        )
+    ax = _axial(volume)
+    arr = np.asarray(ax.array, dtype=np.float32)
+    sp = ax.spacing
+    if smoothing_mm is None:
+        smoothing_mm = 0.5 * float(np.min(sp))
+    image = ndimage.gaussian_filter(arr, smoothing_mm / sp) if smoothing_mm > 0 else arr
+    step = float(np.min(sp))
+    k_first = 0 if first_slice is None else max(0, int(first_slice))
+    k_last = ax.shape[0] - 1 if last_slice is None else min(ax.shape[0] - 1, int(last_slice))
+    if k_last - k_first < 2:
+        raise TrackingError(f"the slice range [{k_first}, {k_last}] is too short to track; widen it")
+    sampler = _Sampler(ax, image, step)
+    centre, r, lumen, bg = _init_at_seed(sampler, seed, max_radius_mm)
+
+    conv, conv_slices, arch = _descending_pass(sampler, ax, centre, r, lumen, bg, k_last)
+
+    max_steps = int(4 * np.linalg.norm(np.asarray(ax.shape) * sp) / max(step, 0.2 * r)) + 10
+    up, up_reason = _follow(sampler, ax, centre, np.array([0.0, 0.0, 1.0]), r, lumen, bg, max_steps, progress)
+    down, down_reason = _follow(sampler, ax, centre, np.array([0.0, 0.0, -1.0]), r, lumen, bg, max_steps, progress)
+    if len(up) + len(down) < 2:
+        raise TrackingError(
+            f"could not follow a vessel from the seed (stopped: {up_reason} / {down_reason}); check the seed"
+        )
+    # Clip to the slice range.
+    def in_range(p):
+        k = ax.lps_to_index(p.centre)[0]
+        return k_first - 0.5 <= k <= k_last + 0.5
+
+    up = [p for p in up if in_range(p)]
+    down = [p for p in down if in_range(p)]
+    # Path order: ascending root -> arch -> descending end.
+    planes = up[::-1] + down[1:]
+    for p in up:
+        # Reversed planes keep u; w = normal x u flips, so theta -> -theta in the profile.
+        p.normal = -p.normal
+        p.sec.w = np.cross(p.normal, p.sec.u)
+        p.sec.profile = p.sec.profile[(-np.arange(_N_ANGLES)) % _N_ANGLES]
+
+    planes = _refine(sampler, planes)
+    if len(planes) < 2:
+        raise TrackingError("the tracked path collapsed to fewer than 2 sections; check the seed")
+
+    if arch is None:
+        # The axial pass ran to its end; if the oblique path nevertheless turned downwards, the
+        # arch starts one radius below its top.
+        z = np.array([p.centre[2] for p in planes])
+        if len(up) > 2 and up[-1].centre[2] < z.max() - 2 * r:
+            top = np.array([p.centre for p in planes])[int(np.argmax(z))]
+            arch = int(np.floor(ax.lps_to_index(top - np.array([0, 0, r]))[0]))
+    mask_ax = _build_mask(ax, image, planes, margin_mm=0.35 * float(np.min(sp)))
+
+    path = np.array([p.centre for p in planes])
+    z_k = ax.index_to_lps([arch, 0, 0])[2] if arch is not None else np.inf
+    above = np.nonzero(path[:, 2] >= z_k)[0]
+    records = []
+    for i, p in enumerate(planes):
+        if above.size and above[0] <= i <= above[-1]:
+            segment = "arch"
+        elif above.size and i < above[0]:
+            segment = "ascending"
+        else:
+            segment = "descending"
+        records.append(
+            SectionRecord(
+                index=i,
+                segment=segment,
+                centroid_lps=p.centre.copy(),
+                normal_lps=p.normal.copy(),
+                area_mm2=float(p.sec.area),
+                d_min_mm=float(p.sec.d_min),
+                d_max_mm=float(p.sec.d_max),
+                lumen_intensity=float(p.sec.lumen),
+                background_intensity=float(p.sec.background),
+                slice_index=float(ax.lps_to_index(p.centre)[0]),
+            )
+        )
+    levels = np.array([rec.level for rec in records])
+    return TrackingResult(
+        mask=_to_given_grid(mask_ax, ax, volume),
+        records=tuple(records),
+        path_lps=path,
+        radius_mm=np.sqrt(np.array([rec.area_mm2 for rec in records]) / np.pi),
+        convergence=conv,
+        convergence_slices=conv_slices,
+        arch_slice=arch,
+        lumen_level=float(np.median(levels)),
+        volume=ax,
+        stop_reasons=(up_reason, down_reason),
+    )
