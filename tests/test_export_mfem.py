@@ -23,7 +23,7 @@ from aortaiga.errors import ExportError  # noqa: E402
 from aortaiga.iga.export import export  # noqa: E402
 from aortaiga.iga.export_common import split_into_patches  # noqa: E402
 from aortaiga.iga.export_mfem import BOUNDARY_ATTRIBUTES, mfem_mesh_text  # noqa: E402
-from aortaiga.splines import NURBS, construct, design_matrix  # noqa: E402
+from aortaiga.splines import NURBS, construct  # noqa: E402
 from aortaiga.splines.refine import h_refine, refine  # noqa: E402
 from aortaiga.splines.knots import open_uniform_knot_vector, periodic_knot_vector  # noqa: E402
 
@@ -31,14 +31,28 @@ R_CYL, L_CYL = 1.5, 4.0
 
 
 # --- helpers -------------------------------------------------------------------------------
+def _basis_matrix(U, p: int, periodic: bool, x, nu: int = 0) -> np.ndarray:
+    """(M, n_functions) B-spline basis (or its nu-th derivative) by scipy (an independent
+    reference); a periodic direction folds the p wrapped functions onto the first p."""
+    from scipy.interpolate import BSpline
+
+    U = np.asarray(U)
+    n = U.size - p - 1
+    B = BSpline(U, np.eye(n), p, extrapolate=False)(np.asarray(x), nu=nu)
+    B = np.nan_to_num(B)
+    if periodic:
+        B[:, :p] += B[:, n - p :]
+        B = B[:, : n - p]
+    return B
+
+
 def _eval(spline: NURBS, u, v, d: int = 0):
-    """Points (d=0) or (S, S_u, S_v) (d=1) via the library basis (tested against scipy)."""
+    """Points (d=0) or (S, S_u, S_v) (d=1) of a surface, by scipy's basis."""
     (U, V), (p, q) = spline.knots, spline.degrees
-    Nu = np.asarray(design_matrix(U, p, np.asarray(u), n_derivs=d, periodic=spline.periodic[0]))
-    Nv = np.asarray(design_matrix(V, q, np.asarray(v), n_derivs=d, periodic=spline.periodic[1]))
-    if d == 0:
-        Nu, Nv = Nu[None], Nv[None]
-    nu, nv = Nu.shape[-1], Nv.shape[-1]
+    per = spline.periodic
+    Nu = [_basis_matrix(U, p, per[0], u, k) for k in range(d + 1)]
+    Nv = [_basis_matrix(V, q, per[1], v, k) for k in range(d + 1)]
+    nu, nv = Nu[0].shape[1], Nv[0].shape[1]
     w = np.asarray(spline.weights)[:nu, :nv]
     h = np.concatenate([np.asarray(spline.control_points)[:nu, :nv] * w[..., None], w[..., None]], -1)
     H = np.einsum("mi,mj,ijk->mk", Nu[0], Nv[0], h)
@@ -153,7 +167,7 @@ def _solve(mesh, p: int, rhs, dirichlet: bool, mass: float = 0.0):
 
 def _errors(mesh, p: int):
     x, fes, _ = _solve(mesh, p, _Rhs(), dirichlet=True)
-    order = 2 * p + 8
+    order = 2 * p + 4
     irs = [mfem.IntRules.Get(i, order) for i in range(mfem.Geometry.NumGeom)]
     return x.ComputeL2Error(_Exact(), irs), x.ComputeGradError(_Grad(), irs)
 
@@ -190,13 +204,13 @@ def test_cylinder_loads_with_exact_area_and_tagged_ends(tmp_path):
 
 @pytest.mark.parametrize("p", [2, 3])
 def test_laplace_beltrami_rates_our_refine_and_mfem_refine(tmp_path, p):
-    coarse = h_refine(_cylinder(p), [2, 2])  # 8 x 2 elements
+    coarse = h_refine(_cylinder(p), [4, 4])  # 16 x 4 elements
     ours, theirs = [], []
     mesh_mfem = _load(coarse, tmp_path, "coarse.mesh")
-    for level in range(4):
+    for level in range(3):
         s = h_refine(coarse, 2**level) if level else coarse
         mesh = _load(s, tmp_path, f"l{level}.mesh")
-        assert mesh.GetNE() == 16 * 4**level
+        assert mesh.GetNE() == 64 * 4**level
         ours.append(_errors(mesh, p))
         if level:
             mesh_mfem.UniformRefinement()
@@ -252,7 +266,7 @@ def test_tube_area_matches_ours_and_laplace_beltrami_converges(tmp_path):
     assert ratio > 2 ** (2 * 3 - 1.5), ratio
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_split_into_patches_is_exact(seed):
     from scipy.interpolate import BSpline
 

@@ -104,9 +104,10 @@ def seam_parameters(knots, degree: int, periodic: bool, min_segments: int) -> np
     """Parameters at which a direction is cut: the domain ends, and for a periodic direction
     ``min_segments - 1`` interior cuts.
 
-    Interior cuts are existing distinct knots nearest to ``u0 + k T / m`` (so no new elements
-    appear when the direction has at least ``m`` elements); where no distinct knot is left, the
-    midpoint ``u0 + k T / m`` itself is used (inserted later; still exact).
+    Interior cut ``k`` is, within half a piece of ``u0 + k T / m``: the nearest knot that is
+    already ``C^0`` (multiplicity ``p``: nothing to insert, and the seams stay put under
+    refinement), else the nearest knot (no new element), else ``u0 + k T / m`` itself (a new
+    knot, inserted later; still exact).
 
     Returns:
         float64 array of cut parameters, increasing, first ``U[p]``, last ``U[n]``.
@@ -120,21 +121,21 @@ def seam_parameters(knots, degree: int, periodic: bool, min_segments: int) -> np
     m = int(min_segments)
     if m < 3:
         raise ExportError(f"a periodic direction needs at least 3 patches, asked for {m}")
-    distinct = np.unique(U[(U > u0) & (U < u1)])
+    inner = U[(U > u0) & (U < u1)]
+    distinct, mult = np.unique(inner, return_counts=True)
     cuts = [u0]
     T = u1 - u0
     for k in range(1, m):
         target = u0 + k * T / m
-        free = distinct[distinct > cuts[-1]]
-        if free.size:
-            c = float(free[np.argmin(np.abs(free - target))])
-            # never jump past the next target: keeps the pieces balanced
-            if c >= u0 + (k + 1) * T / m or abs(c - target) > 0.5 * T / m:
-                c = target
-        else:
-            c = target
-        if c <= cuts[-1]:
-            c = 0.5 * (cuts[-1] + u0 + (k + 1) * T / m)
+        window = (distinct > cuts[-1]) & (np.abs(distinct - target) <= 0.5 * T / m)
+        # prefer a knot that is already C0 (multiplicity p: no insertion, the seam stays put
+        # under refinement), then any knot (fewer insertions), then the target itself
+        c = target
+        for pool in (window & (mult >= p), window):
+            if np.any(pool):
+                cand = distinct[pool]
+                c = float(cand[np.argmin(np.abs(cand - target))])
+                break
         cuts.append(c)
     cuts.append(u1)
     return np.asarray(cuts)
