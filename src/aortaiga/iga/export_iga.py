@@ -25,12 +25,12 @@ Layout written (one token per field, blank-separated, ``#`` starts a comment lin
   for an open ``v``; ``u_start`` / ``u_end`` for an open ``u``.
 * Numbers are written with 17 significant digits (round-trip exact in float64).
 
-:func:`write_bezier_json` writes the same data as an ``aortaiga.bezier`` JSON v1 file.
+:func:`write_bezier_json` writes the same data as an ``aortaiga.bezier`` JSON v1 file (with
+:func:`aortaiga.iga.files.write_bezier`).
 """
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -39,7 +39,7 @@ import numpy as np
 from .._atomic import atomic_write_text
 from .export_common import BezierData, bezier_data, check_surface
 
-__all__ = ["iga_text", "write_iga", "bezier_json", "write_bezier_json", "boundary_sides"]
+__all__ = ["iga_text", "write_iga", "write_bezier_json", "boundary_sides"]
 
 SIDES = {"v_start": 0, "u_end": 1, "v_end": 2, "u_start": 3}
 
@@ -98,30 +98,17 @@ def write_iga(spline, path: str | os.PathLike) -> Path:
     return atomic_write_text(path, iga_text(spline))
 
 
-def bezier_json(spline, *, units: str = "mm", frame: str = "LPS") -> dict:
-    """The ``aortaiga.bezier`` v1 JSON object of a surface (see the file-format contract in
-    :mod:`aortaiga.iga.files`): global unique control points, weights, and per element its
-    ``ien``, ``extraction`` (``C^e``) and ``param_bounds``; plus named boundary sides."""
+def write_bezier_json(spline, path: str | os.PathLike, *, units: str = "mm", frame: str = "LPS",
+                      meta: dict | None = None) -> Path:
+    """Write the ``aortaiga.bezier`` v1 JSON of a surface (atomically; the file contract and
+    writer are :func:`aortaiga.iga.files.write_bezier`); the named boundary sides of
+    :func:`boundary_sides` go into ``meta["sides"]``. Returns the path."""
+    from ..splines.bezier import bezier_extraction
+    from .files import write_bezier
+
     check_surface(spline, "the bezier exporter")
-    ex = bezier_data(spline)
-    return {
-        "format": "aortaiga.bezier",
-        "version": 1,
-        "degrees": [int(d) for d in ex.degrees],
-        "periodic": [bool(x) for x in ex.periodic],
-        "control_points": ex.control_points.tolist(),
-        "weights": ex.weights.tolist(),
-        "elements": [
-            {"ien": [int(i) for i in ien], "extraction": C.tolist(), "param_bounds": b.tolist()}
-            for ien, C, b in zip(ex.ien, ex.operators, ex.param_bounds)
-        ],
-        "units": units,
-        "frame": frame,
-        "meta": {"sides": {k: [list(m) for m in v] for k, v in boundary_sides(ex).items()},
-                 "side_numbering": "0 v-start, 1 u-end, 2 v-end, 3 u-start"},
-    }
-
-
-def write_bezier_json(spline, path: str | os.PathLike, **kwargs) -> Path:
-    """Write :func:`bezier_json` to ``path`` atomically; returns the path."""
-    return atomic_write_text(path, json.dumps(bezier_json(spline, **kwargs)))
+    sides = {k: [list(m) for m in v] for k, v in boundary_sides(bezier_data(spline)).items()}
+    meta = dict(meta or {})
+    meta.setdefault("sides", sides)
+    meta.setdefault("side_numbering", "0 v-start, 1 u-end, 2 v-end, 3 u-start")
+    return write_bezier(path, bezier_extraction(spline), units=units, frame=frame, meta=meta)
