@@ -295,16 +295,35 @@ def _segment_plane(vals, outside, lo, hi, r_ref_mm, step_mm, centre_rc=None) -> 
     comp = ndimage.binary_fill_holes(comp)
     props = section_properties(comp, (step_mm, step_mm))
     sec = _Section(True, "")
-    sec.centroid = props.centroid_rc
-    sec.area, sec.d_min, sec.d_max = props.area_mm2, props.d_min_mm, props.d_max_mm
     sec.solidity = _solidity(comp)
-    r_eq = np.sqrt(sec.area / np.pi) / step_mm
-    d_cen = np.sqrt((yy - sec.centroid[0]) ** 2 + (xx - sec.centroid[1]) ** 2)
-    core = comp & (d_cen <= 0.5 * r_eq)
+    # Lumen and background first (pixel medians), then sub-pixel geometry from the partial-volume
+    # fraction f = (I - bg) / (lumen - bg) in [0, 1] over the section and a 2-pixel rim around it
+    # (pixels of *other* bright objects excluded): the area is sum(f) * step^2 and the centroid
+    # and second moments are f-weighted, free of the pixel quantisation of a thresholded mask.
+    c_px = props.centroid_rc
+    r_eq0 = np.sqrt(props.area_mm2 / np.pi) / step_mm
+    d_cen0 = np.sqrt((yy - c_px[0]) ** 2 + (xx - c_px[1]) ** 2)
+    core = comp & (d_cen0 <= 0.5 * r_eq0)
     sec.lumen = float(np.median(vals[core])) if core.any() else float(np.median(vals[comp]))
     d_out = ndimage.distance_transform_edt(~comp)
-    ring = (d_out > max(2.0, 0.15 * r_eq)) & (d_cen <= 1.6 * r_eq + 3) & ~outside
+    ring = (d_out > max(2.0, 0.15 * r_eq0)) & (d_cen0 <= 1.6 * r_eq0 + 3) & ~outside
     sec.background = float(np.median(vals[ring])) if ring.sum() > 8 else float(lo)
+    contrast = max(sec.lumen - sec.background, 1e-12)
+    # Rim: the darker half of the partial-volume transition; bright pixels outside the section
+    # (branch stubs and bridges cut by the opening, other vessels) are left out.
+    region = comp | ((d_out <= 2.0) & ~inside & ~outside)
+    # Not clipped: clipping noise at 0 and 1 would bias the sums.
+    f = (vals - sec.background) / contrast * region
+    mass = float(f.sum())
+    cr = float((f * yy).sum() / mass)
+    cc = float((f * xx).sum() / mass)
+    dr, dc = (yy - cr) * step_mm, (xx - cc) * step_mm
+    cov = np.array([[(f * dr * dr).sum(), (f * dr * dc).sum()], [(f * dr * dc).sum(), (f * dc * dc).sum()]]) / mass
+    cov += np.eye(2) * step_mm**2 / 12.0
+    ev = np.linalg.eigvalsh(cov)
+    sec.centroid = np.array([cr, cc])
+    sec.area = mass * step_mm**2
+    sec.d_min, sec.d_max = (float(v) for v in 4.0 * np.sqrt(np.maximum(ev, 0.0)))
     sec.occupancy = occupancy
     sec.profile = _polar_profile(comp, vals, 0.5 * (sec.lumen + sec.background), sec.centroid, step_mm)
     if outside.any() and (d_out[outside].min() <= 1.5):
