@@ -4,3 +4,748 @@ The only module (with :mod:`aortaiga.cli`) that reaches across layers.
 """
 
 from __future__ import annotations
+
+
+# === NURBS files: refine / extract / describe (aortaiga.nurbs, aortaiga.bezier) ============
+def refine_file(input, output, insert=None, elevate=None, h: int = 1, k_refine: bool = False):
+    """Read an ``aortaiga.nurbs`` file, refine it exactly and write the result.
+
+    Args:
+        input, output: paths (``output`` is written atomically; nothing is written on error).
+        insert: ``{'u': [knots] | None, 'v': ..., 'w': ...}`` knots to insert.
+        elevate: ``{'u': t, ...}`` degree elevation per direction.
+        h: split every element into ``h`` parts (all directions).
+        k_refine: elevate first, then insert (k-refinement); default p-refinement.
+
+    Returns:
+        The output path. Units, frame and meta are carried over unchanged.
+    """
+    from pathlib import Path
+
+    from .iga.files import read_nurbs_document, write_nurbs
+    from .splines.refine import refine
+
+    doc = read_nurbs_document(input)
+    out = refine(doc.spline, insert=insert, h=h, elevate=elevate, order="k" if k_refine else "p")
+    return Path(write_nurbs(output, out, units=doc.units, frame=doc.frame, meta=doc.meta))
+
+
+def extract_file(input, output):
+    """Read an ``aortaiga.nurbs`` file and write its Bézier extraction as ``aortaiga.bezier``."""
+    from pathlib import Path
+
+    from .iga.files import read_nurbs_document, write_bezier
+    from .splines.bezier import bezier_extraction
+
+    doc = read_nurbs_document(input)
+    ext = bezier_extraction(doc.spline)
+    return Path(write_bezier(output, ext, units=doc.units, frame=doc.frame, meta=doc.meta))
+
+
+def _describe_nurbs(doc) -> str:
+    import numpy as np
+
+    from .splines.knots import knot_multiplicities
+
+    s = doc.spline
+    lines = [
+        f"aortaiga.nurbs v1: {s.kind}, {'rational' if s.rational else 'non-rational'}, "
+        f"units {doc.units}, frame {doc.frame}, control net {list(s.shape)} (stored)"
+    ]
+    n_fun, n_el = [], []
+    for k, (u, p, per) in enumerate(zip(s.knots, s.degrees, s.periodic)):
+        u = np.asarray(u)
+        n = u.size - p - 1
+        lo, hi = float(u[p]), float(u[n])
+        vals, mult = knot_multiplicities(u)
+        inner = (vals > lo) & (vals < hi)
+        cont = [f"C^{p - int(mu)} at {float(v)!r}" for v, mu in zip(vals[inner], mult[inner])]
+        if per:
+            # multiplicity of the seam within one period
+            seam = int(np.count_nonzero(u[p:n] == lo) + np.count_nonzero(u[p:n] == hi))
+            cont.append(f"C^{p - seam} at the seam {lo!r} = {hi!r}")
+        elements = int(np.count_nonzero(np.diff(vals[(vals >= lo) & (vals <= hi)]) > 0))
+        funcs = n - p if per else n
+        n_fun.append(funcs)
+        n_el.append(elements)
+        lines.append(
+            f"direction {'uvw'[k]}: degree {p}, {'periodic (closed)' if per else 'open'}, "
+            f"domain [{lo!r}, {hi!r}], {elements} elements, {funcs} functions"
+            + (f" ({n} stored control points, last {p} wrapped)" if per else "")
+        )
+        lines.append(f"  knots: {u.tolist()}")
+        lines.append(f"  continuity: {', '.join(cont) if cont else 'no interior knots (one polynomial piece)'}")
+    lines.append(f"total: {int(np.prod(n_el))} elements, {int(np.prod(n_fun))} functions")
+    if doc.meta:
+        lines.append(f"meta keys: {', '.join(sorted(doc.meta))}")
+    return "\n".join(lines)
+
+
+def _describe_bezier(doc) -> str:
+    ext = doc.extraction
+    return "\n".join([
+        f"aortaiga.bezier v1: degrees {list(ext.degrees)}, periodic {list(ext.periodic)}, "
+        f"units {doc.units}, frame {doc.frame}",
+        f"elements: {ext.ien.shape[0]} ({' x '.join(map(str, ext.n_elements))}), "
+        f"{ext.n_local} functions per element, {ext.control_points.shape[0]} global functions",
+    ])
+
+
+def describe(path) -> str:
+    """A human-readable description of an ``aortaiga.nurbs``/``aortaiga.bezier`` file (degrees,
+    knot vectors, continuity at each interior knot, element and function counts), or of a
+    folder of DICOM files (delegated to :func:`aortaiga.imaging.describe_series`)."""
+    from pathlib import Path
+
+    from .iga.files import BezierDocument, read_json_file
+
+    p = Path(path)
+    if p.is_dir():
+        from .imaging import describe_series
+
+        return describe_series(p)
+    doc = read_json_file(p)
+    return _describe_bezier(doc) if isinstance(doc, BezierDocument) else _describe_nurbs(doc)
+
+
+# === reconstruct / demo ====================================================================
+import dataclasses as _dc  # noqa: E402
+import time as _time  # noqa: E402
+from collections.abc import Callable as _Callable  # noqa: E402
+
+
+def _quiet(message: str) -> None:
+    pass
+
+
+@_dc.dataclass
+class ReconstructionResult:
+    """What :func:`reconstruct` produced.
+
+    Attributes:
+        out_dir: the output folder.
+        files: ``{name: path}`` of every file written.
+        surface: the lofted lumen surface (:class:`aortaiga.splines.NURBS`, LPS mm; u periodic
+            around the vessel, v from the ascending end to the descending end).
+        report: the ``report.json`` content.
+        tracking, centerline, sections: the intermediate results (see their modules).
+    """
+
+    out_dir: object
+    files: dict
+    surface: object
+    report: dict
+    tracking: object = None
+    centerline: object = None
+    sections: object = None
+
+    def summary(self) -> str:
+        q = self.report.get("quality", {})
+        dist = q.get("nurbs_to_marching_cubes_mm", {})
+        lines = [
+            f"aortaiga: reconstruction written to {self.out_dir}",
+            f"  surface: {self.report['sizes']['control_net']} control points, "
+            f"{self.report['sizes']['elements']} Bezier elements, centerline "
+            f"{self.report['sizes']['centerline_length_mm']:.1f} mm",
+        ]
+        if dist:
+            lines.append(
+                f"  NURBS vs marching cubes: mean {dist['mean']:.3f} mm, p95 {dist['p95']:.3f} mm, max {dist['max']:.3f} mm"
+            )
+        if "truth" in self.report:
+            t = self.report["truth"]
+            lines.append(
+                f"  vs phantom truth: surface median {t['surface_median_mm']:.3f} mm, p95 {t['surface_p95_mm']:.3f} mm, "
+                f"centerline mean {t['centerline_mean_mm']:.3f} mm"
+            )
+        lines.append(f"  total {self.report['timings_s']['total']:.1f} s")
+        for name in sorted(self.files):
+            lines.append(f"  {name}")
+        return "\n".join(lines)
+
+
+def _software_versions() -> dict:
+    import importlib.metadata as md
+
+    out = {}
+    for name in ["aortaiga", "jax", "jaxlib", "optimistix", "lineax", "equinox", "numpy", "scipy",
+                 "pydicom", "scikit-image", "meshio", "nibabel"]:
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    import platform
+
+    out["python"] = platform.python_version()
+    return out
+
+
+def _seed_from_args(volume, axial, seed_lps, seed_voxel):
+    """The seed in LPS mm from ``--seed`` (LPS) or ``--seed-voxel I J K`` (column, row, slice
+    of the series as stored), or found automatically on the axial stack."""
+    import numpy as np
+
+    from .errors import SeedError
+    from .imaging.seed import find_descending_aorta_seed
+
+    if seed_lps is not None:
+        seed = np.asarray(seed_lps, dtype=np.float64)
+        if seed.shape != (3,) or not np.all(np.isfinite(seed)):
+            raise SeedError("--seed needs three finite numbers X Y Z (LPS mm)")
+        return seed, "given (LPS)"
+    if seed_voxel is not None:
+        i, j, k = (int(v) for v in seed_voxel)
+        index = np.array([k, j, i], dtype=np.float64)  # array axis order (slice, row, column)
+        if not volume.contains_index(index):
+            raise SeedError(
+                f"--seed-voxel {i} {j} {k} (column, row, slice) lies outside the series of "
+                f"{volume.shape[2]} columns x {volume.shape[1]} rows x {volume.shape[0]} slices"
+            )
+        return volume.index_to_lps(index), "given (voxel)"
+    return find_descending_aorta_seed(axial), "automatic"
+
+
+def _write_csv(path, header: list[str], rows) -> None:
+    import csv
+
+    from ._atomic import atomic_write
+
+    with atomic_write(path, "w") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(header)
+        for row in rows:
+            writer.writerow(row)
+
+
+def _surface_quality(surface, centerline, n_u: int = 72, n_v_per_element: int = 6) -> dict:
+    """Regularity of the lofted surface: min |S_u x S_v| relative to its median, and whether
+    the normals point consistently outward (away from the centerline)."""
+    import numpy as np
+
+    from .splines.evaluate import derivatives
+
+    (u0, u1), (v0, v1) = surface.domain
+    n_el_v = max(1, len(np.unique(np.asarray(surface.knots[1]))) - 1)
+    uu = np.linspace(u0, u1, n_u, endpoint=False)
+    vv = np.linspace(v0, v1, max(8, n_el_v * n_v_per_element))
+    U, V = np.meshgrid(uu, vv, indexing="ij")
+    d = np.asarray(derivatives(surface, U, V, order=1))  # (nu, nv, 2, 2, 3)
+    S, Su, Sv = d[..., 0, 0, :], d[..., 1, 0, :], d[..., 0, 1, :]
+    cross = np.cross(Su, Sv)
+    jac = np.linalg.norm(cross, axis=-1)
+    med = float(np.median(jac))
+    # Outward test: the normal points away from the nearest centerline point of its column.
+    s = centerline.nearest_arclength(S.reshape(-1, 3)) if hasattr(centerline, "nearest_arclength") else None
+    if s is not None:
+        c = centerline.point(s).reshape(S.shape)
+    else:
+        c = S.mean(axis=0, keepdims=True).repeat(S.shape[0], axis=0)
+    outward = np.einsum("...k,...k->...", cross, S - c)
+    frac_out = float(np.mean(outward > 0))
+    return {
+        "min_jacobian_relative": float(jac.min() / med) if med > 0 else 0.0,
+        "median_jacobian_mm2": med,
+        "normals_outward_fraction": frac_out,
+        "regular": bool(jac.min() > 1e-6 * med and (frac_out > 0.999 or frac_out < 0.001)),
+        "normals_orientation": "outward" if frac_out >= 0.5 else "inward",
+        "samples": int(jac.size),
+    }
+
+
+def reconstruct(
+    dicom_dir,
+    out_dir,
+    *,
+    seed_lps=None,
+    seed_voxel=None,
+    first_slice: int | None = None,
+    last_slice: int | None = None,
+    n_sections: int | None = None,
+    points_per_section: int = 20,
+    degree: int = 3,
+    series: str | None = None,
+    convex_hull: bool = False,
+    figures: bool = True,
+    progress: _Callable[[str], None] | None = None,
+    truth=None,
+) -> ReconstructionResult:
+    """DICOM series (or NIfTI/MetaImage/NRRD volume) -> NURBS lumen surface and solver files.
+
+    Stages: load -> axial reformat -> seed (given or automatic) -> tracking (mask, centroids)
+    -> marching-cubes lumen surface -> centerline (least squares) -> perpendicular sections
+    (rotation-minimizing frames, ``points_per_section`` points at equal polar angles) ->
+    closed cubic section curves -> loft -> Bézier extraction -> files and report.
+
+    Args:
+        dicom_dir: folder of DICOM files (or a volume file).
+        out_dir: output folder; files are published only when every stage succeeded.
+        seed_lps: ``(3,)`` LPS mm point inside the descending aorta; or
+        seed_voxel: ``(I, J, K)`` = (column, row, slice) of the series as stored; neither: the
+            seed is found automatically (:func:`aortaiga.imaging.seed.find_descending_aorta_seed`).
+        first_slice, last_slice: axial slice range (indices of the axial stack, inferior first).
+        n_sections: number of perpendicular sections (default: one every ~0.5 vessel radius).
+        points_per_section: points per section at equal polar angles (20 = every 18 degrees).
+        degree: degree of the surface in both directions.
+        series: SeriesInstanceUID when the folder holds several series.
+        convex_hull: apply the reference's convex hull to each section (wrong for non-convex
+            lumens; off by default).
+        figures: write ``report.html`` and its PNG figures.
+        progress: callback receiving one-line progress messages.
+        truth: optional :class:`aortaiga.imaging.phantom.PhantomTruth`; adds a ``truth``
+            section (errors against the analytic phantom) to the report.
+
+    Returns:
+        :class:`ReconstructionResult`.
+    """
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from . import __version__
+    from ._atomic import StagedOutputs, atomic_write_text
+    from .errors import PipelineError
+    from .fitting import loft
+    from .geometry import fit_centerline, sample_sections
+    from .iga.files import write_bezier, write_nurbs
+    from .imaging.formats import load_volume, write_nifti
+    from .imaging.reformat import to_axial
+    from .imaging.surface import lumen_surface, write_mesh
+    from .imaging.track import track_aorta
+    from .splines.bezier import bezier_extraction
+
+    say = progress or _quiet
+    timings: dict[str, float] = {}
+    t_start = _time.perf_counter()
+
+    def stage(name):
+        timings[name] = _time.perf_counter()
+        say(f"{name} ...")
+
+    def done(name):
+        timings[name] = _time.perf_counter() - timings[name]
+
+    if degree < 1 or degree > 5:
+        raise PipelineError(f"--degree must be between 1 and 5, got {degree}")
+    if points_per_section < max(8, degree + 2):
+        raise PipelineError(f"--points-per-section must be at least {max(8, degree + 2)}, got {points_per_section}")
+    if n_sections is not None and n_sections < degree + 2:
+        raise PipelineError(f"--sections must be at least {degree + 2}, got {n_sections}")
+
+    stage("load")
+    volume = load_volume(dicom_dir, series=series) if Path(dicom_dir).is_dir() else load_volume(dicom_dir)
+    axial = to_axial(volume)
+    done("load")
+    say(f"volume {volume.shape} (axial stack {axial.shape}), spacing {np.round(axial.spacing, 3).tolist()} mm, {volume.modality or 'unknown modality'}")
+
+    stage("seed")
+    seed, seed_how = _seed_from_args(volume, axial, seed_lps, seed_voxel)
+    done("seed")
+    say(f"seed {np.round(seed, 1).tolist()} LPS mm ({seed_how})")
+
+    stage("tracking")
+    n_planes = [0]
+
+    def on_plane(step, centre):
+        n_planes[0] += 1
+        if n_planes[0] % 25 == 0:
+            say(f"tracking: plane {n_planes[0]}, centre z = {centre[2]:.1f} mm")
+
+    # Track on the series as given: the tracker reformats to axial itself and returns the mask
+    # on the series' own grid, which is what segmentation.nii.gz must overlay.
+    track = track_aorta(volume, seed_lps=seed, first_slice=first_slice, last_slice=last_slice, progress=on_plane)
+    mask_ax = _mask_on_axial(track.mask, volume, axial)
+    done("tracking")
+    say(f"tracked {len(track.records)} planes, arch slice {track.arch_slice}")
+
+    stage("marching_cubes")
+    vertices, faces = lumen_surface(axial, mask_ax, level=track.lumen_level)
+    done("marching_cubes")
+
+    stage("centerline")
+    radius = float(np.median(track.radius_mm)) if len(track.radius_mm) else None
+    centerline = fit_centerline(track.path_lps, radius_mm=radius)
+    done("centerline")
+    say(f"centerline {centerline.length_mm:.1f} mm")
+
+    stage("sections")
+    if n_sections is None:
+        spacing = max(2.0, 0.5 * (radius or 10.0))
+        n_sections = int(max(degree + 2, np.ceil(centerline.length_mm / spacing) + 1))
+    sections = sample_sections(
+        centerline, axial, level=track.lumen_level, mask=mask_ax, n_sections=n_sections,
+        n_points=points_per_section, convex_hull=convex_hull,
+    )
+    done("sections")
+    say(f"{len(sections)} sections of {points_per_section} points")
+
+    stage("loft")
+    surface = loft(sections.points, degree_u=degree, degree_v=degree)
+    extraction = bezier_extraction(surface)
+    done("loft")
+
+    stage("quality")
+    quality = _quality(surface, centerline, sections, vertices, faces, volume, axial, track)
+    done("quality")
+
+    report = {
+        "format": "aortaiga.report",
+        "version": 1,
+        "units": "mm",
+        "frame": "LPS",
+        "input": {
+            "modality": volume.modality,
+            "manufacturer": volume.manufacturer,
+            "series_description": volume.series_description,
+            "shape": list(volume.shape),
+            "axial_shape": list(axial.shape),
+            "spacing_mm": [float(v) for v in axial.spacing],
+        },
+        "parameters": {
+            "seed_lps": [float(v) for v in seed],
+            "seed_source": seed_how,
+            "first_slice": first_slice,
+            "last_slice": last_slice,
+            "n_sections": int(n_sections),
+            "points_per_section": int(points_per_section),
+            "degree": int(degree),
+            "convex_hull": bool(convex_hull),
+            "lumen_level": float(track.lumen_level),
+        },
+        "sizes": {
+            "control_net": list(surface.shape),
+            "unique_functions": int(extraction.control_points.shape[0]),
+            "elements": int(extraction.ien.shape[0]),
+            "sections_kept": int(len(sections)),
+            "tracked_planes": int(len(track.records)),
+            "mesh_vertices": int(len(vertices)),
+            "mesh_faces": int(len(faces)),
+            "centerline_length_mm": float(centerline.length_mm),
+        },
+        "tracking": {
+            "arch_slice": None if track.arch_slice is None else int(track.arch_slice),
+            "stop_reasons": [str(r) for r in track.stop_reasons],
+        },
+        "quality": quality,
+        "software": _software_versions() | {"aortaiga": __version__},
+        "warnings": [str(w) for w in sections.warnings],
+    }
+    if truth is not None:
+        report["truth"] = _truth_metrics(truth, surface, centerline, sections)
+
+    out_dir = Path(out_dir)
+    with StagedOutputs(out_dir) as out:
+        stage("write")
+        write_nurbs(out.path("surface.json"), surface, units="mm", frame="LPS",
+                    meta={"description": "aortic lumen wall; u around the vessel (periodic), v from the ascending end to the descending end"})
+        write_bezier(out.path("bezier.json"), extraction, units="mm", frame="LPS")
+        s_tab = np.linspace(0.0, centerline.length_mm, max(50, int(np.ceil(centerline.length_mm)) + 1))
+        pts = centerline.point(s_tab)
+        tan = centerline.tangent(s_tab)
+        _write_csv(out.path("centerline.csv"), ["s_mm", "x_mm", "y_mm", "z_mm", "tx", "ty", "tz"],
+                   ([f"{s:.4f}", *(f"{v:.4f}" for v in p), *(f"{v:.6f}" for v in t)] for s, p, t in zip(s_tab, pts, tan)))
+        rows = sections.rows()
+        cols = ["s_mm", "x_mm", "y_mm", "z_mm", "d_min_mm", "d_max_mm", "area_mm2", "segment", "flags"]
+        _write_csv(out.path("sections.csv"), cols,
+                   ([f"{r[c]:.4f}" if isinstance(r[c], float) else r[c] for c in cols] for r in rows))
+        write_mesh(out.path("lumen.stl"), vertices, faces)
+        write_nifti(volume.with_array(track.mask.astype(np.uint8)), out.path("segmentation.nii.gz"))
+        if figures:
+            figs = _figures(out, axial, track, centerline, sections, surface)
+            report["figures"] = {k: Path(v).name for k, v in figs.items()}
+        timings["total"] = _time.perf_counter() - t_start
+        report["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
+        atomic_write_text(out.path("report.json"), json.dumps(report, indent=1))
+        if figures:
+            from .report import write_html_report
+
+            write_html_report(out.path("report.html"), report, figs)
+        names = list(out.names)
+    files = {name: out_dir / name for name in names}
+    say(f"wrote {len(files)} files to {out_dir}")
+    return ReconstructionResult(out_dir=out_dir, files=files, surface=surface, report=report,
+                                tracking=track, centerline=centerline, sections=sections)
+
+
+def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 8):
+    """Curves where the lofted surface meets the section planes.
+
+    For every plane ``i`` (centre ``centres[i]``, unit normal ``normals[i]``, LPS mm) and each
+    of ``n_u`` equally spaced u, solves ``(S(u, v) - c_i) . n_i = 0`` for ``v`` by Newton's
+    method started from the closest v of a coarse table. Returns points ``(S, n_u, 3)`` and a
+    boolean ``(S, n_u)`` that is False where Newton left the domain or did not converge.
+    """
+    import numpy as np
+
+    from .splines.evaluate import derivatives
+
+    (u0, u1), (v0, v1) = surface.domain
+    uu = np.linspace(u0, u1, n_u, endpoint=False)
+    vt = np.linspace(v0, v1, 241)
+    U, V = np.meshgrid(uu, vt, indexing="ij")
+    table = np.asarray(surface(U, V))  # (n_u, 241, 3)
+    c = np.asarray(centres, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    # signed plane distance of every table point, per plane: (S, n_u, 241)
+    f = np.einsum("uvk,sk->suv", table, n) - np.einsum("sk,sk->s", c, n)[:, None, None]
+    dist = np.linalg.norm(table[None] - c[:, None, None, :], axis=-1)
+    # pick, per (plane, u), the sign change closest to the plane centre
+    cross = np.signbit(f[..., :-1]) != np.signbit(f[..., 1:])
+    score = np.where(cross, dist[..., :-1], np.inf)
+    j = np.argmin(score, axis=-1)
+    ok = np.isfinite(np.take_along_axis(score, j[..., None], -1)[..., 0])
+    fa = np.take_along_axis(f, j[..., None], -1)[..., 0]
+    fb = np.take_along_axis(f, (j + 1)[..., None], -1)[..., 0]
+    denom = np.where(fa - fb == 0, 1.0, fa - fb)
+    v = vt[j] + (vt[j + 1] - vt[j]) * np.clip(fa / denom, 0, 1)
+    Ug = np.broadcast_to(uu[None, :], v.shape)
+    for _ in range(iterations):
+        d = np.asarray(derivatives(surface, Ug, np.clip(v, v0, v1), order=1))
+        S, Sv = d[..., 0, 0, :], d[..., 0, 1, :]
+        g = np.einsum("suk,sk->su", S - c[:, None, :], n)
+        gp = np.einsum("suk,sk->su", Sv, n)
+        step = np.where(np.abs(gp) > 1e-12, g / np.where(gp == 0, 1, gp), 0.0)
+        v = v - step
+    inside = (v >= v0 - 1e-9) & (v <= v1 + 1e-9)
+    pts = np.asarray(surface(Ug, np.clip(v, v0, v1)))
+    resid = np.abs(np.einsum("suk,sk->su", pts - c[:, None, :], n))
+    return pts, ok & inside & (resid < 1e-6)
+
+
+def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, half_mm):
+    """Confusion counts of the region bounded by one section curve against a reference region
+    ``reference_fn(points (M, 3)) -> bool (M,)`` on a fine grid in the section plane."""
+    import numpy as np
+    from matplotlib.path import Path as _MplPath
+
+    q = curve_pts[valid] - centre
+    poly = np.stack([q @ e1, q @ e2], axis=1)
+    n = int(np.ceil(2 * half_mm / pixel_mm))
+    ax = (np.arange(n) + 0.5) * pixel_mm - half_mm
+    X, Y = np.meshgrid(ax, ax, indexing="ij")
+    xy = np.stack([X.ravel(), Y.ravel()], axis=1)
+    ours = _MplPath(poly).contains_points(xy)
+    pts3 = centre + xy[:, :1] * e1 + xy[:, 1:] * e2
+    ref = reference_fn(pts3)
+    tp = int(np.sum(ours & ref))
+    fp = int(np.sum(ours & ~ref))
+    fn = int(np.sum(~ours & ref))
+    tn = int(np.sum(~ours & ~ref))
+    return tp, fp, fn, tn
+
+
+def _confusion_summary(counts, segments) -> dict:
+    import numpy as np
+
+    c = np.asarray(counts, dtype=np.float64).reshape(-1, 4)
+    seg = np.asarray(segments)
+
+    def stats(sel):
+        tp, fp, fn, tn = c[sel].T
+        sens = tp / np.maximum(tp + fn, 1)
+        prec = tp / np.maximum(tp + fp, 1)
+        acc = (tp + tn) / np.maximum(tp + fp + fn + tn, 1)
+        T = c[sel].sum(axis=0)
+        return {
+            "sensitivity": float(T[0] / max(T[0] + T[2], 1)),
+            "precision": float(T[0] / max(T[0] + T[1], 1)),
+            "accuracy": float((T[0] + T[3]) / max(T.sum(), 1)),
+            "sensitivity_min": float(sens.min()) if sens.size else None,
+            "precision_min": float(prec.min()) if prec.size else None,
+            "accuracy_min": float(acc.min()) if acc.size else None,
+            "sections": int(sel.sum()),
+        }
+
+    out = {"all": stats(np.ones(len(c), bool))}
+    for name in ("ascending", "arch", "descending"):
+        sel = seg == name
+        if np.any(sel):
+            out[name] = stats(sel)
+    return out
+
+
+def _distance_stats(d) -> dict:
+    import numpy as np
+
+    d = np.abs(np.asarray(d, dtype=np.float64))
+    if d.size == 0:
+        return {"mean": None, "median": None, "p95": None, "max": None, "n": 0}
+    return {"mean": float(d.mean()), "median": float(np.median(d)), "p95": float(np.percentile(d, 95)),
+            "max": float(d.max()), "n": int(d.size)}
+
+
+def _surface_samples(surface, n_u: int = 96, per_element_v: int = 8):
+    import numpy as np
+
+    (u0, u1), (v0, v1) = surface.domain
+    n_el = max(1, len(np.unique(np.asarray(surface.knots[1]))) - 1)
+    uu = np.linspace(u0, u1, n_u, endpoint=False)
+    vv = np.linspace(v0, v1, max(16, n_el * per_element_v))
+    U, V = np.meshgrid(uu, vv, indexing="ij")
+    return np.asarray(surface(U, V)).reshape(-1, 3)
+
+
+def _quality(surface, centerline, sections, vertices, faces, volume, axial, track) -> dict:
+    """The report's quality figures (see :func:`reconstruct`)."""
+    import numpy as np
+    from scipy import ndimage
+
+    from .metrics import points_to_mesh_distance
+
+    q = {}
+    pts = _surface_samples(surface)
+    q["nurbs_to_marching_cubes_mm"] = _distance_stats(points_to_mesh_distance(pts, vertices, faces))
+    q["surface"] = _surface_quality(surface, centerline)
+    # Sensitivity / precision / accuracy of the NURBS sections against the segmentation mask
+    # (the reference's Table: B-spline sections vs voxel contours), on a plane grid of a quarter
+    # of the finest voxel spacing.
+    frames = np.asarray(sections.frames)
+    curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2])
+    inv = np.linalg.inv(axial.affine)
+    mask_ax = _mask_on_axial(track.mask, volume, axial)
+
+    def in_mask(p):
+        idx = p @ inv[:3, :3].T + inv[:3, 3]
+        return ndimage.map_coordinates(mask_ax.astype(np.float32), idx.T, order=0, mode="constant") > 0.5
+
+    pixel = float(axial.spacing.min()) / 4.0
+    counts = []
+    for i in range(len(sections)):
+        half = 0.75 * float(sections.d_max_mm[i]) + 2 * float(axial.spacing.max())
+        counts.append(_section_overlap(curves[i], valid[i], sections.centres[i], frames[i, :, 0],
+                                       frames[i, :, 1], in_mask, pixel, half))
+    q["sections_vs_segmentation"] = _confusion_summary(counts, sections.segments)
+    q["plane_section_valid_fraction"] = float(valid.mean())
+    seg = np.asarray(sections.segments)
+    diam = {}
+    for name in ("ascending", "arch", "descending"):
+        sel = seg == name
+        if np.any(sel):
+            diam[name] = {
+                "d_min_mm_mean": float(np.mean(sections.d_min_mm[sel])),
+                "d_max_mm_mean": float(np.mean(sections.d_max_mm[sel])),
+                "d_max_mm_max": float(np.max(sections.d_max_mm[sel])),
+                "area_mm2_mean": float(np.mean(sections.areas_mm2[sel])),
+                "sections": int(sel.sum()),
+            }
+    q["diameters"] = diam
+    return q
+
+
+def _mask_on_axial(mask, volume, axial):
+    """A mask on the grid of ``volume`` carried onto the axial stack ``axial`` (an exact
+    transpose/flip for axis-aligned series, nearest-neighbour resampling for oblique ones)."""
+    import numpy as np
+
+    from .imaging.reformat import to_axial
+
+    m = to_axial(volume.with_array(np.asarray(mask, dtype=np.float32)), order=0)
+    if m.shape != axial.shape:
+        from .errors import PipelineError
+
+        raise PipelineError("internal: the mask's axial reformat does not match the image's")
+    return np.asarray(m.array) > 0.5
+
+
+def _truth_metrics(truth, surface, centerline, sections) -> dict:
+    """Errors against an analytic phantom: surface distance (median/p95/max, per segment),
+    coverage of the evaluated path, centerline distance, diameter error, and sensitivity /
+    precision of the NURBS sections against the true lumen."""
+    import numpy as np
+
+    from .imaging.phantom import SEGMENTS
+
+    pts = _surface_samples(surface, n_u=120, per_element_v=10)
+    d, s, code = truth.closest(pts)
+    on_path = truth.in_path(s)
+    out = {}
+    dd = np.abs(d[on_path])
+    out["surface_median_mm"] = float(np.median(dd)) if dd.size else None
+    out["surface_p95_mm"] = float(np.percentile(dd, 95)) if dd.size else None
+    out["surface_max_mm"] = float(dd.max()) if dd.size else None
+    per = {}
+    for k, name in enumerate(SEGMENTS):
+        sel = on_path & (code == k)
+        if np.any(sel):
+            per[name] = _distance_stats(d[sel])
+    out["surface_by_segment_mm"] = per
+    # Coverage: fraction of the evaluated path (1 mm bins) that our surface reaches.
+    s0, s1 = truth.path_range
+    bins = np.arange(s0, s1 + 1.0, 1.0)
+    hit = np.histogram(s[on_path & (np.abs(d) < 2.0)], bins=bins)[0] > 0
+    out["path_coverage"] = float(hit.mean()) if hit.size else 0.0
+    # Centerline: our samples against the true centerline on the path.
+    cs = np.linspace(0.0, centerline.length_mm, max(100, int(centerline.length_mm)))
+    cp = centerline.point(cs)
+    _, s_true, _ = truth.closest(cp)
+    sel = truth.in_path(s_true)
+    cl_err = np.linalg.norm(cp - truth.aorta.point_at(s_true), axis=1)[sel]
+    out["centerline_mean_mm"] = float(cl_err.mean()) if cl_err.size else None
+    out["centerline_max_mm"] = float(cl_err.max()) if cl_err.size else None
+    # Diameters of the sections against the true diameter at the same place.
+    _, s_sec, _ = truth.closest(np.asarray(sections.centres))
+    sel = truth.in_path(s_sec)
+    D = truth.aorta.diameter_at(s_sec)
+    err = 0.5 * (np.abs(sections.d_min_mm - D) + np.abs(sections.d_max_mm - D))
+    out["diameter_mean_error_mm"] = float(err[sel].mean()) if np.any(sel) else None
+    # NURBS sections vs the true lumen.
+    frames = np.asarray(sections.frames)
+    curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2])
+    counts = []
+    for i in np.flatnonzero(sel):
+        half = 0.75 * float(sections.d_max_mm[i]) + 3.0
+        counts.append(_section_overlap(curves[i], valid[i], sections.centres[i], frames[i, :, 0], frames[i, :, 1],
+                                       lambda p: truth.signed_distance(p) < 0, 0.1, half))
+    out["sections_vs_truth"] = _confusion_summary(counts, np.asarray(sections.segments)[sel]) if counts else {}
+    return out
+
+
+def _figures(out, axial, track, centerline, sections, surface) -> dict:
+    """Write the report's PNG figures into the staging folder; returns ``{title: path}``."""
+    import numpy as np
+
+    from . import report as rep
+
+    figs = {}
+    conv = np.asarray(track.convergence)
+    figs["Diameters, centres and convergence along the vessel"] = rep.signals_figure(
+        np.asarray(sections.stations_mm), np.asarray(sections.d_min_mm), np.asarray(sections.d_max_mm),
+        np.asarray(sections.centres), list(sections.segments), out.path("signals.png"),
+        convergence=conv if conv.size else None,
+        convergence_index=np.asarray(track.convergence_slices) if conv.size else None,
+        arch_index=track.arch_slice,
+    )
+    figs["Sections over their axial slices"] = rep.sections_overlay_figure(
+        np.asarray(axial.array), axial.affine, np.asarray(sections.points), out.path("sections.png"))
+    figs["Surface over the image (three orthogonal MIPs)"] = rep.orthogonal_views_figure(
+        np.asarray(axial.array), axial.affine, _surface_samples(surface, 48, 4), out.path("views.png"))
+    try:
+        from .imaging.enhance import enhancement_figure
+
+        k = int(np.clip(np.median([r.slice_index for r in track.records]), 0, axial.shape[0] - 1))
+        figs["Enhancement histograms (one axial slice)"] = enhancement_figure(
+            np.asarray(axial.array[k]), out.path("enhancement.png"))
+    except (ImportError, AttributeError, TypeError):
+        pass
+    return figs
+
+
+def demo(out_dir="demo-out", *, progress: _Callable[[str], None] | None = None, modality: str = "MR",
+         orientation: str = "axial", seed: int = 0) -> ReconstructionResult:
+    """Write the synthetic thoracic phantom as a DICOM series into ``OUT/phantom-dicom`` and
+    reconstruct it into ``OUT`` with no seed given; the report gains a ``truth`` section with
+    the errors against the phantom's analytic lumen."""
+    from pathlib import Path
+
+    from .imaging.phantom import write_phantom_series
+
+    say = progress or _quiet
+    out_dir = Path(out_dir)
+    dicom_dir = out_dir / "phantom-dicom"
+    if dicom_dir.exists():
+        import shutil
+
+        shutil.rmtree(dicom_dir)
+    say(f"writing the synthetic phantom ({modality}, {orientation}) as DICOM to {dicom_dir}")
+    _, truth = write_phantom_series(dicom_dir, modality=modality, orientation=orientation, seed=seed)
+    return reconstruct(dicom_dir, out_dir, progress=progress, truth=truth)

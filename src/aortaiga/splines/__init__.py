@@ -23,3 +23,33 @@ from .basis import (
     find_span,
     wrap_periodic_parameter,
 )
+from .refine import (
+    clamp,
+    elevate_degree,
+    elevated_knot_vector,
+    h_refine,
+    insert_knot,
+    insert_knots,
+    inserted_knot_vector,
+    refine,
+    refinement_operator,
+    uniform_split_knots,
+)
+from .bezier import (
+    BezierExtraction,
+    bernstein,
+    bezier_extraction,
+    element_basis,
+    extraction_operators,
+    tensor_bernstein,
+)
+from .construct import (
+    circle,
+    circular_arc,
+    cylinder,
+    cylindrical_shell,
+    ellipse,
+    orthonormal_frame,
+    scordelis_lo_roof,
+    torus_sector,
+)

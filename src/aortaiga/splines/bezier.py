@@ -165,7 +165,8 @@ class BezierExtraction:
             ``a = i + (p+1) j + (p+1)(q+1) k``.
         operators: shape ``(E, n_loc, n_loc)``: ``N^e_a = sum_b operators[e, a, b] B_b``.
         param_bounds: shape ``(E, d, 2)``: ``[[u0, u1], [v0, v1], ...]`` of each element.
-        n_functions: unique functions per direction, ``d`` ints (``N = prod``).
+        n_functions: unique functions per direction, ``d`` ints (``N = prod``); ``None`` when
+            read from a file (the file does not store it).
         n_elements: elements per direction, ``d`` ints (``E = prod``).
     """
 
@@ -176,7 +177,7 @@ class BezierExtraction:
     ien: np.ndarray
     operators: np.ndarray
     param_bounds: np.ndarray
-    n_functions: tuple[int, ...]
+    n_functions: tuple[int, ...] | None
     n_elements: tuple[int, ...]
 
     @property
