@@ -1,0 +1,369 @@
+"""The vessel centerline: a smooth cubic B-spline through the lumen centroids, by arclength.
+
+:func:`fit_centerline` fits an open B-spline by least squares to the ordered centroids of the
+lumen cross-sections (the tracker's per-slice centroids, or perpendicular-section centroids, see
+:func:`aortaiga.geometry.sections.refine_centerline`). It does not interpolate: the number of
+control points follows from the path length and a knot spacing that defaults to the vessel radius,
+so that noise on single centroids (partial volume, one noisy slice) is averaged out while the
+bends of the arch (radius of curvature several vessel radii) are kept. The parameters are
+corrected by projecting the data onto the fit and refitting (Hoschek 1988, "intrinsic
+parametrization"), which removes the bias of chord-length parameters on noisy data.
+
+:class:`Centerline` then works in **arclength** ``s`` (mm from the first centroid's end, the
+aortic root, to the distal end): points, unit tangents, curvature and rotation-minimizing frames
+at stations ``s``. Arclength is computed by Gauss-Legendre quadrature on each knot span and
+inverted by Newton's method to ~1e-10 mm.
+
+All coordinates are DICOM patient coordinates (LPS) in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy import interpolate as _si
+
+from ..errors import FittingError, GeometryError
+from .frames import double_reflection_frames
+
+__all__ = ["Centerline", "fit_centerline", "centerline_from_spline", "default_knot_spacing"]
+
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(10)
+
+
+def _spline_parts(spline):
+    """(knots, control_points (n, 3), degree) of an open, non-rational curve."""
+    if getattr(spline, "pdim", 1) != 1:
+        raise GeometryError("a centerline must be a curve (one parametric direction)")
+    if spline.rational:
+        raise GeometryError("a centerline must be a non-rational B-spline")
+    if spline.periodic[0]:
+        raise GeometryError("a centerline must be an open (not periodic) curve")
+    knots = np.asarray(spline.knots[0], dtype=np.float64)
+    cp = np.asarray(spline.control_points, dtype=np.float64)
+    if cp.shape[1] != 3:
+        raise GeometryError(f"a centerline lives in 3D (LPS mm), got {cp.shape[1]} coordinates")
+    return knots, cp, int(spline.degrees[0])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Centerline:
+    """An open B-spline centerline with an arclength parametrization (LPS mm).
+
+    Build one with :func:`fit_centerline` or :func:`centerline_from_spline`.
+
+    Attributes:
+        spline: the curve, an :class:`aortaiga.splines.NURBS` (open, non-rational, 3D, LPS mm),
+            parameter ``u`` over its domain, oriented from the aortic root to the distal end.
+        length_mm: total arclength ``L`` (mm); stations ``s`` range over ``[0, L]``.
+        residuals_mm: distance (mm) from each fitted input point to the curve, shape ``(P,)``
+            (empty when built from a spline).
+        knot_spacing_mm: the knot spacing used for the fit (``nan`` when built from a spline).
+    """
+
+    spline: object
+    length_mm: float
+    residuals_mm: np.ndarray
+    knot_spacing_mm: float
+    _bspline: _si.BSpline = dataclasses.field(repr=False)
+    _u_table: np.ndarray = dataclasses.field(repr=False)
+    _s_table: np.ndarray = dataclasses.field(repr=False)
+
+    # --- parameter <-> arclength ------------------------------------------------------------
+    def _speed(self, u):
+        return np.linalg.norm(self._bspline(u, nu=1), axis=-1)
+
+    def _arclength_from_table(self, u: np.ndarray) -> np.ndarray:
+        j = np.clip(np.searchsorted(self._u_table, u, side="right") - 1, 0, self._u_table.size - 2)
+        u0 = self._u_table[j]
+        half = 0.5 * (u - u0)
+        nodes = u0[:, None] + half[:, None] * (_GL_NODES[None, :] + 1.0)
+        return self._s_table[j] + half * (self._speed(nodes) @ _GL_WEIGHTS)
+
+    def parameter(self, s) -> np.ndarray:
+        """Spline parameter ``u`` at arclength ``s`` (mm), same shape as ``s``.
+
+        Raises:
+            GeometryError: ``s`` outside ``[0, length_mm]`` (beyond 1e-9 mm).
+        """
+        s = np.asarray(s, dtype=np.float64)
+        flat = s.reshape(-1)
+        tol = 1e-9 * max(1.0, self.length_mm)
+        if flat.size and (np.min(flat) < -tol or np.max(flat) > self.length_mm + tol
+                          or not np.all(np.isfinite(flat))):
+            raise GeometryError(
+                f"stations must lie in [0, {self.length_mm:.3f}] mm (the centerline's length), "
+                f"got values in [{np.min(flat):.3f}, {np.max(flat):.3f}]"
+            )
+        flat = np.clip(flat, 0.0, self.length_mm)
+        # Hermite start (du/ds = 1/|C'|), then Newton on s(u) - s = 0.
+        u = np.interp(flat, self._s_table, self._u_table)
+        lo, hi = self._u_table[0], self._u_table[-1]
+        for _ in range(4):
+            f = self._arclength_from_table(u) - flat
+            u = np.clip(u - f / self._speed(u), lo, hi)
+        return u.reshape(s.shape)
+
+    # --- evaluation at stations -------------------------------------------------------------
+    def points(self, s) -> np.ndarray:
+        """Centerline points at stations ``s`` (mm), shape ``s.shape + (3,)``, LPS mm."""
+        return self._bspline(self.parameter(s))
+
+    def point(self, s: float) -> np.ndarray:
+        """One centerline point, shape ``(3,)``, LPS mm."""
+        return self.points(np.asarray([s], dtype=np.float64))[0]
+
+    def tangents(self, s) -> np.ndarray:
+        """Unit tangents (towards increasing ``s``) at stations ``s``, shape ``s.shape + (3,)``."""
+        d = self._bspline(self.parameter(s), nu=1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def tangent(self, s: float) -> np.ndarray:
+        """One unit tangent, shape ``(3,)``."""
+        return self.tangents(np.asarray([s], dtype=np.float64))[0]
+
+    def curvature(self, s) -> np.ndarray:
+        """Curvature ``kappa = |C' x C''| / |C'|^3`` (1/mm) at stations ``s``, shape ``s.shape``."""
+        u = self.parameter(s)
+        d1 = self._bspline(u, nu=1)
+        d2 = self._bspline(u, nu=2)
+        return np.linalg.norm(np.cross(d1, d2), axis=-1) / np.linalg.norm(d1, axis=-1) ** 3
+
+    def frames(self, s, reference=None, max_step_mm: float = 0.5) -> np.ndarray:
+        """Rotation-minimizing frames at stations ``s`` (see :mod:`aortaiga.geometry.frames`).
+
+        The double-reflection recursion runs from ``s = 0`` (the root, where the reference
+        normal is fixed) over a grid with steps at most ``max_step_mm`` that contains every
+        station, so frames at different stations of one call, or of calls with the same
+        ``reference``, share one angular reference.
+
+        Args:
+            s: stations (mm), shape ``(S,)``, any order.
+            reference: direction (LPS) projected on the root's normal plane to give ``e1``;
+                ``None`` = patient anterior (see
+                :func:`aortaiga.geometry.frames.default_reference_normal`).
+            max_step_mm: largest step of the recursion grid (accuracy ``O(h^4)``).
+
+        Returns:
+            ``(S, 3, 3)``, columns ``(e1, e2, t)``.
+        """
+        s = np.atleast_1d(np.asarray(s, dtype=np.float64))
+        n_grid = max(2, int(math.ceil(self.length_mm / float(max_step_mm))) + 1)
+        grid = np.union1d(np.linspace(0.0, self.length_mm, n_grid), np.clip(s, 0, self.length_mm))
+        # Merge near-duplicates so that no recursion step is degenerate.
+        keep = np.concatenate([[True], np.diff(grid) > 1e-9 * max(1.0, self.length_mm)])
+        grid = grid[keep]
+        u = self.parameter(grid)
+        f = double_reflection_frames(self._bspline(u), self._bspline(u, nu=1), reference)
+        idx = np.clip(np.searchsorted(grid, s - 1e-9 * max(1.0, self.length_mm)), 0, grid.size - 1)
+        return f[idx]
+
+    def sample(self, step_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Stations ``s`` every ``~step_mm`` from 0 to ``L`` (both ends included) and the points
+        there: ``(s (M,), points (M, 3))`` — the rows of ``centerline.csv``."""
+        if not (step_mm > 0 and math.isfinite(step_mm)):
+            raise GeometryError(f"step_mm must be a positive number, got {step_mm!r}")
+        n = max(2, int(math.ceil(self.length_mm / step_mm)) + 1)
+        s = np.linspace(0.0, self.length_mm, n)
+        return s, self.points(s)
+
+    def stations(self, count: int | None = None, spacing_mm: float | None = None,
+                 margin_mm: float = 0.0) -> np.ndarray:
+        """Evenly spaced stations (mm) over ``[margin, L - margin]``, shape ``(count,)``.
+
+        Give ``count`` or ``spacing_mm`` (the count is then ``floor(span / spacing) + 1``).
+        """
+        lo, hi = float(margin_mm), self.length_mm - float(margin_mm)
+        if hi <= lo:
+            raise GeometryError(
+                f"margin {margin_mm} mm leaves no room on a {self.length_mm:.2f} mm centerline"
+            )
+        if (count is None) == (spacing_mm is None):
+            raise GeometryError("give exactly one of count or spacing_mm")
+        if count is None:
+            if not spacing_mm > 0:
+                raise GeometryError(f"spacing_mm must be positive, got {spacing_mm!r}")
+            count = int(math.floor((hi - lo) / spacing_mm + 1e-9)) + 1
+        if int(count) < 2:
+            raise GeometryError(f"at least 2 stations are needed, got {count}")
+        return np.linspace(lo, hi, int(count))
+
+    def closest(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Closest centerline point to each of ``points`` (LPS mm, ``(K, 3)``):
+        ``(s (K,), distance_mm (K,))``. Dense search, then Newton on ``(C(u) - x) . C'(u) = 0``."""
+        x = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        u = self._closest_parameter(x)
+        s = self._arclength_from_table(u)
+        return s, np.linalg.norm(self._bspline(u) - x, axis=-1)
+
+    def _closest_parameter(self, x: np.ndarray) -> np.ndarray:
+        lo, hi = self._u_table[0], self._u_table[-1]
+        n = max(64, int(self.length_mm / 0.5))
+        ug = np.linspace(lo, hi, n)
+        cg = self._bspline(ug)
+        u = np.empty(x.shape[0])
+        for start in range(0, x.shape[0], 2048):
+            chunk = x[start:start + 2048]
+            d2 = np.sum((chunk[:, None, :] - cg[None, :, :]) ** 2, axis=-1)
+            u[start:start + 2048] = ug[np.argmin(d2, axis=1)]
+        for _ in range(8):
+            c = self._bspline(u) - x
+            d1 = self._bspline(u, nu=1)
+            d2 = self._bspline(u, nu=2)
+            g = np.einsum("ij,ij->i", c, d1)
+            h = np.einsum("ij,ij->i", d1, d1) + np.einsum("ij,ij->i", c, d2)
+            step = np.where(h > 0, g / np.where(h > 0, h, 1.0), 0.0)
+            u = np.clip(u - step, lo, hi)
+        return u
+
+    def distance_to(self, points) -> np.ndarray:
+        """Distance (mm) from each of ``points`` (``(K, 3)``, LPS mm) to the curve, ``(K,)``."""
+        return self.closest(points)[1]
+
+
+def centerline_from_spline(spline, residuals_mm=None, knot_spacing_mm: float = float("nan")) -> Centerline:
+    """Wrap an open cubic (any degree) B-spline curve as a :class:`Centerline`, building its
+    arclength table. The curve's parameter direction is the centerline's direction."""
+    knots, cp, p = _spline_parts(spline)
+    bspl = _si.BSpline(knots, cp, p, extrapolate=False)
+    n = cp.shape[0]
+    lo, hi = knots[p], knots[n]
+    spans = np.unique(knots[p:n + 1])
+    # Table nodes: every knot, each span split so that pieces are ~<= 1 mm long.
+    pieces = []
+    for a, b in zip(spans[:-1], spans[1:]):
+        approx = float(np.sum(np.linalg.norm(np.diff(bspl(np.linspace(a, b, 9)), axis=0), axis=1)))
+        m = max(1, int(math.ceil(approx / 1.0)))
+        pieces.append(np.linspace(a, b, m + 1)[:-1])
+    u_table = np.concatenate(pieces + [np.array([hi])])
+    half = 0.5 * np.diff(u_table)
+    nodes = u_table[:-1, None] + half[:, None] * (_GL_NODES[None, :] + 1.0)
+    speed = np.linalg.norm(bspl(nodes, nu=1), axis=-1)
+    if np.min(speed) < 1e-12:
+        raise GeometryError("the centerline spline has a zero tangent (a cusp); refit it")
+    ds = half * (speed @ _GL_WEIGHTS)
+    s_table = np.concatenate([[0.0], np.cumsum(ds)])
+    length = float(s_table[-1])
+    if not length > 0:
+        raise GeometryError("the centerline has zero length")
+    res = np.zeros(0) if residuals_mm is None else np.asarray(residuals_mm, dtype=np.float64)
+    return Centerline(spline, length, res, float(knot_spacing_mm), bspl, u_table, s_table)
+
+
+def default_knot_spacing(radius_mm: float | None, path_length_mm: float, n_points: int) -> float:
+    """Knot spacing (mm) of the centerline fit.
+
+    The vessel radius when known: a centerline carries no detail shorter than the vessel is
+    wide, while the aortic arch bends with a radius of several vessel radii, which a cubic with
+    one knot per radius follows to ~1e-3 mm. Without a radius: four data points per span.
+    """
+    if radius_mm is not None:
+        if not (radius_mm > 0 and math.isfinite(radius_mm)):
+            raise GeometryError(f"radius_mm must be a positive number, got {radius_mm!r}")
+        return float(radius_mm)
+    return float(path_length_mm) * 4.0 / max(1, n_points - 1)
+
+
+def _least_squares_open(points, params, n_control, degree):
+    """Open least-squares B-spline fit (:func:`aortaiga.fitting.approximate_open`, knots by
+    The NURBS Book eqs. 9.68-9.69). The ends are fitted like every other centroid
+    (``fix_ends=False``): pinning the curve to the first and last noisy centroid would carry
+    their noise into the end sections."""
+    from ..fitting.open import approximate_open
+
+    try:
+        fit = approximate_open(np.asarray(points), int(n_control), degree=int(degree),
+                               parameters=np.asarray(params), fix_ends=False, n_project=0)
+    except FittingError as exc:
+        raise GeometryError(f"centerline fit failed: {exc}") from None
+    return fit.curve()
+
+
+def fit_centerline(
+    path_lps,
+    *,
+    radius_mm: float | None = None,
+    knot_spacing_mm: float | None = None,
+    n_control: int | None = None,
+    degree: int = 3,
+    parameter_corrections: int = 3,
+) -> Centerline:
+    """Fit a smooth open B-spline centerline to ordered lumen centroids by least squares.
+
+    Args:
+        path_lps: centroids ordered from the aortic root (ascending end) to the distal
+            descending end, LPS mm, shape ``(P, 3)``. Consecutive duplicates are dropped.
+        radius_mm: typical vessel radius (mm); sets the default knot spacing (see
+            :func:`default_knot_spacing`).
+        knot_spacing_mm: knot spacing (mm) overriding the default.
+        n_control: number of control points overriding both (``degree < n_control <= P``).
+        degree: polynomial degree (3 = cubic).
+        parameter_corrections: rounds of projecting the centroids onto the fit and refitting.
+
+    Returns:
+        The :class:`Centerline`, oriented like ``path_lps`` (root first), with
+        ``residuals_mm`` the distance of every centroid from the curve.
+
+    Raises:
+        GeometryError: fewer than ``degree + 2`` distinct centroids, non-finite values, a path
+            with no extent, or a failed fit.
+    """
+    x = np.asarray(path_lps, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise GeometryError(f"centroids must have shape (P, 3) (LPS mm), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise GeometryError("centroids contain NaN or infinite values; drop failed slices first")
+    if x.shape[0]:
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(x, axis=0), axis=1) > 1e-9])
+        x = x[keep]
+    p = int(degree)
+    if x.shape[0] < p + 2:
+        raise GeometryError(
+            f"a centerline needs at least {p + 2} distinct centroids for a degree-{p} fit, got "
+            f"{x.shape[0]}; track more slices"
+        )
+    chord = np.linalg.norm(np.diff(x, axis=0), axis=1)
+    length = float(np.sum(chord))
+    extent = float(np.max(np.linalg.norm(x - x.mean(axis=0), axis=1)))
+    if extent < 1e-6 or length < 1e-6:
+        raise GeometryError("the centroids all coincide; the path is degenerate")
+    if n_control is None:
+        h = knot_spacing_mm if knot_spacing_mm is not None else default_knot_spacing(
+            radius_mm, length, x.shape[0])
+        if not (h > 0 and math.isfinite(h)):
+            raise GeometryError(f"knot_spacing_mm must be a positive number, got {h!r}")
+        n_control = int(math.ceil(length / h)) + p
+        n_control = max(p + 1, min(n_control, x.shape[0] // 2 if x.shape[0] >= 2 * (p + 1) else p + 1))
+    else:
+        n_control = int(n_control)
+        if not (p < n_control <= x.shape[0]):
+            raise GeometryError(
+                f"n_control must satisfy {p} < n_control <= {x.shape[0]} (the number of centroids)"
+            )
+        h = float("nan")
+    # Chord-length parameters of a lightly smoothed path: raw chords of noisy centroids zig-zag.
+    if x.shape[0] >= 5:
+        sm = x.copy()
+        sm[1:-1] = 0.25 * x[:-2] + 0.5 * x[1:-1] + 0.25 * x[2:]
+        c = np.linalg.norm(np.diff(sm, axis=0), axis=1)
+        if np.min(c) <= 0:
+            c = chord
+    else:
+        c = chord
+    params = np.concatenate([[0.0], np.cumsum(c)]) / np.sum(c)
+    params[-1] = 1.0  # exactly, whatever the rounding of the sum
+    spline = _least_squares_open(x, params, n_control, p)
+    cl = centerline_from_spline(spline)
+    for _ in range(int(parameter_corrections)):
+        u = cl._closest_parameter(x)
+        lo, hi = cl._u_table[0], cl._u_table[-1]
+        u = (u - lo) / (hi - lo)
+        u[0], u[-1] = 0.0, 1.0
+        if np.any(np.diff(u) <= 0):
+            break  # projections out of order (a hairpin in the noise): keep the previous fit
+        spline = _least_squares_open(x, u, n_control, p)
+        cl = centerline_from_spline(spline)
+    res = cl.distance_to(x)
+    return centerline_from_spline(spline, residuals_mm=res, knot_spacing_mm=h)
