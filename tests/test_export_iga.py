@@ -102,7 +102,10 @@ def reference_points(spline: NURBS, u, v) -> np.ndarray:
     for k, x in enumerate((u, v)):
         U, p = np.asarray(spline.knots[k]), spline.degrees[k]
         n = U.size - p - 1
-        B = np.nan_to_num(BSpline(U, np.eye(n), p, extrapolate=False)(np.asarray(x)))
+        x = np.asarray(x, dtype=np.float64)
+        if spline.periodic[k]:  # wrap into [U[p], U[n]): U[n] is the seam, i.e. U[p]
+            x = U[p] + np.mod(x - U[p], U[n] - U[p])
+        B = np.nan_to_num(BSpline(U, np.eye(n), p, extrapolate=False)(x))
         if spline.periodic[k]:
             B[:, :p] += B[:, n - p :]
             B = B[:, : n - p]

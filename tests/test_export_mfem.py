@@ -38,7 +38,10 @@ def _basis_matrix(U, p: int, periodic: bool, x, nu: int = 0) -> np.ndarray:
 
     U = np.asarray(U)
     n = U.size - p - 1
-    B = BSpline(U, np.eye(n), p, extrapolate=False)(np.asarray(x), nu=nu)
+    x = np.asarray(x, dtype=np.float64)
+    if periodic:  # wrap into [U[p], U[n]): U[n] is the seam, i.e. U[p]
+        x = U[p] + np.mod(x - U[p], U[n] - U[p])
+    B = BSpline(U, np.eye(n), p, extrapolate=False)(x, nu=nu)
     B = np.nan_to_num(B)
     if periodic:
         B[:, :p] += B[:, n - p :]
