@@ -7,3 +7,4 @@ from .dicom import SeriesInfo, describe_series, list_series, load_series, orient
 from .formats import load_volume, read_metaimage, read_nifti, read_nrrd, write_nifti
 from .reformat import lps_permutation, minmax_to_uint8, permute_axes, resample_to_grid, to_axial, uint8_to_intensity
 from .dicom_write import write_dicom_series
+from .phantom import PhantomTruth, TubeTruth, make_phantom, write_phantom_series

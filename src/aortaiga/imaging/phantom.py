@@ -1,0 +1,1287 @@
+"""The project's synthetic thoracic phantom: an MRA/CTA-like volume with analytic truth.
+
+Anatomy (LPS mm: x to the patient's left, y posterior, z superior)
+-----------------------------------------------------------------
+* **Aorta** -- a canal surface (union of balls ``B(c(s), r(s))``) around a smooth centerline
+  ``c(s)`` (a clamped cubic B-spline through an anatomical control polygon, re-sampled by
+  arclength ``s``). It starts inside the heart (aortic root), rises as the ascending aorta
+  (diameter ~30 mm) anterior and to the right, curves over the arch posteriorly and to the
+  patient's left in an oblique sagittal plane (~30 degrees from the sagittal plane), and runs
+  down beside the spine as the descending aorta, tapering from ~24 mm to ~21 mm at the
+  diaphragm; it continues below the diaphragm (abdominal aorta) out of the field.
+* **Supra-aortic branches** -- brachiocephalic trunk, left common carotid and left subclavian
+  arteries: tubes that start on the arch centerline and leave the top of the arch upwards.
+* **Pulmonary arteries** -- trunk (~26 mm) from the right ventricle (inside the heart blood
+  pool) anterior-left of the aortic root, rising posteriorly to its bifurcation, with left and
+  right pulmonary arteries (the right one passes behind the ascending aorta). The whole tree is
+  translated so that its wall comes within ``pa_gap_mm`` (default 0.6 mm, less than a voxel) of
+  the ascending aortic wall: partial volume makes the two lumina touch in the image.
+* **Heart** -- an ellipsoidal blood pool (bright) in a 9 mm myocardial shell; the aortic root
+  and the pulmonary trunk open into it.
+* **Spine** -- vertebral bodies (elliptic cylinders, 22 mm high, 6 mm discs) with a posterior
+  arch (an elliptic annulus around the spinal canal), shifted posteriorly if needed so that
+  they stay >= 3 mm from the aorta.
+* **Lungs** -- two ellipsoids (dark); **body** -- an elliptic cylinder of soft tissue in air;
+  **vessel wall** -- a 2 mm soft-tissue shell around the aorta, branches and pulmonary arteries.
+
+Intensity model
+---------------
+Each structure ``k`` has a signed distance ``d_k`` (mm, negative inside) and its **fractional
+occupancy** ``f_k`` of each voxel is computed with the *box point-spread model*: a voxel is
+its box ``{centre + A u : u in [-1/2, 1/2]^3}`` (``A`` = the affine's 3 x 3 part) and the wall
+is replaced by its tangent plane at the closest wall point, so that ``f_k`` is the exact
+probability ``P(n . A u <= -d_k)``, the CDF of a sum of three uniform variables (a box spline;
+exact for planar walls). For tubes the mean of the wall's circumferential curvature over the
+box is added to ``d_k`` (second-order correction ``sum_i (t . a_i)^2 / (24 rho)``), so the
+remaining error is of third order in the voxel size (< 0.01 mm here). Voxel values are then
+composed layer by layer, ``I <- I (1 - f_k) + v_k f_k`` in the order air, body, lungs, spine
+(discs, vertebral bodies, posterior arch), myocardium, vessel walls, blood. The blood layer is
+the union of two *disjoint* groups, the aortic group (aorta, branches, heart blood pool:
+distance = the minimum of theirs) and the pulmonary tree outside the heart, whose occupancies
+add (clipped to 1), so a voxel straddling the aorta--pulmonary gap is brighter than either
+alone. Noise: MR magnitude (Rician) ``|I + s (n1 + i n2)|``; CT additive Gaussian ``I + s n``;
+``s = noise * (blood - soft tissue)``. Values (MR arbitrary units / CT Hounsfield):
+
+=================  =====  =====
+structure           MR     CT
+=================  =====  =====
+air                   0  -1000
+soft tissue, wall   200     40
+lung                 30   -850
+disc                250     80
+vertebral body      170    650
+posterior arch      120    900
+myocardium          250     60
+blood (aorta)      1000    350
+pulmonary blood     950    330
+=================  =====  =====
+
+CT has bone brighter than blood; MR has bone darker than soft tissue.
+
+Truth
+-----
+:class:`PhantomTruth` holds the aortic centerline (dense polyline every ~0.25 mm with
+arclength, radius, unit tangent and segment label), the signed distance to the true lumen wall
+(:meth:`PhantomTruth.signed_distance`: for a canal surface the distance of an outside point to
+the union of balls is exactly ``min_s |p - c(s)| - r(s)``, evaluated against the polyline with
+linearly varying radius in closed form; inside it is the same expression, accurate to
+``O(r'^2)``), surface sampling, the true masks on the grid and the evaluated path (ascending
+aorta above the heart, arch, descending aorta down to the diaphragm or the field's end).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from scipy.interpolate import BSpline, PchipInterpolator
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+from .volume import Volume
+
+__all__ = [
+    "PhantomTruth",
+    "TubeTruth",
+    "PhantomIntensities",
+    "LABELS",
+    "SEGMENTS",
+    "make_phantom",
+    "write_phantom_series",
+    "phantom_orientation",
+    "box_fraction",
+]
+
+#: Label codes of :attr:`PhantomTruth.labels` (structure at each voxel centre).
+LABELS: dict[str, int] = {
+    "air": 0,
+    "body": 1,
+    "lung": 2,
+    "bone": 3,
+    "myocardium": 4,
+    "vessel_wall": 5,
+    "heart_blood": 6,
+    "pulmonary_artery": 7,
+    "branch": 8,
+    "aorta": 9,
+}
+
+#: Segment codes of :attr:`TubeTruth.segment` for the aorta.
+SEGMENTS: tuple[str, ...] = ("ascending", "arch", "descending")
+
+_STEP_MM = 0.25  # polyline sampling: chord sagitta step^2 * kappa / 8 < 3e-4 mm here
+
+
+# =============================================================================================
+# Intensities
+# =============================================================================================
+@dataclasses.dataclass(frozen=True)
+class PhantomIntensities:
+    """Noise-free voxel values of each tissue (MR: arbitrary units; CT: Hounsfield units)."""
+
+    air: float
+    soft_tissue: float
+    lung: float
+    disc: float
+    vertebral_body: float
+    posterior_arch: float
+    myocardium: float
+    blood: float
+    pulmonary_blood: float
+
+    @classmethod
+    def for_modality(cls, modality: str) -> "PhantomIntensities":
+        if modality == "MR":
+            return cls(0.0, 200.0, 30.0, 250.0, 170.0, 120.0, 250.0, 1000.0, 950.0)
+        if modality == "CT":
+            return cls(-1000.0, 40.0, -850.0, 80.0, 650.0, 900.0, 60.0, 350.0, 330.0)
+        raise InputError(f"modality must be 'MR' or 'CT', got {modality!r}")
+
+
+# =============================================================================================
+# Partial volume: box point-spread model
+# =============================================================================================
+def _pp(z, k):
+    return np.maximum(z, 0.0) ** k
+
+
+def box_fraction(signed_distance, normals, edges) -> np.ndarray:
+    """Fraction of voxel boxes on the inner side of a plane (exact box-spline CDF).
+
+    A voxel is the box ``{c + E u : u in [-1/2, 1/2]^3}`` with edge vectors ``E`` (the affine's
+    3 x 3 part, columns in mm); the plane has unit normal ``n`` (pointing outward) and lies at
+    signed distance ``d`` from ``c`` (``d > 0``: ``c`` outside). The fraction inside is
+    ``P(sum_i w_i U_i <= -d)`` with ``w_i = |n . e_i|`` and ``U_i ~ U(-1/2, 1/2)``: the CDF of a
+    sum of uniforms, ``(1 / (6 w1 w2 w3)) sum_{eps in {0,1}^3} (-1)^|eps| (x - eps . w)_+^3``
+    with ``x = -d + sum(w)/2`` (and its 2- and 1-width limits when widths vanish).
+
+    Args:
+        signed_distance: ``(N,)`` mm.
+        normals: ``(N, 3)`` unit outward normals.
+        edges: ``(3, 3)`` voxel edge vectors as columns (LPS mm).
+
+    Returns:
+        ``(N,)`` float64 in [0, 1].
+    """
+    d = np.asarray(signed_distance, dtype=np.float64)
+    w = np.abs(np.asarray(normals, dtype=np.float64) @ np.asarray(edges, dtype=np.float64))
+    w = -np.sort(-w, axis=-1)  # descending widths
+    total = w.sum(axis=-1)
+    x = -d + 0.5 * total
+    # Symmetry F(x) = 1 - F(total - x): evaluate on the lower half where the terms are small.
+    upper = x > 0.5 * total
+    xl = np.where(upper, total - x, x)
+    w1, w2, w3 = w[..., 0], w[..., 1], w[..., 2]
+    tol = 1e-4 * np.maximum(total, 1e-300)
+    has3 = w3 > tol
+    has2 = (w2 > tol) & ~has3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f3 = (
+            _pp(xl, 3) - _pp(xl - w1, 3) - _pp(xl - w2, 3) - _pp(xl - w3, 3)
+            + _pp(xl - w1 - w2, 3) + _pp(xl - w1 - w3, 3) + _pp(xl - w2 - w3, 3)
+            - _pp(xl - w1 - w2 - w3, 3)
+        ) / (6.0 * w1 * w2 * w3)
+        f2 = (_pp(xl, 2) - _pp(xl - w1, 2) - _pp(xl - w2, 2) + _pp(xl - w1 - w2, 2)) / (2.0 * w1 * w2)
+        f1 = np.clip(xl / w1, 0.0, 1.0)
+    f = np.where(has3, f3, np.where(has2, f2, f1))
+    f = np.clip(np.nan_to_num(f, nan=0.0), 0.0, 1.0)
+    f = np.where(upper, 1.0 - f, f)
+    f = np.where(x <= 0.0, 0.0, np.where(x >= total, 1.0, f))
+    return f
+
+
+# =============================================================================================
+# Analytic shapes (signed distance, outward unit normal)
+# =============================================================================================
+def _unit(v, axis=-1):
+    n = np.sqrt(np.sum(v * v, axis=axis, keepdims=True))
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _norm(v):
+    return np.sqrt(np.einsum("...k,...k->...", v, v))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Ellipsoid:
+    """Ellipsoid ``|R^T (p - centre) / semi| = 1``; distance by the first-order estimate
+    ``k0 (k0 - 1) / k1`` (k0 = |q / a|, k1 = |q / a^2|), accurate to O(d^2 kappa) near the wall."""
+
+    centre: np.ndarray
+    semi: np.ndarray
+    rotation: np.ndarray  # columns: the ellipsoid's axes in LPS
+
+    def distance(self, p):
+        q = (p - self.centre) @ self.rotation
+        k0 = _norm(q / self.semi)
+        k1 = _norm(q / self.semi**2)
+        return k0 * (k0 - 1.0) / np.maximum(k1, 1e-12)
+
+    def normal(self, p):
+        q = (p - self.centre) @ self.rotation
+        return _unit((q / self.semi**2) @ self.rotation.T)
+
+    def offset(self, t):
+        return dataclasses.replace(self, semi=self.semi + t)
+
+    def bbox(self):
+        ext = np.sqrt(((self.rotation * self.semi) ** 2).sum(axis=1))
+        return self.centre - ext, self.centre + ext
+
+
+@dataclasses.dataclass(frozen=True)
+class _EllipticCylinder:
+    """Infinite elliptic cylinder along z (2D version of the ellipsoid estimate)."""
+
+    centre_xy: np.ndarray
+    semi_xy: np.ndarray
+
+    def distance(self, p):
+        q = p[..., :2] - self.centre_xy
+        k0 = _norm(q / self.semi_xy)
+        k1 = _norm(q / self.semi_xy**2)
+        return k0 * (k0 - 1.0) / np.maximum(k1, 1e-12)
+
+    def normal(self, p):
+        q = (p[..., :2] - self.centre_xy) / self.semi_xy**2
+        n = np.concatenate([q, np.zeros(q.shape[:-1] + (1,))], axis=-1)
+        return _unit(n)
+
+    def bbox(self):
+        big = 1e6
+        return (np.array([*(self.centre_xy - self.semi_xy), -big]), np.array([*(self.centre_xy + self.semi_xy), big]))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Vertebrae:
+    """Stack of vertebral bodies: elliptic cylinders of height ``height`` every ``pitch`` mm."""
+
+    column: _EllipticCylinder
+    z0: float
+    pitch: float
+    height: float
+
+    def _parts(self, p):
+        d2 = self.column.distance(p)
+        zc = self.z0 + self.pitch * np.round((p[..., 2] - self.z0) / self.pitch)
+        dz = np.abs(p[..., 2] - zc) - 0.5 * self.height
+        return d2, dz, np.sign(p[..., 2] - zc)
+
+    def distance(self, p):
+        d2, dz, _ = self._parts(p)
+        out = np.hypot(np.maximum(d2, 0.0), np.maximum(dz, 0.0))
+        return out + np.minimum(np.maximum(d2, dz), 0.0)
+
+    def normal(self, p):
+        d2, dz, sz = self._parts(p)
+        n2 = self.column.normal(p)
+        nz = np.zeros_like(n2)
+        nz[..., 2] = sz
+        both = (d2 > 0) & (dz > 0)
+        w2 = np.where(both, d2, (d2 >= dz).astype(float))
+        wz = np.where(both, dz, (dz > d2).astype(float))
+        return _unit(w2[..., None] * n2 + wz[..., None] * nz)
+
+    def bbox(self):
+        return self.column.bbox()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Annulus:
+    """Elliptic annulus cylinder along z: inside ``outer`` and outside ``inner``."""
+
+    outer: _EllipticCylinder
+    inner: _EllipticCylinder
+
+    def distance(self, p):
+        return np.maximum(self.outer.distance(p), -self.inner.distance(p))
+
+    def normal(self, p):
+        do, di = self.outer.distance(p), -self.inner.distance(p)
+        return np.where((do >= di)[..., None], self.outer.normal(p), -self.inner.normal(p))
+
+    def bbox(self):
+        return self.outer.bbox()
+
+
+# =============================================================================================
+# Tubes (canal surfaces)
+# =============================================================================================
+def _rmf(points: np.ndarray, tangents: np.ndarray) -> np.ndarray:
+    """Rotation-minimizing normal vectors along a polyline (double reflection method,
+    Wang, Juettler, Zheng & Liu, ACM TOG 2008). Returns ``(n, 3)`` unit normals."""
+    t0 = tangents[0]
+    ref = np.array([0.0, 0.0, 1.0]) if abs(t0[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    r = _unit(ref - (ref @ t0) * t0)
+    out = np.empty_like(points)
+    out[0] = r
+    for i in range(len(points) - 1):
+        v1 = points[i + 1] - points[i]
+        c1 = v1 @ v1
+        if c1 < 1e-30:
+            out[i + 1] = r
+            continue
+        rl = r - (2.0 / c1) * (v1 @ r) * v1
+        tl = tangents[i] - (2.0 / c1) * (v1 @ tangents[i]) * v1
+        v2 = tangents[i + 1] - tl
+        c2 = v2 @ v2
+        r = rl - (2.0 / c2) * (v2 @ rl) * v2 if c2 > 1e-30 else rl
+        r = _unit(r - (r @ tangents[i + 1]) * tangents[i + 1])
+        out[i + 1] = r
+    return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TubeTruth:
+    """A vessel as a canal surface around a dense centerline polyline (LPS mm).
+
+    Attributes:
+        name: e.g. ``"aorta"``, ``"brachiocephalic"``, ``"pulmonary_trunk"``.
+        points: ``(n, 3)`` centerline samples ~0.25 mm apart (LPS mm), ordered from the
+            proximal end (aortic root / origin) to the distal end.
+        arclength: ``(n,)`` mm from ``points[0]``.
+        radius: ``(n,)`` lumen radius ``r(s)`` in mm (the balls' radius).
+        tangent: ``(n, 3)`` unit tangents ``c'(s)``.
+        segment: ``(n,)`` int8 codes into :data:`SEGMENTS` (aorta only; ``-1`` for others).
+    """
+
+    name: str
+    points: np.ndarray
+    arclength: np.ndarray
+    radius: np.ndarray
+    tangent: np.ndarray
+    segment: np.ndarray
+
+    def __post_init__(self):
+        # Coarse KD-tree (a sample every ~2 mm: dense trees are slow to search) and a window
+        # of segments around its nearest sample wide enough for the exact minimizer (the
+        # coarse nearest sample is within 1 mm of the Euclidean foot, which is within
+        # r' h < 1.5 mm of the minimizer of |p - c| - r).
+        stride = max(1, int(round(2.0 / _STEP_MM)))
+        object.__setattr__(self, "_stride", stride)
+        object.__setattr__(self, "_tree", cKDTree(self.points[::stride]))
+        e = np.diff(self.points, axis=0)
+        L = np.sqrt(np.einsum("ij,ij->i", e, e))
+        k = np.diff(self.radius) / L
+        object.__setattr__(self, "_seg", (e / L[:, None], L, k))
+        kmax = float(np.max(np.abs(k))) if len(k) else 0.0
+        if kmax >= 0.5:
+            raise InputError(f"tube {self.name!r}: radius varies too fast along the centerline (|dr/ds| = {kmax:.2f})")
+        reach = 0.5 * stride * _STEP_MM + 0.5 + kmax * (float(self.radius.max()) + 10.0) / math.sqrt(1 - kmax**2)
+        object.__setattr__(self, "_window", int(math.ceil(reach / _STEP_MM)))
+
+    @property
+    def length(self) -> float:
+        return float(self.arclength[-1])
+
+    def bbox(self, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        r = self.radius[:, None] + margin
+        return (self.points - r).min(axis=0), (self.points + r).max(axis=0)
+
+    # ---- continuous access by arclength ------------------------------------------------
+    def _interp(self, s, values):
+        s = np.asarray(s, dtype=np.float64)
+        if values.ndim == 1:
+            return np.interp(s, self.arclength, values)
+        return np.stack([np.interp(s, self.arclength, values[:, k]) for k in range(values.shape[1])], -1)
+
+    def point_at(self, s) -> np.ndarray:
+        """Centerline point(s) ``c(s)``, ``(..., 3)`` LPS mm (s clipped to [0, length])."""
+        return self._interp(s, self.points)
+
+    def radius_at(self, s) -> np.ndarray:
+        """Ball radius ``r(s)`` in mm."""
+        return self._interp(s, self.radius)
+
+    def tangent_at(self, s) -> np.ndarray:
+        return _unit(self._interp(s, self.tangent))
+
+    def radius_slope_at(self, s) -> np.ndarray:
+        """``dr/ds`` (dimensionless)."""
+        return self._interp(s, np.gradient(self.radius, self.arclength))
+
+    def diameter_at(self, s) -> np.ndarray:
+        """Lumen diameter in the plane perpendicular to the centerline at ``s`` (mm):
+        ``2 r / sqrt(1 - r'^2)`` (exact for a straight, linearly tapering section)."""
+        k = self.radius_slope_at(s)
+        return 2.0 * self.radius_at(s) / np.sqrt(1.0 - k**2)
+
+    def segment_at(self, s) -> np.ndarray:
+        """Segment code (index into :data:`SEGMENTS`, -1 if none) at arclength ``s``."""
+        i = np.clip(np.searchsorted(self.arclength, np.asarray(s, dtype=np.float64)), 0, len(self.arclength) - 1)
+        return self.segment[i]
+
+    # ---- distance ------------------------------------------------------------------------
+    def query(self, points, upper: float | None = None, refine_band: float | None = None):
+        """Signed distance to the tube wall and closest centerline foot.
+
+        ``d(p) = min_s |p - c(s)| - r(s)`` over the polyline with radius linear per segment,
+        solved in closed form per segment (the minimizer along a segment of direction ``u``
+        and radius slope ``k`` is ``tau = a + k h / sqrt(1 - k^2)``, clipped, with ``a`` the
+        axial and ``h`` the radial coordinate of ``p``). Exact distance to the union of balls
+        outside; inside, accurate to ``O(r'^2)``.
+
+        Args:
+            points: ``(N, 3)`` LPS mm.
+            upper: points farther than ``upper`` mm from every centerline sample get
+                ``d = inf`` (speed); ``None``: no bound.
+            refine_band: only points with ``lo < d < hi`` for ``refine_band = (lo, hi)``
+                (estimated from the nearest coarse sample, to ~0.1 mm) get the exact
+                per-segment minimization; the others keep the coarse estimate. ``None``:
+                refine all.
+
+        Returns:
+            ``(d (N,), s (N,), foot (N, 3))``: signed distance (mm, negative inside), the
+            arclength of the minimizer and the minimizing centerline point.
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        n = len(p)
+        d = np.full(n, np.inf)
+        s = np.full(n, np.nan)
+        foot = np.full((n, 3), np.nan)
+        if n == 0:
+            return d, s, foot
+        bound = np.inf if upper is None else upper + 1.0
+        dist0, i0 = self._tree.query(p, distance_upper_bound=bound)
+        ok = np.isfinite(dist0)
+        if not np.any(ok):
+            return d, s, foot
+        idx = np.flatnonzero(ok)
+        i_ok = np.minimum(i0[ok] * self._stride, len(self.points) - 1)
+        d0 = dist0[ok] - self.radius[i_ok]
+        d[idx] = d0
+        s[idx] = self.arclength[i_ok]
+        foot[idx] = self.points[i_ok]
+        if refine_band is None:
+            sel = np.arange(len(idx))
+        else:
+            sel = np.flatnonzero((d0 > refine_band[0] - 0.3) & (d0 < refine_band[1] + 0.3))
+        P, R, S = self.points, self.radius, self.arclength
+        nseg = len(P) - 1
+        w = self._window
+        offs = np.arange(-w, w)
+        for start in range(0, len(sel), 20000):
+            part = sel[start : start + 20000]
+            pi = p[idx[part]]
+            j = np.clip(i_ok[part, None] + offs, 0, nseg - 1)  # (m, 2w)
+            c0 = P[j]
+            u, L, k = self._seg[0][j], self._seg[1][j], self._seg[2][j]
+            q = pi[:, None, :] - c0
+            a = np.einsum("mwk,mwk->mw", q, u)
+            h = np.sqrt(np.maximum(np.einsum("mwk,mwk->mw", q, q) - a * a, 0.0))
+            tau = np.clip(a + k * h / np.sqrt(1.0 - k * k), 0.0, L)
+            g = np.sqrt((a - tau) ** 2 + h * h) - (R[j] + k * tau)
+            best = np.argmin(g, axis=1)
+            rows = np.arange(len(part))
+            jb = j[rows, best]
+            tb = tau[rows, best]
+            d[idx[part]] = g[rows, best]
+            s[idx[part]] = S[jb] + tb / L[rows, best] * (S[jb + 1] - S[jb])
+            foot[idx[part]] = c0[rows, best] + tb[:, None] * u[rows, best]
+        return d, s, foot
+
+    def signed_distance(self, points) -> np.ndarray:
+        """Signed distance (mm, negative inside) of ``(..., 3)`` LPS points to the wall."""
+        p = np.asarray(points, dtype=np.float64)
+        return self.query(p.reshape(-1, 3))[0].reshape(p.shape[:-1])
+
+    def surface_points(self, step_mm: float = 1.0, s_range: tuple[float, float] | None = None):
+        """Points on the true wall: the characteristic circles of the canal surface.
+
+        For each station ``s`` (every ``step_mm`` of arclength) the envelope of the balls
+        touches ball ``s`` on the circle ``c - r r' t + r sqrt(1 - r'^2) (cos phi n1 +
+        sin phi n2)`` (``n1, n2`` a rotation-minimizing frame); ``ceil(2 pi r / step_mm)``
+        angles per circle.
+
+        Returns:
+            ``(points (M, 3), normals (M, 3), s (M,))`` -- LPS mm, unit outward normals,
+            arclength of each point's station.
+        """
+        if not step_mm > 0:
+            raise InputError(f"step_mm must be positive, got {step_mm}")
+        lo, hi = (0.0, self.length) if s_range is None else s_range
+        lo, hi = max(lo, 0.0), min(hi, self.length)
+        if not hi > lo:
+            raise InputError(f"empty arclength range ({lo}, {hi}) for {self.name}")
+        stations = np.arange(lo, hi + 1e-9, step_mm)
+        c = self.point_at(stations)
+        t = self.tangent_at(stations)
+        r = self.radius_at(stations)
+        k = self.radius_slope_at(stations)
+        n1_all = _rmf(self.points, self.tangent)
+        n1 = _unit(self._interp(stations, n1_all))
+        n1 = _unit(n1 - np.sum(n1 * t, axis=-1, keepdims=True) * t)
+        n2 = np.cross(t, n1)
+        pts, nrm, ss = [], [], []
+        for ci, ti, ri, ki, ai, bi, si in zip(c, t, r, k, n1, n2, stations):
+            m = max(8, int(math.ceil(2 * math.pi * ri / step_mm)))
+            phi = np.linspace(0.0, 2 * math.pi, m, endpoint=False)
+            ring = ri * math.sqrt(max(1.0 - ki * ki, 0.0)) * (np.cos(phi)[:, None] * ai + np.sin(phi)[:, None] * bi)
+            p = ci - ri * ki * ti + ring
+            pts.append(p)
+            nrm.append((p - ci) / ri)
+            ss.append(np.full(m, si))
+        return np.concatenate(pts), np.concatenate(nrm), np.concatenate(ss)
+
+
+def _dense_curve(control: np.ndarray, step: float = _STEP_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A clamped cubic B-spline with control polygon ``control``, re-sampled every ``step`` mm
+    of arclength. Returns ``(points, arclength, tangents)``."""
+    control = np.asarray(control, dtype=np.float64)
+    n = len(control)
+    deg = min(3, n - 1)
+    knots = np.concatenate([np.zeros(deg), np.linspace(0.0, 1.0, n - deg + 1), np.ones(deg)])
+    spl = BSpline(knots, control, deg)
+    u = np.linspace(0.0, 1.0, 40001)
+    fine = spl(u)
+    seg = np.linalg.norm(np.diff(fine, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.arange(0.0, arc[-1] + 1e-12, step)
+    us = np.interp(s, arc, u)
+    pts = spl(us)
+    tan = _unit(spl.derivative()(us))
+    arc2 = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    return pts, arc2, tan
+
+
+def _tube(name, control, radius_fn, segment=None) -> TubeTruth:
+    pts, arc, tan = _dense_curve(control)
+    r = np.asarray(radius_fn(arc), dtype=np.float64)
+    seg = np.full(len(arc), -1, dtype=np.int8) if segment is None else segment(arc)
+    return TubeTruth(name, pts, arc, r, tan, seg)
+
+
+# =============================================================================================
+# Truth
+# =============================================================================================
+@dataclasses.dataclass(frozen=True, eq=False)
+class PhantomTruth:
+    """Analytic truth of a phantom (all coordinates LPS mm).
+
+    Attributes:
+        aorta: the aortic lumen as a :class:`TubeTruth` (centerline from the root inside the
+            heart to below the diaphragm, ``segment`` codes into :data:`SEGMENTS`).
+        branches: ``{"brachiocephalic", "left_common_carotid", "left_subclavian"}`` tubes.
+        pulmonary: ``{"pulmonary_trunk", "left_pulmonary", "right_pulmonary"}`` tubes.
+        heart: blood-pool ellipsoid as ``{"centre": (3,), "semi_axes": (3,), "rotation":
+            (3, 3)}`` (rotation columns = the ellipsoid axes in LPS).
+        segment_ranges: ``{name: (s_start, s_end)}`` arclength range of each aortic segment
+            (ascending: root to the brachiocephalic origin; arch: to 1.5 left-subclavian
+            diameters past its origin, the isthmus; descending: below).
+        path_range: ``(s_start, s_end)`` the evaluated path: from where the ascending aorta's
+            cross-section clears the heart blood pool to the diaphragm or the field's end,
+            whichever comes first (the cross-section stays inside the grid).
+        diaphragm_z: z (mm) of the diaphragm at the aortic hiatus.
+        seed_lps: ``(3,)`` a point on the centerline of the descending aorta 20 mm above the
+            path's distal end (on a low axial slice).
+        seed_index: ``(3,)`` the same point as a fractional array index of the volume.
+        pa_gap_mm: closest wall-to-wall distance of the pulmonary arteries to the aorta.
+        shape, affine: the grid (as the :class:`Volume`).
+        aorta_fraction: ``shape`` float32, the fraction of each voxel inside the aortic lumen
+            and outside the heart blood pool (box point-spread model, see module docstring).
+        aorta_mask: ``shape`` bool, voxel centres inside the aorta (``d < 0``) and outside the
+            heart blood pool.
+        path_mask: ``shape`` bool, ``aorta_mask`` restricted to the evaluated path (closest
+            centerline arclength in ``path_range``).
+        labels: ``shape`` uint8, the structure at each voxel centre (:data:`LABELS`).
+        intensities: the noise-free tissue values; noise_sigma: the noise ``s`` (image units).
+        modality: ``"MR"`` or ``"CT"``.
+        parameters: the arguments of :func:`make_phantom`.
+    """
+
+    aorta: TubeTruth
+    branches: dict[str, TubeTruth]
+    pulmonary: dict[str, TubeTruth]
+    heart: dict[str, np.ndarray]
+    segment_ranges: dict[str, tuple[float, float]]
+    path_range: tuple[float, float]
+    diaphragm_z: float
+    seed_lps: np.ndarray
+    seed_index: np.ndarray
+    pa_gap_mm: float
+    shape: tuple[int, int, int]
+    affine: np.ndarray
+    aorta_fraction: np.ndarray
+    aorta_mask: np.ndarray
+    path_mask: np.ndarray
+    labels: np.ndarray
+    intensities: PhantomIntensities
+    noise_sigma: float
+    modality: str
+    parameters: dict[str, Any]
+
+    @property
+    def centerline(self) -> TubeTruth:
+        """The aortic centerline (alias of :attr:`aorta`)."""
+        return self.aorta
+
+    def heart_distance(self, points) -> np.ndarray:
+        """Approximate signed distance (mm) to the heart blood pool (first-order estimate)."""
+        h = _Ellipsoid(self.heart["centre"], self.heart["semi_axes"], self.heart["rotation"])
+        return h.distance(np.asarray(points, dtype=np.float64))
+
+    def signed_distance(self, points) -> np.ndarray:
+        """Signed distance (mm, negative inside) of ``(..., 3)`` LPS points to the true aortic
+        lumen wall (the canal surface; see :meth:`TubeTruth.query`)."""
+        return self.aorta.signed_distance(points)
+
+    def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(signed distance (N,), arclength s (N,), segment code (N,))`` of ``(N, 3)`` points."""
+        d, s, _ = self.aorta.query(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        return d, s, self.aorta.segment_at(s)
+
+    def in_path(self, s) -> np.ndarray:
+        """Whether arclength(s) lie on the evaluated path."""
+        s = np.asarray(s, dtype=np.float64)
+        return (s >= self.path_range[0]) & (s <= self.path_range[1])
+
+    def surface_points(self, step_mm: float = 1.0, s_range: tuple[float, float] | None = None):
+        """True aortic wall samples on the evaluated path (default) -- see
+        :meth:`TubeTruth.surface_points`; returns ``(points, normals, s)``."""
+        return self.aorta.surface_points(step_mm, self.path_range if s_range is None else s_range)
+
+    def path_centerline(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(points (n, 3), s (n,))`` the centerline samples on the evaluated path."""
+        m = self.in_path(self.aorta.arclength)
+        return self.aorta.points[m], self.aorta.arclength[m]
+
+    def volume_grid(self) -> Volume:
+        """An empty :class:`Volume` on the phantom's grid (for index <-> LPS conversions)."""
+        return Volume(np.zeros((1, 1, 1), np.uint8), self.affine)
+
+
+# =============================================================================================
+# Anatomy
+# =============================================================================================
+# Control polygon of the aortic centerline (LPS mm), root (inside the heart) -> abdomen.
+_AORTA_CONTROL = np.array(
+    [
+        [4.0, -20.0, -58.0],
+        [0.0, -26.0, -34.0],
+        [-8.0, -32.0, -10.0],
+        [-12.0, -32.0, 12.0],
+        [-10.0, -24.0, 34.0],
+        [0.0, -4.0, 56.0],
+        [16.0, 22.0, 54.0],
+        [26.0, 40.0, 28.0],
+        [26.0, 43.0, -10.0],
+        [20.0, 41.0, -60.0],
+        [13.0, 37.0, -115.0],
+        [7.0, 33.0, -170.0],
+        [4.0, 31.0, -230.0],
+        [3.0, 30.0, -290.0],
+    ]
+)
+
+# Supra-aortic branches: (name, arclength offset from the arch apex [mm], radius [mm],
+# offsets of the remaining Bezier control points from the origin [mm]).
+_BRANCHES = (
+    ("brachiocephalic", -20.0, 6.5, [[-4.0, -2.0, 20.0], [-18.0, -8.0, 60.0], [-28.0, -10.0, 140.0]]),
+    ("left_common_carotid", -3.0, 4.0, [[1.0, -1.0, 20.0], [5.0, -6.0, 60.0], [10.0, -10.0, 140.0]]),
+    ("left_subclavian", 14.0, 5.0, [[4.0, 1.0, 20.0], [20.0, 6.0, 55.0], [50.0, 10.0, 120.0]]),
+)
+
+# Pulmonary tree (LPS mm, before the gap adjustment): trunk from the right ventricle to the
+# bifurcation, left and right pulmonary arteries to the hila.
+_PT_CONTROL = np.array([[28.0, -48.0, -60.0], [26.0, -44.0, -32.0], [22.0, -30.0, -8.0], [20.0, -12.0, 6.0]])
+_LPA_CONTROL = np.array([[20.0, -12.0, 6.0], [40.0, -2.0, 8.0], [58.0, 10.0, 2.0], [78.0, 20.0, -8.0]])
+_RPA_CONTROL = np.array([[20.0, -12.0, 6.0], [2.0, -2.0, 8.0], [-30.0, 2.0, 4.0], [-62.0, 8.0, -6.0]])
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    if axis == "x":
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    if axis == "y":
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def phantom_orientation(orientation) -> np.ndarray:
+    """LPS unit direction of each array axis (columns of a 3 x 3 matrix) for an orientation.
+
+    * ``"axial"``: axis 0 = +z (inferior -> superior), axis 1 (rows) = +y, axis 2 (columns)
+      = +x (ImageOrientationPatient ``1,0,0,0,1,0``).
+    * ``"coronal"``: axis 0 = +y (anterior -> posterior), rows = -z, columns = +x
+      (IOP ``1,0,0,0,0,-1``).
+    * ``"sagittal"``: axis 0 = -x (left -> right), rows = -z, columns = +y (IOP
+      ``0,1,0,0,0,-1``).
+    * ``"oblique"``: the axial frame rotated 20 degrees about x, then 12 degrees about y.
+    * a ``(3, 3)`` orthonormal matrix (columns = axis directions) is used as given.
+    """
+    if isinstance(orientation, str):
+        o = orientation.lower()
+        if o == "axial":
+            m = np.array([[0, 0, 1], [0, 1, 0], [1, 0, 0]], float)
+        elif o == "coronal":
+            m = np.array([[0, 0, 1], [1, 0, 0], [0, -1, 0]], float)
+        elif o == "sagittal":
+            m = np.array([[-1, 0, 0], [0, 0, 1], [0, -1, 0]], float)
+        elif o == "oblique":
+            m = _rot("y", 12.0) @ _rot("x", 20.0) @ phantom_orientation("axial")
+        else:
+            raise InputError(
+                f"orientation must be 'axial', 'coronal', 'sagittal', 'oblique' or a 3 x 3 "
+                f"direction matrix, got {orientation!r}"
+            )
+        return m
+    m = np.asarray(orientation, dtype=np.float64)
+    if m.shape != (3, 3) or not np.all(np.isfinite(m)) or not np.allclose(m.T @ m, np.eye(3), atol=1e-9):
+        raise InputError("an orientation matrix must be 3 x 3 orthonormal (columns = LPS axis directions)")
+    return m
+
+
+def _radius_profile(arc, s_bct, s_lsa, s_isthmus, s_dia, scale):
+    """Aortic radius (mm) along arclength: 15 (d 30) ascending, tapering over the arch to
+    12 (d 24) at the isthmus and 10.5 (d 21) at the diaphragm, 10 below (monotone PCHIP)."""
+    knots_s = [0.0, s_bct, s_lsa, s_isthmus, s_dia, s_dia + 60.0]
+    knots_r = [15.2, 14.8, 13.2, 12.0, 10.5, 10.0]
+    s_arr = np.asarray(knots_s)
+    if np.any(np.diff(s_arr) <= 0):
+        raise InputError("aortic landmarks are out of order; reduce geometry_jitter_mm")
+    f = PchipInterpolator(s_arr, np.asarray(knots_r) * scale, extrapolate=True)
+    return f(np.clip(arc, 0.0, s_dia + 60.0))
+
+
+def _bezier_control(origin, offsets):
+    return np.vstack([origin, origin + np.asarray(offsets, dtype=np.float64)])
+
+
+@dataclasses.dataclass
+class _Anatomy:
+    aorta: TubeTruth
+    branches: dict
+    pulmonary: dict
+    heart: _Ellipsoid
+    myocardium: _Ellipsoid
+    lungs: list
+    body: _EllipticCylinder
+    spine_column: _EllipticCylinder
+    vertebrae: _Vertebrae
+    posterior: _Annulus
+    segment_ranges: dict
+    diaphragm_z: float
+    pa_gap: float
+    wall: float
+
+
+def _pulmonary_tree(shift):
+    pt = _tube("pulmonary_trunk", _PT_CONTROL + shift, lambda s: np.full_like(s, 13.0))
+    lpa = _tube("left_pulmonary", _LPA_CONTROL + shift, lambda s: np.interp(s, [0, 90], [10.5, 8.0]))
+    rpa = _tube("right_pulmonary", _RPA_CONTROL + shift, lambda s: np.interp(s, [0, 90], [10.0, 7.5]))
+    return {t.name: t for t in (pt, lpa, rpa)}
+
+
+def _build_anatomy(radius_scale: float, jitter: float, pa_gap: float, rng) -> _Anatomy:
+    if not (0.5 <= radius_scale <= 1.5):
+        raise InputError(f"radius_scale must lie in [0.5, 1.5], got {radius_scale}")
+    if not (0.0 <= jitter <= 6.0):
+        raise InputError(f"geometry_jitter_mm must lie in [0, 6] mm, got {jitter}")
+    if not (0.0 < pa_gap <= 10.0):
+        raise InputError(f"pa_gap_mm must lie in (0, 10] mm, got {pa_gap}")
+    control = _AORTA_CONTROL + (rng.normal(0.0, jitter, _AORTA_CONTROL.shape) if jitter else 0.0)
+    heart = _Ellipsoid(np.array([22.0, -28.0, -90.0]), np.array([58.0, 46.0, 48.0]), _rot("z", -20.0))
+    pts, arc, tan = _dense_curve(control)
+    if heart.distance(pts[:1])[0] > -8.0:
+        raise InputError("the jittered aortic root left the heart; reduce geometry_jitter_mm")
+    i_apex = int(np.argmax(pts[:, 2]))
+    s_apex = arc[i_apex]
+    s_branch = {name: s_apex + off * radius_scale for name, off, _, _ in _BRANCHES}
+    s_bct, s_lsa = s_branch["brachiocephalic"], s_branch["left_subclavian"]
+    r_lsa = 5.0 * radius_scale
+    s_isthmus = s_lsa + 1.5 * 2 * r_lsa
+    diaphragm_z = -160.0
+    below = np.flatnonzero((pts[:, 2] <= diaphragm_z) & (arc > s_apex))
+    if len(below) == 0:
+        raise InputError("the aortic centerline does not reach the diaphragm")
+    s_dia = arc[below[0]]
+
+    def seg_fn(a):
+        return np.where(a < s_bct, 0, np.where(a <= s_isthmus, 1, 2)).astype(np.int8)
+
+    radius = _radius_profile(arc, s_bct, s_lsa, s_isthmus, s_dia, radius_scale)
+    aorta = TubeTruth("aorta", pts, arc, radius, tan, seg_fn(arc))
+
+    branches = {}
+    for name, _, r_b, offsets in _BRANCHES:
+        origin = aorta.point_at(s_branch[name])
+        ctrl = _bezier_control(origin, offsets)
+        branches[name] = _tube(name, ctrl, lambda s, r=r_b * radius_scale: np.full_like(s, r))
+
+    # Pulmonary tree: translate so that its closest wall-to-wall distance to the aorta (outside
+    # the heart, where the lumina are separate) equals pa_gap exactly (3 fixed-point steps).
+    shift = np.zeros(3)
+    for _ in range(4):
+        pul = _pulmonary_tree(shift)
+        best = (np.inf, None, None)
+        for t in pul.values():
+            outside = heart.distance(t.points) > 0.0
+            if not np.any(outside):
+                continue
+            d, _, foot = aorta.query(t.points[outside])
+            g = d - t.radius[outside]
+            k = int(np.argmin(g))
+            if g[k] < best[0]:
+                best = (g[k], t.points[outside][k], foot[k])
+        gap, p_pt, p_ao = best
+        direction = _unit(p_pt - p_ao)
+        shift = shift + (pa_gap - gap) * direction
+    pulmonary = _pulmonary_tree(shift)
+
+    lungs = [
+        _Ellipsoid(np.array([-85.0, 15.0, -45.0]), np.array([60.0, 85.0, 115.0]), np.eye(3)),
+        _Ellipsoid(np.array([90.0, 20.0, -50.0]), np.array([58.0, 85.0, 110.0]), np.eye(3)),
+    ]
+    body = _EllipticCylinder(np.array([0.0, 10.0]), np.array([165.0, 120.0]))
+    # Spine: keep >= 3 mm (plus the aortic wall) between the vertebral bodies and the aorta.
+    semi = np.array([21.0, 17.0])
+    y_spine = 68.0
+    for _ in range(3):
+        col = _EllipticCylinder(np.array([0.0, y_spine]), semi)
+        ang = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+        zz = np.arange(-250.0, 60.0, 5.0)
+        ring = np.stack([semi[0] * np.cos(ang), y_spine + semi[1] * np.sin(ang)], -1)
+        samples = np.concatenate([np.column_stack([ring, np.full(len(ang), z)]) for z in zz])
+        d = aorta.query(samples, upper=60.0)[0]
+        deficit = (3.0 + 2.0) - np.min(d)
+        if deficit <= 0:
+            break
+        y_spine += deficit + 0.1
+    col = _EllipticCylinder(np.array([0.0, y_spine]), semi)
+    vertebrae = _Vertebrae(col, z0=-150.0, pitch=28.0, height=22.0)
+    canal_c = np.array([0.0, y_spine + semi[1] + 8.0])
+    posterior = _Annulus(_EllipticCylinder(canal_c, np.array([15.0, 14.0])), _EllipticCylinder(canal_c, np.array([8.0, 7.0])))
+    seg_ranges = {
+        "ascending": (0.0, float(s_bct)),
+        "arch": (float(s_bct), float(s_isthmus)),
+        "descending": (float(s_isthmus), float(aorta.length)),
+    }
+    return _Anatomy(
+        aorta, branches, pulmonary, heart, heart.offset(9.0), lungs, body, col, vertebrae, posterior,
+        seg_ranges, diaphragm_z, float(pa_gap), 2.0,
+    )
+
+
+# =============================================================================================
+# Rendering
+# =============================================================================================
+def _index_bbox(lo, hi, inv_affine, shape, margin_vox=1):
+    """Index-space bounding box (per axis slice) of the LPS box [lo, hi]."""
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    idx = corners @ inv_affine[:3, :3].T + inv_affine[:3, 3]
+    a = np.floor(idx.min(axis=0)).astype(int) - margin_vox
+    b = np.ceil(idx.max(axis=0)).astype(int) + margin_vox + 1
+    a = np.clip(a, 0, np.asarray(shape))
+    b = np.clip(b, 0, np.asarray(shape))
+    return a, b
+
+
+class _Blocks:
+    """A grid cut into culling blocks of ``blk`` voxels (for 1-Lipschitz-bounded distances:
+    a block whose centre lies farther than ``L r_b`` from a wall, ``r_b`` its half-diagonal,
+    is wholly inside or outside, so only blocks that straddle a wall are evaluated per voxel).
+
+    ``grid``: ``(m0, m1, m2, 3)`` LPS voxel centres; ``edges``: voxel edge vectors (columns).
+    """
+
+    def __init__(self, grid, blk, edges):
+        self.grid = grid
+        self.points = grid.reshape(-1, 3)
+        m = np.asarray(grid.shape[:3])
+        b = np.asarray(blk)
+        nb = -(-m // b)
+        ib = np.stack(np.meshgrid(*[np.arange(k) for k in nb], indexing="ij"), -1).reshape(-1, 3)
+        cidx = ib * b + (b - 1) / 2.0  # full-size block centres (overhanging blocks: safe)
+        self.centres = cidx @ edges.T + grid[0, 0, 0]
+        corners = np.array([[sx, sy, 1.0] for sx in (-1, 1) for sy in (-1, 1)]) * (b - 1) / 2.0
+        self.r_b = float(np.max(_norm(corners @ edges.T)))
+        ax = [np.arange(m[k]) // b[k] for k in range(3)]
+        self.bid = ((ax[0][:, None, None] * nb[1] + ax[1][None, :, None]) * nb[2] + ax[2][None, None, :]).reshape(-1)
+
+    def classify(self, d_centres, lo, hi, lipschitz=1.0):
+        """Per voxel: ``-1`` wholly inside (d < lo everywhere in the block), ``+1`` wholly
+        outside (d > hi), ``0`` to be evaluated."""
+        r = lipschitz * self.r_b
+        cls = np.zeros(len(d_centres), np.int8)
+        cls[d_centres < lo - r] = -1
+        cls[d_centres > hi + r] = 1
+        return cls[self.bid]
+
+
+def _shape_eval(obj, blocks: _Blocks, band, lipschitz):
+    """Distance to an analytic shape on a culled grid: exact in straddling blocks, ``-inf``
+    in blocks wholly inside and ``+inf`` in blocks wholly outside."""
+    cls = blocks.classify(obj.distance(blocks.centres), -band, band, lipschitz)
+    d = np.where(cls < 0, -np.inf, np.inf)
+    sel = np.flatnonzero(cls == 0)
+    if len(sel):
+        d[sel] = obj.distance(blocks.points[sel])
+    return d
+
+
+def _paint(I, lab, d, obj, pts, value, code, edges, band):
+    """Compose one analytic layer in place: ``I <- I (1 - f) + value f``."""
+    inside = d < -band
+    I[inside] = value
+    near = np.flatnonzero(np.abs(d) <= band)
+    if len(near):
+        f = box_fraction(d[near], obj.normal(pts[near]), edges)
+        I[near] = I[near] * (1.0 - f) + value * f
+    lab[d < 0] = code
+
+
+def _tube_eval(tube: TubeTruth, blocks: _Blocks, band, margin):
+    """Signed distance to a tube on a culled grid: ``d`` per voxel (``inf`` outside reach,
+    ``-inf`` in blocks wholly inside), and, for the refined voxels (sorted indices ``idx``),
+    the foot point and axis tangent. Returns ``(d, idx, foot, tangent)``."""
+    pts = blocks.points
+    d = np.full(len(pts), np.inf)
+    reach = float(tube.radius.max() + margin + band + blocks.r_b + 1.0)
+    dc = tube.query(blocks.centres, upper=reach, refine_band=None)[0]
+    cls = blocks.classify(dc, -band, margin + band)
+    d[cls < 0] = -np.inf
+    sel = np.flatnonzero(cls == 0)
+    if len(sel) == 0:
+        return d, sel, np.zeros((0, 3)), np.zeros((0, 3))
+    dd, ss, ff = tube.query(pts[sel], upper=float(tube.radius.max() + margin + band + 1.0), refine_band=(-band, margin + band))
+    d[sel] = dd
+    ok = np.isfinite(dd)
+    sel, ss, ff = sel[ok], ss[ok], ff[ok]
+    return d, sel, ff, tube.tangent_at(ss)
+
+
+def _group(evals):
+    """Union of tubes: ``(d_min, owner, evals)`` with ``owner`` the index of the tube that
+    attains the minimum."""
+    d = evals[0][0].copy()
+    owner = np.zeros(len(d), np.int8)
+    for k, e in enumerate(evals[1:], start=1):
+        better = e[0] < d
+        d[better] = e[0][better]
+        owner[better] = k
+    return d, owner, evals
+
+
+def _tube_fraction(group, rel, p, edges, band, offset=0.0):
+    """Occupancy of ``{d < offset}`` at voxels ``rel`` (points ``p``) for a union of tubes
+    (box model plus the mean circumferential-curvature correction
+    ``sum_i (t . a_i)^2 / 12 / (2 rho)``)."""
+    d_all, owner_all, evals = group
+    dd = d_all[rel] - offset
+    f = (dd < 0).astype(np.float64)
+    near = np.flatnonzero(np.abs(dd) < band)
+    if len(near) == 0:
+        return f
+    owner = owner_all[rel[near]]
+    foot = np.zeros((len(near), 3))
+    tan = np.zeros((len(near), 3))
+    for k, (_, idx, fk, tk) in enumerate(evals):
+        m = np.flatnonzero(owner == k)
+        if len(m):
+            pos = np.searchsorted(idx, rel[near[m]])
+            foot[m], tan[m] = fk[pos], tk[pos]
+    rad = p[near] - foot
+    rho = _norm(rad)
+    nrm = rad / np.maximum(rho, 1e-12)[:, None]
+    circ = _unit(np.cross(tan, nrm))
+    var = ((circ @ edges) ** 2).sum(axis=-1) / 12.0
+    f[near] = box_fraction(dd[near] + var / (2.0 * np.maximum(rho, 1.0)), nrm, edges)
+    return f
+
+
+def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noise_sigma, rng):
+    """Voxel values, aortic occupancy and labels, slab by slab along axis 0 (bounded memory);
+    each structure is evaluated only inside its bounding box and, there, only in the culling
+    blocks that straddle its wall."""
+    edges = affine[:3, :3]
+    inv = np.linalg.inv(affine)
+    band = 0.5 * float(np.linalg.norm(edges, axis=0).sum()) + 0.05
+    img = np.empty(shape, np.float32)
+    afrac = np.zeros(shape, np.float32)
+    labels = np.zeros(shape, np.uint8)
+    n0 = shape[0]
+    sp = np.linalg.norm(edges, axis=0)
+    slab = int(max(1, min(n0, 2_000_000 // (shape[1] * shape[2]))))
+    blk = np.maximum(1, np.round(6.0 / sp)).astype(int)  # culling blocks ~6 mm wide
+    blk[0] = min(blk[0], slab)
+
+    def lip(obj):  # bound on the Lipschitz constant of the first-order distance estimates
+        semi = getattr(obj, "semi", None)
+        if semi is None:
+            cyl = getattr(obj, "column", None) or getattr(obj, "outer", obj)
+            semi = cyl.semi_xy
+        return float(np.max(semi) / np.min(semi)) + 0.25
+
+    layers = [(anat.body, iv.soft_tissue, LABELS["body"])]
+    layers += [(lung, iv.lung, LABELS["lung"]) for lung in anat.lungs]
+    layers += [
+        (anat.spine_column, iv.disc, LABELS["bone"]),
+        (anat.vertebrae, iv.vertebral_body, LABELS["bone"]),
+        (anat.posterior, iv.posterior_arch, LABELS["bone"]),
+        (anat.myocardium, iv.myocardium, LABELS["myocardium"]),
+    ]
+    boxes = [_index_bbox(*(np.asarray(b) + np.array([[-band], [band]])), inv, shape) for b in (L[0].bbox() for L in layers)]
+    branches = list(anat.branches.values())
+    pul = list(anat.pulmonary.values())
+    tubes = [anat.aorta, *branches, *pul]
+    lo_v = np.min([t.bbox(anat.wall)[0] for t in tubes] + [anat.heart.bbox()[0]], axis=0) - band
+    hi_v = np.max([t.bbox(anat.wall)[1] for t in tubes] + [anat.heart.bbox()[1]], axis=0) + band
+    vbox = _index_bbox(lo_v, hi_v, inv, shape)
+
+    def block(box, k0, k1):
+        a, b = box
+        lo0, hi0 = max(a[0], k0), min(b[0], k1)
+        if hi0 <= lo0 or b[1] <= a[1] or b[2] <= a[2]:
+            return None
+        return (slice(lo0 - k0, hi0 - k0), slice(a[1], b[1]), slice(a[2], b[2])), (lo0, hi0)
+
+    def grid_of(bk):
+        (_, s1, s2), (lo0, hi0) = bk
+        ii = np.arange(lo0, hi0, dtype=np.float64)[:, None, None, None] * edges[:, 0]
+        jj = np.arange(s1.start, s1.stop, dtype=np.float64)[None, :, None, None] * edges[:, 1]
+        kk = np.arange(s2.start, s2.stop, dtype=np.float64)[None, None, :, None] * edges[:, 2]
+        return (ii + affine[:3, 3]) + jj + kk
+
+    for k0 in range(0, n0, slab):
+        k1 = min(k0 + slab, n0)
+        I = np.full((k1 - k0,) + shape[1:], iv.air)
+        lab = np.zeros(I.shape, np.uint8)
+
+        for (obj, value, code), box in zip(layers, boxes):
+            bk = block(box, k0, k1)
+            if bk is None:
+                continue
+            sub = bk[0]
+            blocks = _Blocks(grid_of(bk), blk, edges)
+            d = _shape_eval(obj, blocks, band, lip(obj))
+            Is = I[sub].reshape(-1)
+            ls = lab[sub].reshape(-1)
+            _paint(Is, ls, d, obj, blocks.points, value, code, edges, band)
+            I[sub] = Is.reshape(I[sub].shape)
+            lab[sub] = ls.reshape(lab[sub].shape)
+
+        bk = block(vbox, k0, k1)
+        if bk is not None:
+            sub = bk[0]
+            blocks = _Blocks(grid_of(bk), blk, edges)
+            ev_ao = _tube_eval(anat.aorta, blocks, band, anat.wall)
+            ev_br = [_tube_eval(t, blocks, band, anat.wall) for t in branches]
+            ev_pa = [_tube_eval(t, blocks, band, anat.wall) for t in pul]
+            g_ao, g_br, g_pa = _group([ev_ao]), _group(ev_br), _group(ev_pa)
+            g_all = _group([ev_ao, *ev_br, *ev_pa])
+            d_heart_all = _shape_eval(anat.heart, blocks, band, lip(anat.heart))
+            # only voxels touched by a vessel wall, a lumen or the heart blood pool
+            rel = np.flatnonzero((g_all[0] < anat.wall + band) | (d_heart_all < band))
+            if len(rel):
+                p = blocks.points[rel]
+                d_heart = d_heart_all[rel]
+                Is = I[sub].reshape(-1)
+                ls = lab[sub].reshape(-1)
+                Ir, lr = Is[rel], ls[rel]
+                # vessel walls (soft tissue) under the blood
+                fw = _tube_fraction(g_all, rel, p, edges, band, offset=anat.wall)
+                Ir = Ir * (1 - fw) + iv.soft_tissue * fw
+                lr[g_all[0][rel] < anat.wall] = LABELS["vessel_wall"]
+                # blood: aortic group (aorta, branches, heart) and pulmonary tree outside the heart
+                f_heart = np.where(d_heart < -band, 1.0, 0.0)
+                hn = np.flatnonzero(np.abs(d_heart) <= band)
+                if len(hn):
+                    f_heart[hn] = box_fraction(d_heart[hn], anat.heart.normal(p[hn]), edges)
+                f_ao = _tube_fraction(g_ao, rel, p, edges, band)
+                f_br = _tube_fraction(g_br, rel, p, edges, band)
+                f_pa = _tube_fraction(g_pa, rel, p, edges, band)
+                # overlapping members of one group: 1 - prod(1 - f) (exact where they are disjoint
+                # or nested); the two groups are disjoint, so their occupancies add.
+                f_a = 1.0 - (1.0 - f_ao) * (1.0 - f_br) * (1.0 - f_heart)
+                f_p = f_pa * (1.0 - f_heart)
+                fb = np.minimum(f_a + f_p, 1.0)
+                vb = (iv.blood * f_a + iv.pulmonary_blood * f_p) / np.maximum(f_a + f_p, 1e-12)
+                Ir = Ir * (1 - fb) + vb * fb
+                lr[d_heart < 0] = LABELS["heart_blood"]
+                lr[(g_pa[0][rel] < 0) & (d_heart >= 0)] = LABELS["pulmonary_artery"]
+                lr[(g_br[0][rel] < 0) & (d_heart >= 0)] = LABELS["branch"]
+                lr[(g_ao[0][rel] < 0) & (d_heart >= 0)] = LABELS["aorta"]
+                Is[rel], ls[rel] = Ir, lr
+                I[sub] = Is.reshape(I[sub].shape)
+                lab[sub] = ls.reshape(lab[sub].shape)
+                af = np.zeros(len(Is), np.float32)
+                af[rel] = f_ao * (1.0 - f_heart)
+                afrac[k0:k1][sub] = af.reshape(I[sub].shape)
+
+        if noise_sigma > 0:
+            n_a = rng.standard_normal(I.shape, dtype=np.float32) * noise_sigma
+            if modality == "MR":
+                n_b = rng.standard_normal(I.shape, dtype=np.float32) * noise_sigma
+                I = np.sqrt((I + n_a) ** 2 + n_b**2)
+            else:
+                I = I + n_a
+        img[k0:k1] = I
+        labels[k0:k1] = lab
+    return img, afrac, labels
+
+
+# =============================================================================================
+# Public API
+# =============================================================================================
+DEFAULT_SHAPE = (120, 160, 160)
+DEFAULT_SPACING = (2.0, 1.6, 1.6)
+DEFAULT_CENTRE = (0.0, 5.0, -40.0)
+
+
+def make_phantom(
+    shape: Sequence[int] = DEFAULT_SHAPE,
+    spacing: Sequence[float] = DEFAULT_SPACING,
+    orientation="axial",
+    modality: str = "MR",
+    noise: float = 0.05,
+    seed: int = 0,
+    *,
+    centre_lps: Sequence[float] = DEFAULT_CENTRE,
+    radius_scale: float = 1.0,
+    geometry_jitter_mm: float = 0.0,
+    pa_gap_mm: float = 0.6,
+) -> tuple[Volume, PhantomTruth]:
+    """Render the synthetic thoracic phantom and its analytic truth.
+
+    Args:
+        shape: ``(n0, n1, n2)`` voxels in array axis order (axis 0 = slices). The default
+            ``(120, 160, 160)`` at ``(2.0, 1.6, 1.6)`` mm covers 240 x 256 x 256 mm (fast:
+            tests, demo); the scanner-like size is ``(96, 416, 512)`` at ``(2.5, 0.8, 0.8)``.
+        spacing: mm per step along each array axis (anisotropic allowed).
+        orientation: ``"axial"``, ``"coronal"``, ``"sagittal"``, ``"oblique"`` or a 3 x 3
+            orthonormal matrix (see :func:`phantom_orientation`). The anatomy in LPS is the same
+            whatever the orientation and spacing.
+        modality: ``"MR"`` (CE-MRA: blood bright, bone dark, Rician noise) or ``"CT"`` (CTA in
+            Hounsfield units: bone brighter than blood, Gaussian noise).
+        noise: noise standard deviation as a fraction of the blood--soft-tissue contrast
+            (0: noise free).
+        seed: random seed (geometry jitter and noise use independent streams of it).
+        centre_lps: LPS mm position of the grid's centre.
+        radius_scale: factor on the aortic and branch radii, in [0.5, 1.5].
+        geometry_jitter_mm: standard deviation (mm) of random offsets of the aortic centerline's
+            control points, in [0, 6] (anatomical variation).
+        pa_gap_mm: wall-to-wall distance between the pulmonary arteries and the aorta
+            (the default 0.6 mm is well below the voxel size: partial-volume contact).
+
+    Returns:
+        ``(volume, truth)``: the image (float32, :class:`Volume` with the grid's affine) and
+        its :class:`PhantomTruth`.
+
+    Raises:
+        InputError: bad shape/spacing/orientation/modality/parameters, or a field of view
+            that misses the aorta's evaluated path.
+    """
+    shape = tuple(int(v) for v in shape)
+    if len(shape) != 3 or min(shape) < 8:
+        raise InputError(f"shape must be three sizes >= 8, got {shape}")
+    if int(np.prod(shape)) > 64_000_000:
+        raise InputError(f"shape {shape} is too large (> 64 M voxels)")
+    sp = np.asarray(spacing, dtype=np.float64)
+    if sp.shape != (3,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0) or np.any(sp > 10):
+        raise InputError(f"spacing must be three positive sizes <= 10 mm, got {spacing}")
+    modality = str(modality).upper()
+    iv = PhantomIntensities.for_modality(modality)
+    if not (0.0 <= noise <= 1.0):
+        raise InputError(f"noise must lie in [0, 1], got {noise}")
+    directions = phantom_orientation(orientation)
+    centre = np.asarray(centre_lps, dtype=np.float64)
+    if centre.shape != (3,):
+        raise InputError("centre_lps must be three coordinates (mm)")
+    rng_geom = np.random.default_rng([int(seed), 0])
+    rng_noise = np.random.default_rng([int(seed), 1])
+    anat = _build_anatomy(float(radius_scale), float(geometry_jitter_mm), float(pa_gap_mm), rng_geom)
+
+    affine = np.eye(4)
+    affine[:3, :3] = directions * sp
+    affine[:3, 3] = centre - affine[:3, :3] @ ((np.asarray(shape) - 1) / 2.0)
+    noise_sigma = float(noise) * (iv.blood - iv.soft_tissue)
+    img, afrac, labels = _render(anat, affine, shape, iv, modality, noise_sigma, rng_noise)
+
+    aorta = anat.aorta
+    # Evaluated path: cross-section clear of the heart and inside the grid, down to the diaphragm.
+    inv = np.linalg.inv(affine)
+    cidx = aorta.points @ inv[:3, :3].T + inv[:3, 3]
+    margin = aorta.radius[:, None] / sp[None, :] + 0.5
+    inside = np.all((cidx >= margin) & (cidx <= np.asarray(shape) - 1 - margin), axis=1)
+    clear = anat.heart.distance(aorta.points) >= aorta.radius
+    ok = inside & clear & ~((aorta.points[:, 2] < anat.diaphragm_z) & (aorta.segment == 2))
+    if not np.any(ok):
+        raise InputError("the field of view misses the aorta; enlarge shape/spacing or move centre_lps")
+    first = int(np.argmax(ok))
+    run_end = first + (int(np.argmin(ok[first:])) if not np.all(ok[first:]) else len(ok) - first)
+    path = (float(aorta.arclength[first]), float(aorta.arclength[run_end - 1]))
+
+    # Seed: 20 mm of arclength above the path's distal end (descending), snapped to a slice.
+    s_seed = max(path[1] - 20.0, anat.segment_ranges["descending"][0])
+    seed_lps = aorta.point_at(s_seed)
+    seed_index = seed_lps @ inv[:3, :3].T + inv[:3, 3]
+
+    # True masks at voxel centres.
+    vol = Volume(img, affine, modality=modality, manufacturer="aortaiga phantom",
+                 series_description=f"aortaiga thoracic phantom {modality}",
+                 meta={"source": "aortaiga.imaging.phantom"})
+    aorta_mask = labels == LABELS["aorta"]
+    path_mask = np.zeros(shape, bool)
+    if np.any(aorta_mask):
+        ii = np.argwhere(aorta_mask)
+        pv = ii @ affine[:3, :3].T + affine[:3, 3]
+        _, s_vox, _ = aorta.query(pv, refine_band=(np.inf, -np.inf))  # coarse s (+-1.5 mm)
+        near_end = np.flatnonzero((np.abs(s_vox - path[0]) < 4.0) | (np.abs(s_vox - path[1]) < 4.0))
+        s_vox[near_end] = aorta.query(pv[near_end])[1]
+        path_mask[tuple(ii.T)] = (s_vox >= path[0]) & (s_vox <= path[1])
+
+    truth = PhantomTruth(
+        aorta=aorta,
+        branches=anat.branches,
+        pulmonary=anat.pulmonary,
+        heart={"centre": anat.heart.centre, "semi_axes": anat.heart.semi, "rotation": anat.heart.rotation},
+        segment_ranges=anat.segment_ranges,
+        path_range=path,
+        diaphragm_z=anat.diaphragm_z,
+        seed_lps=seed_lps,
+        seed_index=seed_index,
+        pa_gap_mm=anat.pa_gap,
+        shape=shape,
+        affine=affine,
+        aorta_fraction=afrac,
+        aorta_mask=aorta_mask,
+        path_mask=path_mask,
+        labels=labels,
+        intensities=iv,
+        noise_sigma=noise_sigma,
+        modality=modality,
+        parameters=dict(
+            shape=shape, spacing=tuple(sp.tolist()), orientation=orientation if isinstance(orientation, str) else "matrix",
+            modality=modality, noise=float(noise), seed=int(seed), centre_lps=tuple(centre.tolist()),
+            radius_scale=float(radius_scale), geometry_jitter_mm=float(geometry_jitter_mm), pa_gap_mm=float(pa_gap_mm),
+        ),
+    )
+    return vol, truth
+
+
+def write_phantom_series(folder: str | os.PathLike, *, shuffle_names: bool = True, **kwargs) -> tuple[list[Path], PhantomTruth]:
+    """Render a phantom (:func:`make_phantom` keyword arguments) and write it as a DICOM series
+    with :func:`aortaiga.imaging.dicom_write.write_dicom_series` (one file per slice along
+    array axis 0, shuffled file names by default).
+
+    Returns:
+        ``(paths, truth)``: the written files and the phantom's truth.
+    """
+    from .dicom_write import write_dicom_series  # H4's writer (imported late: optional module)
+
+    volume, truth = make_phantom(**kwargs)
+    paths = write_dicom_series(
+        volume,
+        folder,
+        modality=truth.modality,
+        orientation=None,  # the phantom's own grid (axial, coronal, sagittal or oblique)
+        series_description=volume.series_description,
+        shuffle_names=shuffle_names,
+        seed=truth.parameters["seed"],
+        manufacturer=volume.manufacturer,
+    )
+    return [Path(p) for p in paths], truth
