@@ -53,3 +53,12 @@ from .construct import (
     scordelis_lo_roof,
     torus_sector,
 )
+from .basis import PiecewiseBasis, SpanLookup, horner
+from .evaluate import (
+    PiecewisePolynomial,
+    curve_evaluator,
+    derivatives,
+    evaluate,
+    evaluate_grid,
+    normals,
+)

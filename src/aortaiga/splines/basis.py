@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,6 +52,9 @@ __all__ = [
     "design_matrix_sparse",
     "design_matrix_csr",
     "wrap_periodic_parameter",
+    "SpanLookup",
+    "PiecewiseBasis",
+    "horner",
 ]
 
 
@@ -101,22 +105,48 @@ def wrap_periodic_parameter(knots, degree: int, u) -> jax.Array:
     return lo + jnp.mod(u - lo, period)
 
 
-def _span_bounds(U: jax.Array, p: int) -> tuple[jax.Array, jax.Array]:
+def _span_bounds(U: jax.Array, p: int, n=None) -> tuple[jax.Array, jax.Array]:
     """First and last non-empty span index of the domain ``[U[p], U[n]]``.
 
     For an open (clamped) knot vector these are ``p`` and ``n - 1``; they differ only when the
-    domain's end knots are repeated inside it (possible in unclamped knot vectors).
+    domain's end knots are repeated inside it (possible in unclamped knot vectors). ``n`` may
+    be traced (knot vectors padded to a bucket length, see :func:`_pad_knots`).
     """
-    n = U.shape[0] - p - 1
+    if n is None:
+        n = U.shape[0] - p - 1
     first = jnp.searchsorted(U, U[p], side="right", method="scan_unrolled") - 1
     last = jnp.searchsorted(U, U[n], side="left", method="scan_unrolled") - 1
     return first, last
 
 
-def _find_span(U: jax.Array, p: int, u: jax.Array) -> jax.Array:
-    first, last = _span_bounds(U, p)
+def _find_span(U: jax.Array, p: int, u: jax.Array, n=None) -> jax.Array:
+    first, last = _span_bounds(U, p, n)
     span = jnp.searchsorted(U, u, side="right", method="scan_unrolled") - 1
     return jnp.clip(span, first, last).astype(jnp.int32)
+
+
+_find_span_jit = jax.jit(_find_span, static_argnames=("p",))
+
+
+def _bucket(length: int) -> int:
+    """Padded knot-vector length: the next power of two (at least 16)."""
+    return max(16, 1 << (int(length) - 1).bit_length())
+
+
+def _pad_knots(U: jax.Array, p: int) -> tuple[jax.Array, jax.Array]:
+    """Pad ``U`` with copies of its last knot to a bucket length; return it and ``n`` (traced).
+
+    Why: the compiled code then depends on the knot vector only through its bucket, so knot
+    vectors of many lengths (refinement, fitting with varying control point counts) share one
+    XLA compilation (each costs 0.3-1.6 s). The padding is never read: every gather stays
+    within ``U[0 .. n + p]`` and the span search is clamped by the true ``n``.
+    """
+    length = int(U.shape[0])
+    n = jnp.asarray(length - p - 1, dtype=jnp.int32)
+    pad = _bucket(length) - length
+    if pad:
+        U = jnp.concatenate([U, jnp.broadcast_to(U[-1], (pad,))])
+    return U, n
 
 
 def find_span(knots, degree: int, u) -> jax.Array:
@@ -133,8 +163,8 @@ def find_span(knots, degree: int, u) -> jax.Array:
         so ``u = U[n]`` gets the last span and parameters outside the domain the end spans.
     """
     p = _check_degree(degree)
-    U = _as_knots(knots, p)
-    return _find_span(U, p, _as_params(u))
+    U, n = _pad_knots(_as_knots(knots, p), p)
+    return _find_span_jit(U, p, _as_params(u), n)
 
 
 def _ndu_table(U: jax.Array, p: int, u: jax.Array, span: jax.Array):
@@ -204,13 +234,13 @@ def _basis_flat(U: jax.Array, p: int, u: jax.Array, span: jax.Array, nd: int) ->
 
 
 @functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
-def _basis_functions(U, u, p: int, nd: int, periodic: bool):
+def _basis_functions(U, n, u, p: int, nd: int, periodic: bool):
+    """``U`` padded (``n`` the true number of functions, traced); see :func:`basis_functions`."""
     shape = u.shape
     uf = u.reshape(-1)
     if periodic:
-        n = U.shape[0] - p - 1
         uf = U[p] + jnp.mod(uf - U[p], U[n] - U[p])
-    span = _find_span(U, p, uf)
+    span = _find_span(U, p, uf, n)
     ders = _basis_flat(U, p, uf, span, nd)
     vals = jnp.stack([jnp.stack(row, axis=-1) for row in ders], axis=-2)  # (M, nd+1, p+1)
     return span.reshape(shape), vals.reshape(shape + (nd + 1, p + 1))
@@ -233,11 +263,11 @@ def basis_functions(knots, degree: int, u, n_derivs: int = 0, periodic: bool = F
     """
     p = _check_degree(degree)
     nd = _check_n_derivs(n_derivs)
-    U = _as_knots(knots, p)
-    return _basis_functions(U, _as_params(u), p, nd, bool(periodic))
+    U, n = _pad_knots(_as_knots(knots, p), p)
+    return _basis_functions(U, n, _as_params(u), p, nd, bool(periodic))
 
 
-def _columns(span: jax.Array, p: int, n: int, periodic: bool) -> jax.Array:
+def _columns(span: jax.Array, p: int, n, periodic: bool) -> jax.Array:
     """Global column of each local function: shape ``span.shape + (p + 1,)``."""
     cols = span[..., None] - p + jnp.arange(p + 1, dtype=jnp.int32)
     if periodic:
@@ -246,10 +276,11 @@ def _columns(span: jax.Array, p: int, n: int, periodic: bool) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
-def _design_matrix_dense(U, u, p: int, nd: int, periodic: bool):
-    n = U.shape[0] - p - 1
-    n_cols = n - p if periodic else n
-    span, vals = _basis_functions(U, u.reshape(-1), p, nd, periodic)
+def _design_matrix_dense(U, n, u, p: int, nd: int, periodic: bool):
+    """Width of the padded knot vector's ``n``; the caller slices the true columns."""
+    n_pad = U.shape[0] - p - 1
+    n_cols = n_pad - p if periodic else n_pad
+    span, vals = _basis_functions(U, n, u.reshape(-1), p, nd, periodic)
     m = span.shape[0]
     cols = _columns(span, p, n, periodic)  # (M, p+1)
     rows = jnp.broadcast_to(jnp.arange(m)[:, None], cols.shape)
@@ -281,15 +312,15 @@ def design_matrix(knots, degree: int, u, n_derivs: int = 0, periodic: bool = Fal
     p = _check_degree(degree)
     nd = _check_n_derivs(n_derivs)
     U = _as_knots(knots, p)
-    _n_functions(U, p, periodic)
-    out = _design_matrix_dense(U, _as_params(u), p, nd, bool(periodic))
+    n_f = _n_functions(U, p, periodic)
+    Up, n = _pad_knots(U, p)
+    out = _design_matrix_dense(Up, n, _as_params(u), p, nd, bool(periodic))[..., :n_f]
     return out[0] if nd == 0 else out
 
 
 @functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
-def _design_matrix_coo(U, u, p: int, nd: int, periodic: bool):
-    n = U.shape[0] - p - 1
-    span, vals = _basis_functions(U, u.reshape(-1), p, nd, periodic)
+def _design_matrix_coo(U, n, u, p: int, nd: int, periodic: bool):
+    span, vals = _basis_functions(U, n, u.reshape(-1), p, nd, periodic)
     m = span.shape[0]
     cols = _columns(span, p, n, periodic).reshape(-1)
     rows = jnp.repeat(jnp.arange(m, dtype=jnp.int32), p + 1)
@@ -318,7 +349,7 @@ def design_matrix_sparse(knots, degree: int, u, n_derivs: int = 0, periodic: boo
     nd = _check_n_derivs(n_derivs)
     U = _as_knots(knots, p)
     n_f = _n_functions(U, p, periodic)
-    rows, cols, data = _design_matrix_coo(U, _as_params(u), p, nd, bool(periodic))
+    rows, cols, data = _design_matrix_coo(*_pad_knots(U, p), _as_params(u), p, nd, bool(periodic))
     if format == "coo":
         return rows, cols, (data[0] if nd == 0 else data)
     if format == "bcoo":
@@ -351,3 +382,204 @@ def design_matrix_csr(knots, degree: int, u, derivative: int = 0, periodic: bool
     out = sps.csr_array((data, cols, indptr), shape=(m, n_f))
     out.sum_duplicates()
     return out
+
+
+# --- fast path: the basis as per-span polynomials ------------------------------------------
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+class SpanLookup(eqx.Module):
+    """O(1) span lookup for *fixed* breakpoints (a bucketed table plus a few comparisons).
+
+    The domain ``[b_0, b_ns]`` is cut into ``K`` equal bins; ``table[c]`` is a lower bound of
+    the span of every point in bin ``c`` (the span of a point half a bin to its left, which
+    absorbs rounding in the bin computation), and ``n_steps`` comparisons
+    ``s += (u >= b[s + 1])`` finish the search exactly. ``K`` (a power of two, at most
+    ``2**15``) is doubled until one step suffices; strongly graded knots simply take more
+    steps, so the result is always exact. Replaces a binary search (``log2(ns)`` dependent
+    gathers) by 1 + ``n_steps`` gathers, which is what makes :class:`PiecewiseBasis` fast.
+
+    Attributes:
+        breaks: distinct breakpoints ``b_0 < ... < b_ns`` of the domain, shape ``(ns + 1,)``.
+        table: int32, shape ``(K,)``.
+        lo, scale: ``b_0`` and ``K / (b_ns - b_0)`` (0-d arrays).
+        n_steps: static number of correction comparisons.
+
+    Spans are right-continuous (``u = b_k`` -> span ``k``) except at the right end ``b_ns``,
+    which belongs to the last span; points outside the domain get the end spans, as in
+    :func:`find_span`.
+    """
+
+    breaks: jax.Array
+    table: jax.Array
+    lo: jax.Array
+    scale: jax.Array
+    n_steps: int = eqx.field(static=True)
+
+    def __init__(self, breaks):
+        b = np.asarray(breaks, dtype=np.float64)
+        if b.ndim != 1 or b.size < 2 or not np.all(np.diff(b) > 0) or not np.all(np.isfinite(b)):
+            raise InputError("breakpoints must be a finite, strictly increasing 1-d array of >= 2 values")
+        ns = b.size - 1
+        lo, hi = b[0], b[-1]
+        K = max(8, 1 << (2 * ns - 1).bit_length())
+        while True:
+            scale = K / (hi - lo)
+            c = np.arange(K, dtype=np.float64)
+            s_lo = np.clip(np.searchsorted(b, lo + (c - 0.5) / scale, side="right") - 1, 0, ns - 1)
+            s_hi = np.clip(np.searchsorted(b, lo + (c + 1.5) / scale, side="right") - 1, 0, ns - 1)
+            steps = int(np.max(s_hi - s_lo))
+            if steps <= 1 or K >= 2**15:
+                break
+            K *= 2
+        self.breaks = jnp.asarray(b)
+        self.table = jnp.asarray(s_lo.astype(np.int32))
+        self.lo = jnp.asarray(lo)
+        self.scale = jnp.asarray(scale)
+        self.n_steps = steps
+
+    @property
+    def n_spans(self) -> int:
+        return int(self.breaks.shape[0]) - 1
+
+    def __call__(self, u: jax.Array) -> jax.Array:
+        """Span index in ``0 .. ns - 1`` of each parameter (int32, shape of ``u``)."""
+        ns = self.breaks.shape[0] - 1
+        K = self.table.shape[0]
+        c = jnp.clip(jnp.floor((u - self.lo) * self.scale), 0, K - 1).astype(jnp.int32)
+        s = self.table[c]
+        for _ in range(self.n_steps):
+            s = jnp.minimum(s + (u >= self.breaks[s + 1]).astype(jnp.int32), ns - 1)
+        return s
+
+
+@functools.partial(jax.jit, static_argnames=("p",))
+def _taylor_table(U, n, spans, centres, p: int):
+    """Taylor coefficients ``N^{(k)}_{span-p+j}(c) / k!`` at each span's centre ``c``:
+    shape ``(len(spans), p + 1, p + 1)`` indexed ``[s, k, j]`` (A2.3 at the centres)."""
+    del n
+    ders = _basis_flat(U, p, centres, spans, p)
+    fact = [float(np.prod(np.arange(1, k + 1))) for k in range(p + 1)]
+    return jnp.stack([jnp.stack(ders[k], -1) / fact[k] for k in range(p + 1)], axis=1)
+
+
+class PiecewiseBasis(eqx.Module):
+    """The ``p + 1`` non-zero B-splines of each span as polynomials (fast evaluation path).
+
+    Built once from a *concrete* knot vector: on each non-empty span ``[b_s, b_{s+1})`` with
+    centre ``c_s`` the local functions are ``N_{f_s + j}(u) = sum_k C[s, k, j] (u - c_s)^k``,
+    ``C[s, k, j] = N^{(k)}_{f_s + j}(c_s) / k!`` computed by P&T A2.3 (exact to round-off; the
+    Taylor expansion of a degree-``p`` polynomial is exact, and expanding about the centre keeps
+    ``|t| <= h / 2`` so the power form is well conditioned). This is the power-basis
+    counterpart of Bezier extraction (Borden et al. 2011). Evaluation is then one span lookup
+    (:class:`SpanLookup`), one gather of a coefficient row and Horner's rule, instead of the
+    ``p (p + 1)`` divisions and knot gathers of Cox-de Boor.
+
+    Differentiable with respect to the parameters (and, through :meth:`polynomial`, the
+    control points and weights), *not* with respect to the knots: use
+    :func:`basis_functions` for knot derivatives.
+
+    Attributes:
+        lookup: span lookup over the distinct breakpoints of the domain.
+        centres: span centres, shape ``(ns,)``.
+        coeffs: shape ``(ns, (p + 1) * (p + 1))``, ``coeffs[s, k * (p + 1) + j] = C[s, k, j]``.
+        first: int32, shape ``(ns,)``: global index ``f_s = span - p`` of local function 0
+            (into the full, wrapped list of ``n`` functions).
+        degree, n_functions (``n``), periodic: static.
+    """
+
+    lookup: SpanLookup
+    centres: jax.Array
+    coeffs: jax.Array
+    first: jax.Array
+    degree: int = eqx.field(static=True)
+    n_functions: int = eqx.field(static=True)
+    periodic: bool = eqx.field(static=True)
+
+    def __init__(self, knots, degree: int, periodic: bool = False):
+        p = _check_degree(degree)
+        if _is_traced(knots):
+            raise InputError(
+                "PiecewiseBasis needs concrete knots (build it outside jax.jit / grad with "
+                "respect to knots); use basis_functions for traced knot vectors"
+            )
+        U = np.asarray(_as_knots(knots, p))
+        n = U.size - p - 1
+        if periodic and n - p < 1:
+            raise ShapeError(f"a periodic knot vector of degree {p} needs more than {p} functions")
+        breaks = np.unique(U[p : n + 1])
+        spans = (np.searchsorted(U, breaks[:-1], side="right") - 1).astype(np.int32)
+        centres = 0.5 * (breaks[:-1] + breaks[1:])
+        ns = spans.size
+        nb = _bucket(ns)  # pad the span list too: one compilation per (p, knot bucket, span bucket)
+        sp = np.concatenate([spans, np.full(nb - ns, spans[-1], np.int32)])
+        ce = np.concatenate([centres, np.full(nb - ns, centres[-1])])
+        Up, nj = _pad_knots(jnp.asarray(U), p)
+        table = _taylor_table(Up, nj, jnp.asarray(sp), jnp.asarray(ce), p)[:ns]
+        self.lookup = SpanLookup(breaks)
+        self.centres = jnp.asarray(centres)
+        self.coeffs = table.reshape(ns, (p + 1) * (p + 1))
+        self.first = jnp.asarray(spans - p)
+        self.degree = p
+        self.n_functions = n
+        self.periodic = bool(periodic)
+
+    def _locate(self, u: jax.Array):
+        """Wrap (periodic), find spans and local offsets ``t = u - c_s``; flat ``(M,)``."""
+        if self.periodic:
+            lo = self.lookup.breaks[0]
+            u = lo + jnp.mod(u - lo, self.lookup.breaks[-1] - lo)
+        s = self.lookup(u)
+        return s, u - self.centres[s]
+
+    def local(self, u, n_derivs: int = 0):
+        """``(first, values)``: ``first`` int32 of shape ``S`` (global index of local function
+        0, i.e. ``span - p``) and ``values`` of shape ``S + (k + 1, p + 1)`` exactly as
+        :func:`basis_functions` returns them."""
+        nd = _check_n_derivs(n_derivs)
+        u = _as_params(u)
+        s, t = self._locate(u.reshape(-1))
+        vals = horner(self.coeffs[s].reshape(-1, self.degree + 1, self.degree + 1), t, nd)
+        return self.first[s].reshape(u.shape), vals.reshape(u.shape + (nd + 1, self.degree + 1))
+
+    def sparse(self, u, n_derivs: int = 0):
+        """``(rows, cols, data)`` exactly as :func:`design_matrix_sparse` with ``format="coo"``
+        (periodic columns folded onto the ``n - p`` distinct functions)."""
+        nd = _check_n_derivs(n_derivs)
+        p = self.degree
+        first, vals = self.local(jnp.ravel(_as_params(u)), nd)
+        m = first.shape[0]
+        cols = first[:, None] + jnp.arange(p + 1, dtype=jnp.int32)
+        if self.periodic:
+            cols = jnp.mod(cols, self.n_functions - p)
+        rows = jnp.repeat(jnp.arange(m, dtype=jnp.int32), p + 1)
+        data = jnp.moveaxis(vals, 1, 0).reshape(nd + 1, m * (p + 1))
+        return rows, cols.reshape(-1), (data[0] if nd == 0 else data)
+
+
+def horner(coeffs: jax.Array, t: jax.Array, n_derivs: int = 0) -> jax.Array:
+    """Evaluate power-form polynomials and their derivatives with Horner's rule.
+
+    Args:
+        coeffs: shape ``(M, p + 1, F)``: ``sum_k coeffs[m, k, f] t_m^k`` for each ``m, f``.
+        t: shape ``(M,)``.
+        n_derivs: highest derivative ``k`` (static).
+
+    Returns:
+        shape ``(M, k + 1, F)``: ``[m, d, f]`` is the ``d``-th derivative with respect to ``t``.
+    """
+    p = coeffs.shape[1] - 1
+    tt = t[:, None]
+    out = []
+    for d in range(n_derivs + 1):
+        if d > p:
+            out.append(jnp.zeros_like(coeffs[:, 0]))
+            continue
+        # d-th derivative: sum_{k >= d} k!/(k-d)! c_k t^{k-d}
+        fac = lambda k: float(np.prod(np.arange(k - d + 1, k + 1)))  # noqa: E731
+        r = coeffs[:, p] * fac(p)
+        for k in range(p - 1, d - 1, -1):
+            r = r * tt + coeffs[:, k] * fac(k)
+        out.append(r)
+    return jnp.stack(out, axis=1)

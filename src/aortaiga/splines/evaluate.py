@@ -1,0 +1,326 @@
+"""Points and partial derivatives of B-spline / NURBS curves, surfaces and volumes.
+
+All functions are JAX (float64) and work under ``jax.jit``, ``jax.vmap``, ``jax.grad`` and
+``jax.jacfwd`` with respect to the control points, the weights, the parameters and the knot
+values (the latter wherever no parameter crosses a knot, since the span index is piecewise
+constant). Units are those of the control points (mm, LPS for anatomy).
+
+Parameters: one array per parametric direction, broadcast to a common shape ``S``. Outside the
+domain ``[U[p], U[n]]`` an open direction extrapolates its end polynomial pieces; a periodic
+direction wraps the parameter mod the period (so it evaluates the closed, ``C^{p-k}`` geometry
+everywhere; see :mod:`aortaiga.splines.basis`).
+
+Rational splines are evaluated in homogeneous coordinates ``(w P, w)`` and their derivatives
+follow from the Leibniz rule ``A^(a) = sum_{b <= a} C(a, b) w^(b) C^(a-b)`` solved for
+``C^(a)`` (multi-indices ``a, b``; P&T A4.2 for curves, A4.4 for surfaces; the same formula
+for volumes).
+
+Curves with concrete knots take a fast path (:class:`PiecewisePolynomial`: per-span Taylor
+coefficients of the curve, a table-driven span lookup and Horner's rule); everything else
+(traced knots, surfaces, volumes) uses P&T A2.2/A2.3 basis functions.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._config import require_x64
+from ..errors import InputError, ShapeError
+from .basis import (
+    PiecewiseBasis,
+    _as_params,
+    _check_n_derivs,
+    basis_functions,
+    design_matrix,
+    horner,
+)
+from .spline import NURBS
+
+__all__ = [
+    "evaluate",
+    "evaluate_grid",
+    "derivatives",
+    "normals",
+    "PiecewisePolynomial",
+    "curve_evaluator",
+]
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _check_spline(spline) -> NURBS:
+    if not isinstance(spline, NURBS):
+        raise InputError(f"expected an aortaiga.splines.NURBS, got {type(spline).__name__}")
+    require_x64()
+    return spline
+
+
+def _broadcast_params(spline: NURBS, params) -> tuple[tuple[jax.Array, ...], tuple[int, ...]]:
+    d = spline.pdim
+    if len(params) != d:
+        raise ShapeError(
+            f"a {spline.kind} takes {d} parameter array(s) (one per direction), got {len(params)}"
+        )
+    arrs = [_as_params(x) for x in params]
+    try:
+        shape = tuple(np.broadcast_shapes(*[a.shape for a in arrs]))
+    except ValueError:
+        raise ShapeError(
+            f"parameter arrays of shapes {[tuple(a.shape) for a in arrs]} do not broadcast"
+        ) from None
+    return tuple(jnp.broadcast_to(a, shape).reshape(-1) for a in arrs), shape
+
+
+def _net(spline: NURBS) -> jax.Array:
+    """Control net used in the sums: homogeneous ``(w P, w)`` if rational, else ``P``."""
+    return spline.homogeneous if spline.rational else spline.control_points
+
+
+# --- fast curve path -----------------------------------------------------------------------
+class PiecewisePolynomial(eqx.Module):
+    """A curve as per-span polynomials (the fast evaluation path for fixed knots).
+
+    On span ``s`` (centre ``c_s``) the curve -- homogeneous ``(w x, w)`` if rational -- is
+    ``sum_k coeffs[s, k] (u - c_s)^k``. Evaluation costs one span lookup, one gather of a
+    ``(p + 1) F`` row and ``p`` multiply-adds per coordinate. Differentiable with respect to
+    the parameters and (through :func:`curve_evaluator`) the control points and weights.
+
+    Attributes:
+        basis: the :class:`~aortaiga.splines.basis.PiecewiseBasis` (spans, centres, lookup).
+        coeffs: shape ``(ns, (p + 1) * F)``, row layout ``k * F + f``; ``F = dim`` or
+            ``dim + 1`` (rational, the weight last).
+        rational: static.
+    """
+
+    basis: PiecewiseBasis
+    coeffs: jax.Array
+    rational: bool = eqx.field(static=True)
+
+    @property
+    def degree(self) -> int:
+        return self.basis.degree
+
+    @property
+    def dim(self) -> int:
+        f = self.coeffs.shape[1] // (self.degree + 1)
+        return f - 1 if self.rational else f
+
+    def _homogeneous(self, u: jax.Array, nd: int) -> jax.Array:
+        s, t = self.basis._locate(u)
+        p = self.degree
+        rows = self.coeffs[s].reshape(u.shape[0], p + 1, -1)
+        return horner(rows, t, nd)  # (M, nd + 1, F)
+
+    def __call__(self, u) -> jax.Array:
+        """Points, shape ``u.shape + (dim,)``."""
+        u = _as_params(u)
+        a = self._homogeneous(u.reshape(-1), 0)[:, 0]
+        if self.rational:
+            a = a[:, :-1] / a[:, -1:]
+        return a.reshape(u.shape + (self.dim,))
+
+    def derivatives(self, u, order: int = 1) -> jax.Array:
+        """``C^{(k)}(u)`` for ``k = 0 .. order``: shape ``u.shape + (order + 1, dim)``."""
+        nd = _check_n_derivs(order)
+        u = _as_params(u)
+        a = self._homogeneous(u.reshape(-1), nd)
+        out = _rational_from_homogeneous(a, (nd,)) if self.rational else a
+        return out.reshape(u.shape + (nd + 1, self.dim))
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_basis(knot_bytes: bytes, degree: int, periodic: bool) -> PiecewiseBasis:
+    return PiecewiseBasis(np.frombuffer(knot_bytes, dtype=np.float64), degree, periodic)
+
+
+def _piecewise_basis(knots, degree: int, periodic: bool) -> PiecewiseBasis:
+    u = np.ascontiguousarray(np.asarray(knots, dtype=np.float64))
+    return _cached_basis(u.tobytes(), int(degree), bool(periodic))
+
+
+def curve_evaluator(spline: NURBS) -> PiecewisePolynomial:
+    """The fast evaluator of a curve: a :class:`PiecewisePolynomial`.
+
+    The knots must be concrete (the span structure is computed on the host; the result is
+    cached per knot vector); the control points and weights may be traced, so
+    ``jax.grad(lambda P: curve_evaluator(c.replace(control_points=P))(u).sum())`` works.
+    Build it once and call it many times (``jax.jit(curve_evaluator(c).__call__)`` or pass it
+    as a pytree argument) for the best speed.
+    """
+    spline = _check_spline(spline)
+    if spline.pdim != 1:
+        raise ShapeError(f"curve_evaluator takes a curve, got a {spline.kind}")
+    if _is_traced(spline.knots[0]):
+        raise InputError(
+            "curve_evaluator needs concrete knots; build it outside jax.jit, or use "
+            "evaluate/derivatives (which handle traced knots)"
+        )
+    pb = _piecewise_basis(spline.knots[0], spline.degrees[0], spline.periodic[0])
+    p = pb.degree
+    net = _net(spline)  # (n, F)
+    idx = pb.first[:, None] + jnp.arange(p + 1)  # (ns, p + 1)
+    local = net[idx]  # (ns, p + 1, F)
+    c = pb.coeffs.reshape(-1, p + 1, p + 1)  # [s, k, j]
+    coeffs = jnp.einsum("skj,sjf->skf", c, local)
+    return PiecewisePolynomial(pb, coeffs.reshape(coeffs.shape[0], -1), spline.rational)
+
+
+# --- general path --------------------------------------------------------------------------
+def _homogeneous_derivatives(spline: NURBS, params: tuple[jax.Array, ...], nd: int) -> jax.Array:
+    """``A[m, a_1, ..., a_d, f] = d^{|a|}/du^a`` of the (homogeneous) net sum, ``a_i <= nd``."""
+    d = spline.pdim
+    idx, vals = [], []
+    for U, p, per, u in zip(spline.knots, spline.degrees, spline.periodic, params):
+        span, v = basis_functions(U, p, u, n_derivs=nd, periodic=per)  # (M,), (M, nd+1, p+1)
+        idx.append(span[:, None] - p + jnp.arange(p + 1))
+        vals.append(v)
+    net = _net(spline)
+    if d == 1:
+        local = net[idx[0]]  # (M, p+1, F)
+        return jnp.einsum("maj,mjf->maf", vals[0], local)
+    if d == 2:
+        local = net[idx[0][:, :, None], idx[1][:, None, :]]  # (M, p+1, q+1, F)
+        return jnp.einsum("maj,mbl,mjlf->mabf", vals[0], vals[1], local)
+    local = net[idx[0][:, :, None, None], idx[1][:, None, :, None], idx[2][:, None, None, :]]
+    return jnp.einsum("maj,mbl,mcr,mjlrf->mabcf", vals[0], vals[1], vals[2], local)
+
+
+def _rational_from_homogeneous(a: jax.Array, orders: tuple[int, ...]) -> jax.Array:
+    """Derivatives of ``x = A / w`` from those of ``(A, w)`` (last axis), any parametric
+    dimension: ``x^(a) = (A^(a) - sum_{0 < b <= a} C(a, b) w^(b) x^(a-b)) / w`` (P&T A4.2,
+    A4.4 generalized to multi-indices). ``a`` has shape ``(M, o_1+1, ..., o_d+1, F)``."""
+    A, w = a[..., :-1], a[..., -1]
+    ranges = [range(o + 1) for o in orders]
+    x: dict[tuple[int, ...], jax.Array] = {}
+    w0 = w[(slice(None),) + (0,) * len(orders)][:, None]
+    for alpha in itertools.product(*ranges):
+        acc = A[(slice(None),) + alpha]
+        for beta in itertools.product(*[range(ai + 1) for ai in alpha]):
+            if not any(beta):
+                continue
+            coef = math.prod(math.comb(ai, bi) for ai, bi in zip(alpha, beta))
+            rest = tuple(ai - bi for ai, bi in zip(alpha, beta))
+            acc = acc - coef * w[(slice(None),) + beta][:, None] * x[rest]
+        x[alpha] = acc / w0
+    out = jnp.stack([x[al] for al in itertools.product(*ranges)], axis=1)
+    return out.reshape((a.shape[0],) + tuple(o + 1 for o in orders) + (A.shape[-1],))
+
+
+def _use_fast_path(spline: NURBS) -> bool:
+    return spline.pdim == 1 and not _is_traced(spline.knots[0])
+
+
+def evaluate(spline: NURBS, *params) -> jax.Array:
+    """Points of a curve, surface or volume.
+
+    Args:
+        spline: a :class:`~aortaiga.splines.NURBS`.
+        *params: one parameter array per direction (``u``; ``u, v``; ``u, v, w``), broadcast
+            to a common shape ``S``.
+
+    Returns:
+        float64, shape ``S + (dim,)``, in the units of the control points.
+
+    Raises:
+        ShapeError: wrong number of parameter arrays, or shapes that do not broadcast.
+    """
+    spline = _check_spline(spline)
+    flat, shape = _broadcast_params(spline, params)
+    if _use_fast_path(spline):
+        return curve_evaluator(spline)(flat[0]).reshape(shape + (spline.dim,))
+    a = _homogeneous_derivatives(spline, flat, 0)
+    a = a.reshape(a.shape[0], a.shape[-1])
+    if spline.rational:
+        a = a[:, :-1] / a[:, -1:]
+    return a.reshape(shape + (spline.dim,))
+
+
+def derivatives(spline: NURBS, *params, order: int = 1) -> jax.Array:
+    """All partial derivatives up to ``order`` in each direction.
+
+    Args:
+        spline: curve, surface or volume (rational or not).
+        *params: as :func:`evaluate` (common shape ``S``).
+        order: ``k``, the highest derivative order *per direction* (static).
+
+    Returns:
+        float64 array ``D`` with
+        * curve: shape ``S + (k + 1, dim)``, ``D[..., a, :] = d^a C / du^a``;
+        * surface: shape ``S + (k + 1, k + 1, dim)``,
+          ``D[..., a, b, :] = d^{a+b} S / (du^a dv^b)``;
+        * volume: shape ``S + (k + 1, k + 1, k + 1, dim)``,
+          ``D[..., a, b, c, :] = d^{a+b+c} V / (du^a dv^b dw^c)``.
+        ``D[..., 0, ..., 0, :]`` is the point. All mixed derivatives with each ``a_i <= k`` are
+        included (so also those of total order ``> k``); derivatives above the degree in a
+        direction are zero for B-splines (not for NURBS).
+    """
+    spline = _check_spline(spline)
+    nd = _check_n_derivs(order)
+    flat, shape = _broadcast_params(spline, params)
+    d = spline.pdim
+    if _use_fast_path(spline):
+        out = curve_evaluator(spline).derivatives(flat[0], nd)
+    else:
+        a = _homogeneous_derivatives(spline, flat, nd)
+        out = _rational_from_homogeneous(a, (nd,) * d) if spline.rational else a
+    return out.reshape(shape + (nd + 1,) * d + (spline.dim,))
+
+
+def normals(surface: NURBS, u, v) -> jax.Array:
+    """Unit normals ``S_u x S_v / |S_u x S_v|`` of a surface in 3-D, shape ``S + (3,)``.
+
+    The orientation follows the parametrization (right-hand rule in ``u, v``). At degenerate
+    points (``S_u x S_v = 0``, e.g. a collapsed edge) the result is NaN.
+    """
+    surface = _check_spline(surface)
+    if surface.pdim != 2 or surface.dim != 3:
+        raise ShapeError(
+            f"normals need a surface in 3-D, got a {surface.kind} with dim = {surface.dim}"
+        )
+    D = derivatives(surface, u, v, order=1)
+    n = jnp.cross(D[..., 1, 0, :], D[..., 0, 1, :])
+    return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def evaluate_grid(spline: NURBS, *axes) -> jax.Array:
+    """Points on the tensor grid of 1-d parameter arrays.
+
+    Args:
+        spline: curve, surface or volume.
+        *axes: one 1-d array per direction, of lengths ``m_1, ..., m_d``.
+
+    Returns:
+        shape ``(m_1, ..., m_d, dim)``: ``out[i, j, ...] = spline(axes[0][i], axes[1][j], ...)``.
+        Cheaper than :func:`evaluate` on a meshgrid: each direction's basis is computed once
+        and contracted with the net (dense collocation matrices, so meant for grids of up to
+        a few thousand points per axis).
+    """
+    spline = _check_spline(spline)
+    d = spline.pdim
+    if len(axes) != d:
+        raise ShapeError(f"a {spline.kind} takes {d} parameter axes, got {len(axes)}")
+    mats = []
+    for U, p, per, ax in zip(spline.knots, spline.degrees, spline.periodic, axes):
+        ax = _as_params(ax)
+        if ax.ndim != 1:
+            raise ShapeError(f"grid axes must be 1-d arrays, got shape {tuple(ax.shape)}")
+        if per:  # wrapped parameters against the full (wrapped) net
+            n = U.shape[0] - p - 1
+            ax = U[p] + jnp.mod(ax - U[p], U[n] - U[p])
+        mats.append(design_matrix(U, p, ax))
+    net = _net(spline)
+    letters = "ijk"[:d]
+    spec = ",".join(f"{o}{c}" for o, c in zip("abc", letters)) + f",{letters}f->{'abc'[:d]}f"
+    a = jnp.einsum(spec, *mats, net)
+    if spline.rational:
+        a = a[..., :-1] / a[..., -1:]
+    return a
