@@ -202,17 +202,30 @@ class _Section:
     occupancy: float = 0.0
 
 
-def _polar_profile(mask: np.ndarray, vals: np.ndarray, level: float, centre_rc, step_mm: float) -> np.ndarray:
-    """Radius (mm) of the section along ``_N_ANGLES`` rays from ``centre_rc``: where the
-    intensity first falls below ``level`` (linear interpolation between ray samples: sub-pixel),
-    but no farther than half a pixel past the section mask's edge (the mask excludes what the
-    watershed/opening cut away: touching vessels, branch stubs)."""
+def _rays(centre_rc, shape, ds=0.25):
     theta = np.arange(_N_ANGLES) * (2 * np.pi / _N_ANGLES)
-    rmax = 0.5 * max(mask.shape)
-    ds = 0.25
-    s = np.arange(0.0, rmax, ds)
+    s = np.arange(0.0, 0.5 * max(shape), ds)
     rr = centre_rc[0] + s[None, :] * np.cos(theta)[:, None]
     cc = centre_rc[1] + s[None, :] * np.sin(theta)[:, None]
+    return s, rr, cc
+
+
+def _polar_profile(mask, vals, lumen, background, centre_rc, step_mm):
+    """Radius (mm) of the section along ``_N_ANGLES`` rays from ``centre_rc``, and the local
+    background along each ray.
+
+    The background ``b(theta)`` is the median intensity 2-4 pixels beyond the mask's edge on the
+    ray (lung on one side, soft tissue on another: one global value would shift the wall); the
+    radius is where the intensity first falls below ``(lumen + b(theta)) / 2`` (linear
+    interpolation between ray samples: sub-pixel), but no farther than half a pixel past the
+    mask's edge (the mask excludes what the watershed/opening cut away: touching vessels,
+    branch stubs).
+
+    Returns:
+        ``(radius_mm (A,), background (A,))``.
+    """
+    ds = 0.25
+    s, rr, cc = _rays(centre_rc, mask.shape, ds)
     ri = np.clip(np.rint(rr).astype(int), 0, mask.shape[0] - 1)
     ci = np.clip(np.rint(cc).astype(int), 0, mask.shape[1] - 1)
     inside = mask[ri, ci]
@@ -220,21 +233,28 @@ def _polar_profile(mask: np.ndarray, vals: np.ndarray, level: float, centre_rc, 
     first_out[inside.all(axis=1)] = len(s) - 1
     r_mask = s[np.maximum(first_out - 1, 0)] + 0.5
     prof = ndimage.map_coordinates(vals, [rr.ravel(), cc.ravel()], order=1, mode="nearest").reshape(rr.shape)
-    below = prof < level
+    rows = np.arange(_N_ANGLES)
+    k_edge = np.minimum(first_out, len(s) - 1)
+    bwin = k_edge[:, None] + np.arange(int(2 / ds), int(4 / ds) + 1)[None, :]
+    b = np.median(prof[rows[:, None], np.minimum(bwin, len(s) - 1)], axis=1)
+    b = np.minimum(b, background)  # brighter neighbours (a touching vessel) are not background
+    b_ok = np.where(np.isfinite(b), b, background)
+    level = 0.5 * (lumen + b_ok)
+    below = prof < level[:, None]
     k = np.argmax(below, axis=1)
-    has = below[np.arange(_N_ANGLES), k] & (k > 0)
+    has = below[rows, k] & (k > 0)
     k1 = np.maximum(k - 1, 0)
-    v0, v1 = prof[np.arange(_N_ANGLES), k1], prof[np.arange(_N_ANGLES), k]
+    v0, v1 = prof[rows, k1], prof[rows, k]
     frac = np.clip((v0 - level) / np.maximum(v0 - v1, 1e-12), 0.0, 1.0)
     r_int = np.where(has, s[k1] + frac * ds, r_mask)
     r = np.minimum(r_int, r_mask)
     # Shape prior: a vessel section is a smooth near-ellipse, so narrow outward bumps (a branch
     # ostium, a partial-volume contact) are clipped to a circular running median over ~100
-    # degrees plus half a pixel. An ellipse of axis ratio 1.3 loses < 0.05 r at its tips.
+    # degrees plus a quarter pixel. An ellipse of axis ratio 1.3 loses < 0.05 r at its tips.
     win = _N_ANGLES // 4 + 1
     wrapped = np.concatenate([r[-(win // 2) :], r, r[: win // 2]])
     med = ndimage.median_filter(wrapped, size=win, mode="nearest")[win // 2 : win // 2 + _N_ANGLES]
-    return np.minimum(r, med + 0.25) * step_mm
+    return np.minimum(r, med + 0.25) * step_mm, b_ok
 
 
 def _open_by_disc(inside: np.ndarray, radius_px: float) -> np.ndarray:
@@ -308,12 +328,20 @@ def _segment_plane(vals, outside, lo, hi, r_ref_mm, step_mm, centre_rc=None) -> 
     d_out = ndimage.distance_transform_edt(~comp)
     ring = (d_out > max(2.0, 0.15 * r_eq0)) & (d_cen0 <= 1.6 * r_eq0 + 3) & ~outside
     sec.background = float(np.median(vals[ring])) if ring.sum() > 8 else float(lo)
-    contrast = max(sec.lumen - sec.background, 1e-12)
-    # Rim: the darker half of the partial-volume transition; bright pixels outside the section
-    # (branch stubs and bridges cut by the opening, other vessels) are left out.
-    region = comp | ((d_out <= 2.0) & ~inside & ~outside)
-    # Not clipped: clipping noise at 0 and 1 would bias the sums.
-    f = (vals - sec.background) / contrast * region
+    # Sub-pixel geometry: partial-volume fraction f = (I - b) / (lumen - b) with the background
+    # b(theta) of the pixel's direction, over the section and the darker half of the transition
+    # around it (bright pixels outside the section -- stubs, other vessels, CT bone -- left out).
+    # The clipped radius profile r(theta) also bounds the region: what survived the opening at a
+    # branch ostium does not pull the centroid.
+    r_theta, b_theta = _polar_profile(comp, vals, sec.lumen, sec.background, c_px, step_mm)
+    th = np.mod(np.arctan2(xx - c_px[1], yy - c_px[0]), 2 * np.pi) * (_N_ANGLES / (2 * np.pi))
+    k_pix = np.floor(th).astype(int) % _N_ANGLES
+    b_pix = b_theta[k_pix]
+    within = d_cen0 <= r_theta[k_pix] / step_mm + 2.0
+    region = (comp | ((d_out <= 2.0) & (vals < 0.5 * (sec.lumen + b_pix)) & ~outside)) & within
+    # Not clipped above (noise would bias the sums); clipped at 0 outside the section only.
+    f = (vals - b_pix) / np.maximum(sec.lumen - b_pix, 1e-12)
+    f = np.where(comp, f, np.clip(f, 0.0, None)) * region
     mass = float(f.sum())
     cr = float((f * yy).sum() / mass)
     cc = float((f * xx).sum() / mass)
@@ -325,7 +353,7 @@ def _segment_plane(vals, outside, lo, hi, r_ref_mm, step_mm, centre_rc=None) -> 
     sec.area = mass * step_mm**2
     sec.d_min, sec.d_max = (float(v) for v in 4.0 * np.sqrt(np.maximum(ev, 0.0)))
     sec.occupancy = occupancy
-    sec.profile = _polar_profile(comp, vals, 0.5 * (sec.lumen + sec.background), sec.centroid, step_mm)
+    sec.profile, _ = _polar_profile(comp, vals, sec.lumen, sec.background, sec.centroid, step_mm)
     if outside.any() and (d_out[outside].min() <= 1.5):
         sec.ok, sec.reason = False, "field end"
     return sec
@@ -344,40 +372,51 @@ class _Plane:
 def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float):
     """Lumen/background levels and radius from the axial slice through the seed.
 
-    The threshold is local: Otsu's on a window of radius ``2 * max_radius_mm`` around the seed,
-    then refined to the midpoint between the lumen and the background around it."""
-    from skimage.filters import threshold_otsu
-
+    Everything is local to the seed (no global threshold: in CT bone is brighter than blood):
+    the lumen intensity ``L`` and the noise ``s`` are the median and MAD of the seed's
+    neighbourhood; the region of intensities within ``L +- 4 s`` connected to the seed gives a
+    first radius; the background is the median of the ring around it; the level is then refined
+    to the midpoint between lumen and background by segmenting the section (3 rounds)."""
     t = np.array([0.0, 0.0, 1.0])
     vals, outside, u, w, n = sampler.plane(seed_lps, t, np.array([0.0, 1.0, 0.0]), 2.0 * max_radius_mm)
     good = vals[~outside]
     if good.size < 16 or float(good.max()) == float(good.min()):
         raise SeedError("the region around the seed is empty or uniform; put the seed inside the bright aorta")
-    level = float(threshold_otsu(good))
-    seed_val = float(vals[n, n])
-    if seed_val < level:
+    yy, xx = np.ogrid[: vals.shape[0], : vals.shape[1]]
+    dist_c = np.sqrt((yy - n) ** 2 + (xx - n) ** 2)
+    nb = vals[(dist_c <= max(2.0, 2.0 / sampler.step)) & ~outside]
+    lum = float(np.median(nb))
+    noise = 1.4826 * float(np.median(np.abs(nb - lum)))
+    tol = max(4.0 * noise, 0.02 * float(good.max() - good.min()))
+    band = (np.abs(vals - lum) <= tol) & ~outside
+    lab, _ = ndimage.label(band)
+    if lab[n, n] == 0:
+        raise SeedError("the seed lies on an edge, not inside a homogeneous region; move it into the aorta")
+    region = lab == lab[n, n]
+    r = float(np.sqrt(region.sum() / np.pi)) * sampler.step
+    if r > max_radius_mm or region[0].any() or region[-1].any() or region[:, 0].any() or region[:, -1].any():
         raise SeedError(
-            f"the seed is not in a bright region (intensity {seed_val:.4g} below the local threshold "
-            f"{level:.4g}): put it inside the contrast-filled descending aorta"
+            "the homogeneous region around the seed is wider than an aorta "
+            f"(max_radius_mm={max_radius_mm}): the seed is outside the body or in a large structure; "
+            "put it inside the descending aorta"
         )
-    inside = (vals >= level) & ~outside
-    lab, _ = ndimage.label(inside)
-    comp = lab == lab[n, n]
-    edt = ndimage.distance_transform_edt(comp) * sampler.step
-    r = float(edt.max())
-    # Refine: lumen from the core, background around it, level midway; upper level for CT bone.
-    lo, hi = level, np.inf
+    ring = (dist_c > r / sampler.step + 2) & (dist_c <= 2 * r / sampler.step + 3) & ~outside
+    bg = float(np.median(vals[ring]))
+    if not lum - bg > 2.0 * tol:
+        raise SeedError(
+            f"the seed is not in a bright region (intensity {lum:.4g} vs {bg:.4g} around it): put it "
+            "inside the contrast-filled descending aorta"
+        )
+    lo, hi = _levels(lum, bg)
     sec = None
     for _ in range(3):
         sec = _segment_plane(vals, outside, lo, hi, max(r, 2 * sampler.step), sampler.step)
         if not sec.ok and sec.reason != "field end":
             raise SeedError("no vessel cross-section could be segmented at the seed; move the seed into the aorta")
         r = float(np.sqrt(sec.area / np.pi))
-        contrast = sec.lumen - sec.background
-        if contrast <= 0:
+        if sec.lumen - sec.background <= 0:
             raise SeedError("the seed region is not brighter than its surroundings; move it into the aorta")
-        lo = sec.background + 0.5 * contrast
-        hi = sec.lumen + 0.75 * contrast
+        lo, hi = _levels(sec.lumen, sec.background)
     if r > max_radius_mm:
         raise SeedError(
             f"the bright region at the seed is {2 * r:.0f} mm wide, larger than an aorta "
@@ -479,6 +518,7 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
         bg = 0.7 * bg + 0.3 * sec.background
         if _DEBUG:
             print(f"{q.round(1)} A={sec.area:.0f} occ={sec.occupancy:.2f} sol={sec.solidity:.2f} "
+                  f"pmax/pmed={sec.profile.max() / np.median(sec.profile):.2f} "
                   f"ratio={ratio:.2f} lum={sec.lumen:.0f} bg={sec.background:.0f}")
         if progress is not None:
             progress(step, q)
