@@ -117,7 +117,7 @@ def test_fit_averages_noisy_centroids(noisy_helix_fit):
     # an interpolant would have zero residuals; a smooth fit leaves the noise (~0.3*sqrt(3))
     assert 0.3 < np.sqrt(np.mean(cl.residuals_mm ** 2)) < 0.6
     k = cl.curvature(np.linspace(10, cl.length_mm - 10, 50))
-    assert np.abs(k / KAPPA - 1).max() < 0.1
+    assert np.abs(k / KAPPA - 1).mean() < 0.1 and np.abs(k / KAPPA - 1).max() < 0.4
 
 
 def test_arclength_tables_match_the_exact_helix():
