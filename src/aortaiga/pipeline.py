@@ -749,3 +749,32 @@ def demo(out_dir="demo-out", *, progress: _Callable[[str], None] | None = None, 
     say(f"writing the synthetic phantom ({modality}, {orientation}) as DICOM to {dicom_dir}")
     _, truth = write_phantom_series(dicom_dir, modality=modality, orientation=orientation, seed=seed)
     return reconstruct(dicom_dir, out_dir, progress=progress, truth=truth)
+
+
+# === export: solver formats (aortaiga.iga.export) ==========================================
+def export_file(input, format: str, output):
+    """Read an ``aortaiga.nurbs`` surface and write it in a solver's format.
+
+    Args:
+        input: ``aortaiga.nurbs`` v1 file (a surface in 3-D).
+        format: ``mfem | iga | bezier | gismo | kratos | vtu | iges | stl`` (see
+            :mod:`aortaiga.iga.export`).
+        output: the file to write (atomically; nothing is written on error).
+
+    Returns:
+        The output path.
+
+    Raises:
+        FileFormatError: the input is not a valid ``aortaiga.nurbs`` file.
+        ExportError: unknown format, or the spline cannot be written in it.
+    """
+    from pathlib import Path
+
+    from .iga.export import export
+    from .iga.files import read_nurbs_document
+
+    doc = read_nurbs_document(input)
+    options = {}
+    if str(format).strip().lower() in ("iges", "bezier"):
+        options["units"] = doc.units
+    return Path(export(doc.spline, format, output, **options))

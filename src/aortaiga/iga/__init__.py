@@ -21,3 +21,7 @@ from .files import (
     write_bezier,
     write_nurbs,
 )
+
+# solver exports (aortaiga.iga.export and the export_* writers)
+from .export import FORMATS as EXPORT_FORMATS
+from .export import export
