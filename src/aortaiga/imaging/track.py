@@ -168,7 +168,7 @@ class _Sampler:
         n = int(np.ceil(half_width_mm / self.step))
         a = np.arange(-n, n + 1) * self.step
         pts = centre + a[:, None, None] * u + a[None, :, None] * w  # (2n+1, 2n+1, 3): [i_u, i_w]
-        idx = pts @ self.inv[:3, :3].T + self.inv[:3, 3]
+        idx = _apply_affine(self.inv, pts.reshape(-1, 3)).reshape(pts.shape)
         out = np.any((idx < -0.5) | (idx > self.shape - 0.5), axis=-1)
         vals = ndimage.map_coordinates(
             self.image, idx.reshape(-1, 3).T, order=1, mode="nearest"
@@ -369,7 +369,48 @@ class _Plane:
     sec: _Section
 
 
-def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float):
+def _vessel_direction(vol: Volume, image: np.ndarray, seed_lps, max_radius_mm: float) -> np.ndarray:
+    """Unit LPS axis of the bright tube through the seed (sign: superior first).
+
+    Multi-scale Hessian (Frangi et al. 1998): at each scale ``sigma`` the Hessian of the
+    Gaussian-smoothed image at the seed is computed in LPS mm; a bright tube has two large
+    negative eigenvalues across it and one near zero along it. The scale with the largest
+    ``sigma^2 (|l2| + |l3|)`` wins and its near-zero eigenvector is the axis."""
+    sp = vol.spacing
+    A = vol.affine[:3, :3]
+    Ainv = np.linalg.inv(A)
+    idx = vol.lps_to_index(seed_lps)
+    best, axis = -np.inf, np.array([0.0, 0.0, 1.0])
+    for sigma in np.geomspace(1.5, max(2.0, 0.5 * max_radius_mm), 5):
+        half = np.ceil(3 * sigma / sp).astype(int) + 1
+        lo = np.maximum(np.floor(idx).astype(int) - half, 0)
+        hi = np.minimum(np.floor(idx).astype(int) + half + 1, np.asarray(image.shape))
+        crop = np.asarray(image[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], np.float64)
+        if min(crop.shape) < 3:
+            continue
+        at = tuple(np.clip(np.rint(idx).astype(int) - lo, 0, np.asarray(crop.shape) - 1))
+        H = np.empty((3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                order = [0, 0, 0]
+                order[i] += 1
+                order[j] += 1
+                H[i, j] = H[j, i] = ndimage.gaussian_filter(crop, sigma / sp, order=order, mode="nearest")[at]
+        H_lps = Ainv.T @ H @ Ainv
+        ev, evec = np.linalg.eigh(H_lps)
+        k = np.argsort(np.abs(ev))
+        l1, l2, l3 = ev[k]
+        if l2 >= 0 or l3 >= 0:
+            continue
+        score = sigma**2 * (abs(l2) + abs(l3))
+        if score > best:
+            best, axis = score, evec[:, k[0]]
+    if axis[2] < 0:
+        axis = -axis
+    return axis / np.linalg.norm(axis)
+
+
+def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float, axis=None):
     """Lumen/background levels and radius from the axial slice through the seed.
 
     Everything is local to the seed (no global threshold: in CT bone is brighter than blood):
@@ -377,8 +418,9 @@ def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float):
     neighbourhood; the region of intensities within ``L +- 4 s`` connected to the seed gives a
     first radius; the background is the median of the ring around it; the level is then refined
     to the midpoint between lumen and background by segmenting the section (3 rounds)."""
-    t = np.array([0.0, 0.0, 1.0])
-    vals, outside, u, w, n = sampler.plane(seed_lps, t, np.array([0.0, 1.0, 0.0]), 2.0 * max_radius_mm)
+    t = np.array([0.0, 0.0, 1.0]) if axis is None else np.asarray(axis, float)
+    u0 = np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    vals, outside, u, w, n = sampler.plane(seed_lps, t, u0, 2.0 * max_radius_mm)
     good = vals[~outside]
     if good.size < 16 or float(good.max()) == float(good.min()):
         raise SeedError("the region around the seed is empty or uniform; put the seed inside the bright aorta")
@@ -606,7 +648,7 @@ def _build_mask(vol: Volume, image: np.ndarray, planes: list[_Plane], margin_mm:
     if len(cand) == 0:
         return mask
     idx = cand + a
-    pts = vol.index_to_lps(idx.astype(np.float64))
+    pts = _apply_affine(vol.affine, idx.astype(np.float64))
     tree = cKDTree(Cd)
     dist, j = tree.query(pts, distance_upper_bound=reach)
     ok = np.isfinite(dist)
@@ -635,13 +677,36 @@ def _build_mask(vol: Volume, image: np.ndarray, planes: list[_Plane], margin_mm:
     return mask
 
 
+def _apply_affine(M: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """``pts @ M[:3, :3].T + M[:3, 3]`` for ``(N, 3)`` points, by broadcasting (BLAS-free:
+    a large (N, 3) x (3, 3) product is slow when BLAS threads compete for the cores)."""
+    out = np.empty_like(pts, dtype=np.float64)
+    for i in range(3):
+        out[:, i] = pts[:, 0] * M[i, 0] + pts[:, 1] * M[i, 1] + pts[:, 2] * M[i, 2] + M[i, 3]
+    return out
+
+
 def _to_given_grid(mask_ax: np.ndarray, ax: Volume, given: Volume) -> np.ndarray:
+    """The axial-grid mask on the given volume's grid: an exact axis permutation/flip when the
+    two grids share voxel centres (``to_axial`` of axis-aligned data), else linear resampling."""
     if ax is given:
         return mask_ax
-    # Voxel centres of the given grid looked up in the axial grid (nearest: to_axial is a
-    # permutation/flip of axes for axis-aligned data, or a resampling otherwise).
+    M = np.linalg.inv(ax.affine) @ given.affine  # given index -> axial index
+    R = M[:3, :3]
+    P = np.rint(R)
+    if np.allclose(R, P, atol=1e-6) and np.allclose(np.abs(P).sum(axis=0), 1) and np.allclose(
+        M[:3, 3], np.rint(M[:3, 3]), atol=1e-6
+    ):
+        # axial axis i = sum_j P[i, j] * given axis j + offset_i
+        order = [int(np.argmax(np.abs(P[:, j]))) for j in range(3)]  # given axis j -> axial axis
+        out = np.transpose(mask_ax, order)
+        for j in range(3):
+            if P[order[j], j] < 0:
+                out = np.flip(out, axis=j)
+        if out.shape == given.shape:
+            return np.ascontiguousarray(out)
     idx = np.indices(given.shape).reshape(3, -1).T.astype(np.float64)
-    ax_idx = ax.lps_to_index(given.index_to_lps(idx))
+    ax_idx = _apply_affine(M, idx)
     out = ndimage.map_coordinates(mask_ax.astype(np.float32), ax_idx.T, order=1, mode="constant", cval=0.0)
     return (out >= 0.5).reshape(given.shape)
 
@@ -713,13 +778,16 @@ def track_aorta(
     if k_last - k_first < 2:
         raise TrackingError(f"the slice range [{k_first}, {k_last}] is too short to track; widen it")
     sampler = _Sampler(ax, image, step)
-    centre, r, lumen, bg = _init_at_seed(sampler, seed, max_radius_mm)
-
-    conv, conv_slices, arch = _descending_pass(sampler, ax, centre, r, lumen, bg, k_last)
+    axis = _vessel_direction(ax, image, seed, max_radius_mm)
+    centre, r, lumen, bg = _init_at_seed(sampler, seed, max_radius_mm, axis)
+    if axis[2] >= np.cos(np.radians(45.0)):
+        conv, conv_slices, arch = _descending_pass(sampler, ax, centre, r, lumen, bg, k_last)
+    else:  # the vessel at the seed is not cut across by axial slices: no axial pass
+        conv, conv_slices, arch = np.zeros(0), np.zeros(0, int), None
 
     max_steps = int(4 * np.linalg.norm(np.asarray(ax.shape) * sp) / max(step, 0.2 * r)) + 10
-    up, up_reason = _follow(sampler, ax, centre, np.array([0.0, 0.0, 1.0]), r, lumen, bg, max_steps, progress)
-    down, down_reason = _follow(sampler, ax, centre, np.array([0.0, 0.0, -1.0]), r, lumen, bg, max_steps, progress)
+    up, up_reason = _follow(sampler, ax, centre, axis, r, lumen, bg, max_steps, progress)
+    down, down_reason = _follow(sampler, ax, centre, -axis, r, lumen, bg, max_steps, progress)
     if len(up) + len(down) < 2:
         raise TrackingError(
             f"could not follow a vessel from the seed (stopped: {up_reason} / {down_reason}); check the seed"
