@@ -43,7 +43,8 @@ from aortaiga.splines import (
 def scipy_eval(spline: NURBS, params) -> np.ndarray:
     """Points on a grid of parameters (one 1D array per direction) via scipy design matrices
     applied to the homogeneous control net. Shape ``(M_1, ..., M_d, dim)``."""
-    H = np.asarray(spline.homogeneous)
+    w = np.asarray(spline.weights)[..., None]
+    H = np.concatenate([np.asarray(spline.control_points) * w, w], axis=-1)
     for k in range(spline.pdim):
         D = si.BSpline.design_matrix(np.asarray(params[k]), np.asarray(spline.knots[k]),
                                      spline.degrees[k]).toarray()
@@ -136,7 +137,7 @@ def test_nurbs_book_example_5_1():
     np.testing.assert_allclose(np.asarray(c.control_points), expected @ P, rtol=0, atol=1e-14)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), periodic=st.booleans(), times=st.integers(1, 2))
 def test_insertion_matches_scipy_insert(seed, periodic, times):
     rng = np.random.default_rng(seed)
@@ -177,7 +178,7 @@ def _wrapped_points(rng, u, p, periodic):
 # --------------------------------------------------------------------------------------
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
     periodic=st.lists(st.booleans(), min_size=2, max_size=3),

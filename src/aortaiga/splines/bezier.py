@@ -172,8 +172,8 @@ class BezierExtraction:
 
     degrees: tuple[int, ...]
     periodic: tuple[bool, ...]
-    control_points: jax.Array
-    weights: jax.Array
+    control_points: np.ndarray | jax.Array
+    weights: np.ndarray | jax.Array
     ien: np.ndarray
     operators: np.ndarray
     param_bounds: np.ndarray
@@ -196,8 +196,8 @@ def _kron_all(mats):
 def bezier_extraction(spline: NURBS, method: str = "auto") -> BezierExtraction:
     """Bézier extraction of a :class:`NURBS` (see module docstring for the numbering).
 
-    Control points and weights are taken from the spline with ``jax.numpy`` indexing, so they
-    stay differentiable with respect to the spline's.
+    Control points and weights are NumPy arrays for a concrete spline, and ``jax.numpy`` arrays
+    (differentiable with respect to the spline's) when they are traced.
     """
     d = spline.pdim
     per_dir = []
@@ -225,18 +225,26 @@ def bezier_extraction(spline: NURBS, method: str = "auto") -> BezierExtraction:
     ops = np.stack([_kron_all([per_dir[k][0][el[k][e]] for k in range(d)]) for e in range(E)])
     bounds = np.stack([np.stack([per_dir[k][2][el[k]][:, 0], per_dir[k][2][el[k]][:, 1]], axis=1)
                        for k in range(d)], axis=1)
-    cp = spline.control_points[tuple(slice(0, n) for n in n_fun)]
-    w = spline.weights[tuple(slice(0, n) for n in n_fun)]
+    traced = isinstance(spline.control_points, jax.core.Tracer) or isinstance(spline.weights, jax.core.Tracer)
+    xp = jnp if traced else np  # NumPy for concrete nets: no XLA compilation per shape
+    cp = xp.asarray(spline.control_points)[tuple(slice(0, n) for n in n_fun)]
+    w = xp.asarray(spline.weights)[tuple(slice(0, n) for n in n_fun)]
     order = tuple(reversed(range(d)))
-    cp = jnp.transpose(cp, order + (d,)).reshape(-1, spline.dim)
-    w = jnp.transpose(w, order).reshape(-1)
+    cp = xp.transpose(cp, order + (d,)).reshape(-1, spline.dim)
+    w = xp.transpose(w, order).reshape(-1)
     return BezierExtraction(spline.degrees, spline.periodic, cp, w, ien, ops, bounds, n_fun, n_el)
 
 
 # =========================================================================================
 # Bernstein basis
 # =========================================================================================
-def bernstein(degree: int, xi, order: int = 0) -> jax.Array:
+def _xp(*arrays):
+    """``jax.numpy`` if any input is traced (so grad/jit/vmap work), else NumPy (no XLA
+    compilation for every new shape on the host path)."""
+    return jnp if any(isinstance(a, jax.core.Tracer) for a in arrays) else np
+
+
+def bernstein(degree: int, xi, order: int = 0):
     """Bernstein polynomials ``B_{b,p}(xi)`` on ``[0, 1]`` and their derivatives.
 
     Args:
@@ -246,31 +254,32 @@ def bernstein(degree: int, xi, order: int = 0) -> jax.Array:
 
     Returns:
         shape ``(k + 1, ..., p + 1)``: entry ``[r, ..., b]`` is ``d^r B_b / dxi^r``
-        (``d/dxi B_{b,p} = p (B_{b-1,p-1} - B_{b,p-1})``).
+        (``d/dxi B_{b,p} = p (B_{b-1,p-1} - B_{b,p-1})``). A NumPy array for concrete input,
+        a JAX array when ``xi`` is traced.
     """
+    xp = _xp(xi)
     p = int(degree)
-    xi = jnp.asarray(xi, dtype=jnp.float64)
+    xi = xp.asarray(xi, dtype=np.float64)
     out = []
     for r in range(int(order) + 1):
         if r > p:
-            out.append(jnp.zeros(xi.shape + (p + 1,)))
+            out.append(xp.zeros(xi.shape + (p + 1,)))
             continue
         q = p - r
-        b = jnp.arange(q + 1)
-        coef = jnp.asarray([comb(q, i) for i in range(q + 1)], dtype=jnp.float64)
+        b = np.arange(q + 1)
+        coef = np.asarray([comb(q, i) for i in range(q + 1)], dtype=np.float64)
         x = xi[..., None]
-        low = coef * x**b * (1.0 - x) ** (q - b)  # B_{., q}
-        # apply the difference operator r times: d^r B_{b,p} = p!/(p-r)! Δ^r B_{., p-r}
-        vals = low
+        vals = coef * x**b * (1.0 - x) ** (q - b)  # B_{., p - r}
+        # d^r B_{b,p} = p!/(p-r)! (Δ^r B_{., p-r})_b, Δ c_b = c_{b-1} - c_b
         for _ in range(r):
-            pad = jnp.zeros(vals.shape[:-1] + (1,))
-            vals = jnp.concatenate([pad, vals], axis=-1) - jnp.concatenate([vals, pad], axis=-1)
+            pad = xp.zeros(vals.shape[:-1] + (1,))
+            vals = xp.concatenate([pad, vals], axis=-1) - xp.concatenate([vals, pad], axis=-1)
         scale = float(np.prod(np.arange(p - r + 1, p + 1))) if r else 1.0
         out.append(scale * vals)
-    return jnp.stack(out)
+    return xp.stack(out)
 
 
-def tensor_bernstein(degrees, xi) -> tuple[jax.Array, jax.Array]:
+def tensor_bernstein(degrees, xi):
     """Tensor-product Bernstein values and first derivatives on ``[0, 1]^d``.
 
     Args:
@@ -278,9 +287,12 @@ def tensor_bernstein(degrees, xi) -> tuple[jax.Array, jax.Array]:
         xi: shape ``(M, d)``.
 
     Returns:
-        ``(B, dB)``: shapes ``(M, n_loc)`` and ``(M, n_loc, d)``, local index u fastest.
+        ``(B, dB)``: shapes ``(M, n_loc)`` and ``(M, n_loc, d)``, local index u fastest
+        (NumPy for concrete input, JAX when traced).
     """
-    xi = jnp.atleast_2d(jnp.asarray(xi, dtype=jnp.float64))
+    xp = _xp(xi)
+    xi = xp.asarray(xi, dtype=np.float64)
+    xi = xi.reshape(1, -1) if xi.ndim == 1 else xi
     d = len(degrees)
     per = [bernstein(p, xi[:, k], order=1) for k, p in enumerate(degrees)]  # (2, M, p+1)
 
@@ -291,7 +303,7 @@ def tensor_bernstein(degrees, xi) -> tuple[jax.Array, jax.Array]:
         return out
 
     B = product([0] * d)
-    dB = jnp.stack([product([1 if j == k else 0 for j in range(d)]) for k in range(d)], axis=-1)
+    dB = xp.stack([product([1 if j == k else 0 for j in range(d)]) for k in range(d)], axis=-1)
     return B, dB
 
 
@@ -306,21 +318,24 @@ def element_basis(extraction: BezierExtraction, element: int, params, rational: 
 
     Returns:
         ``(values, gradients)``: shapes ``(M, n_loc)`` and ``(M, n_loc, d)`` (derivatives with
-        respect to the global parameters ``u, v, w``).
+        respect to the global parameters ``u, v, w``). NumPy for concrete input, JAX when
+        ``params`` or the weights are traced.
     """
-    bounds = jnp.asarray(extraction.param_bounds[element])  # (d, 2)
+    xp = _xp(params, extraction.weights)
+    bounds = np.asarray(extraction.param_bounds[element])  # (d, 2)
     h = bounds[:, 1] - bounds[:, 0]
-    params = jnp.atleast_2d(jnp.asarray(params, dtype=jnp.float64))
+    params = xp.asarray(params, dtype=np.float64)
+    params = params.reshape(1, -1) if params.ndim == 1 else params
     xi = (params - bounds[:, 0]) / h
     B, dB = tensor_bernstein(extraction.degrees, xi)
-    C = jnp.asarray(extraction.operators[element])
+    C = np.asarray(extraction.operators[element])
     N = B @ C.T
-    dN = jnp.einsum("ab,mbk->mak", C, dB) / h
+    dN = xp.einsum("ab,mbk->mak", C, dB) / h
     if not rational:
         return N, dN
-    w = extraction.weights[jnp.asarray(extraction.ien[element])]
+    w = xp.asarray(extraction.weights)[np.asarray(extraction.ien[element])]
     W = N @ w
-    dW = jnp.einsum("mak,a->mk", dN, w)
+    dW = xp.einsum("mak,a->mk", dN, w)
     R = N * w / W[:, None]
     dR = (dN * w[None, :, None] - R[:, :, None] * dW[:, None, :]) / W[:, None, None]
     return R, dR

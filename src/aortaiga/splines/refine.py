@@ -457,27 +457,40 @@ def _concrete_knots(spline: NURBS, k: int) -> np.ndarray:
 
 
 def _apply(spline: NURBS, ops: dict[int, tuple[np.ndarray, np.ndarray, int]]) -> NURBS:
-    """Apply per-direction operators ``{k: (T, new_knots, new_degree)}`` to ``spline``."""
+    """Apply per-direction operators ``{k: (T, new_knots, new_degree)}`` to ``spline``.
+
+    Concrete control nets are transformed in NumPy (same float64 arithmetic, and no XLA
+    compilation for every new shape); traced ones (under ``jax.grad``/``jit``/``vmap``) with
+    ``jax.numpy``, so the result is differentiable with respect to control points and weights.
+    """
     if not ops:
         return spline
     rational = spline.rational
-    H = spline.homogeneous if rational else spline.control_points
+    traced = isinstance(spline.control_points, jax.core.Tracer) or isinstance(spline.weights, jax.core.Tracer)
+    xp = jnp if traced else np
+    cp = spline.control_points if traced else np.asarray(spline.control_points)
+    if rational:
+        w = spline.weights if traced else np.asarray(spline.weights)
+        H = xp.concatenate([cp * w[..., None], w[..., None]], axis=-1)
+    else:
+        H = cp
     knots = list(spline.knots)
     degrees = list(spline.degrees)
     for k, (T, kv, q) in ops.items():
-        Hk = jnp.moveaxis(H, k, 0)
+        Hk = xp.moveaxis(H, k, 0)
+        rows = T.shape[0] - q if spline.periodic[k] else T.shape[0]
+        # periodic: compute the unique rows only and copy the wrapped duplicates bit-identically
+        Tk = jnp.asarray(T[:rows]) if traced else T[:rows]
+        Hk = jnp.tensordot(Tk, Hk, axes=1, precision=jax.lax.Precision.HIGHEST) if traced else np.tensordot(Tk, Hk, axes=1)
         if spline.periodic[k]:
-            # compute the unique rows only and copy the wrapped duplicates bit-identically
-            m_new = T.shape[0] - q
-            Hk = jnp.tensordot(jnp.asarray(T[:m_new]), Hk, axes=1, precision=jax.lax.Precision.HIGHEST)
-            Hk = jnp.concatenate([Hk, Hk[:q]], axis=0)
-        else:
-            Hk = jnp.tensordot(jnp.asarray(T), Hk, axes=1, precision=jax.lax.Precision.HIGHEST)
-        H = jnp.moveaxis(Hk, 0, k)
+            Hk = xp.concatenate([Hk, Hk[:q]], axis=0)
+        H = xp.moveaxis(Hk, 0, k)
         knots[k] = kv
         degrees[k] = q
     if rational:
-        return NURBS.from_homogeneous(tuple(knots), H, tuple(degrees), periodic=spline.periodic, rational=True)
+        w = H[..., -1]
+        return NURBS(tuple(knots), H[..., :-1] / w[..., None], tuple(degrees), weights=w,
+                     periodic=spline.periodic, rational=True)
     return NURBS(tuple(knots), H, tuple(degrees), weights=None, periodic=spline.periodic, rational=False)
 
 
