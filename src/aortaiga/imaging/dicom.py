@@ -308,13 +308,19 @@ def _header_facts(ds) -> dict[str, Any]:
     }
 
 
+def _truncated(file: Path, why) -> DicomError:
+    return DicomError(
+        f"{file} starts like a DICOM file but cannot be read ({why}); the file is truncated or "
+        "corrupt: copy it again from the archive or remove it"
+    )
+
+
 def _scan(path, *, warn: bool = True) -> tuple[list[_Group], list[Path]]:
     """Group the image files under ``path`` by SeriesInstanceUID.
 
     Returns the groups (sorted, largest first) and the skipped (non-DICOM / non-image) files.
     """
     import pydicom
-    from pydicom.errors import InvalidDicomError
 
     path = Path(path)
     files = _iter_files(path)
@@ -326,12 +332,13 @@ def _scan(path, *, warn: bool = True) -> tuple[list[_Group], list[Path]]:
             continue
         try:
             ds = pydicom.dcmread(file, stop_before_pixels=True)
-        except (InvalidDicomError, EOFError, OSError, ValueError, KeyError, TypeError) as exc:
-            raise DicomError(
-                f"{file} starts like a DICOM file but its header cannot be read ({exc}); the "
-                "file is truncated or corrupt: copy it again from the archive or remove it"
-            ) from None
+        except Exception as exc:  # pydicom raises struct.error, EOFError, ... on truncation
+            raise _truncated(file, exc) from None
         if "Rows" not in ds or "Columns" not in ds:
+            sop = getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", None)
+            if sop is not None and "image storage" in str(getattr(sop, "name", "")).lower():
+                # An image SOP class without Rows: pydicom stopped early at the end of the file.
+                raise _truncated(file, "the header ends before the image attributes")
             skipped.append((file, "a DICOM file without an image (e.g. DICOMDIR or a report)"))
             continue
         uid = str(_get(ds, "SeriesInstanceUID", ""))
@@ -648,7 +655,8 @@ def _select(groups: list[_Group], series, path) -> tuple[_Group, str]:
         pick = next((i for i, s in enumerate(infos) if s.is_3d), 0)
         others = [g.uid or "(no SeriesInstanceUID)" for j, g in enumerate(groups) if j != pick]
         warnings.warn(
-            f"{path} holds {len(groups)} series; reading the largest 3D one, "
+            f"{path} holds {len(groups)} series; reading the largest"
+            f"{' 3D' if infos[pick].is_3d else ''} one, "
             f"{groups[pick].uid or '(no SeriesInstanceUID)'} ({infos[pick].n_slices} images). "
             f"Pass series=UID to choose another: {', '.join(others)}",
             UserWarning,

@@ -16,6 +16,7 @@ Stored values are unsigned or signed 16-bit integers with ``RescaleSlope``/``Res
 from __future__ import annotations
 
 import datetime
+import hashlib
 from pathlib import Path
 from typing import Sequence
 
@@ -102,8 +103,10 @@ def _quantize(array: np.ndarray, rescale) -> tuple[np.ndarray, float, float]:
             intercept = float(_ds(lo))
             slope = float(_ds((hi - lo) / 65535.0 if hi > lo else 1.0))
             # The DS-rounded slope may be slightly smaller: grow it until hi fits.
-            while (hi - intercept) / slope > 65535.0:
-                slope = float(_ds(slope * (1 + 1e-12) + 1e-15))
+            for _ in range(60):  # DS keeps >= ~10 significant digits: 1e-9 steps survive
+                if (hi - intercept) / slope <= 65535.0:
+                    break
+                slope = float(_ds(slope * (1.0 + 1e-9)))
     else:
         slope, intercept = float(_ds(rescale[0])), float(_ds(rescale[1]))
         if slope == 0:
@@ -200,7 +203,11 @@ def write_dicom_series(
     entropy = int(rng.integers(0, 2**62))
 
     def uid(tag: str) -> UID:
-        return generate_uid(prefix=None, entropy_srcs=[str(entropy), tag]) if seed is not None else generate_uid()
+        if seed is None:
+            return generate_uid()
+        # Reproducible UUID-derived UID (PS3.5 B.2: "2.25." + the UUID as an integer).
+        digest = hashlib.sha256(f"aortaiga:{entropy}:{tag}".encode()).digest()[:16]
+        return UID(f"2.25.{int.from_bytes(digest, 'big')}")
 
     study_uid, series_uid, frame_uid = uid("study"), uid("series"), uid("frame")
     now = datetime.datetime.now(datetime.timezone.utc)
