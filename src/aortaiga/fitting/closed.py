@@ -1,0 +1,328 @@
+"""Closed (periodic) B-spline interpolation and least-squares approximation.
+
+The reference formulation (thesis section 4.2.1, 5th step): data ``D_0 .. D_n`` with
+``D_0 = D_n``, a closed cubic with ``n`` segments and control points ``P_0 .. P_{n+2}``,
+``P_{n+i} = P_i``, uniform knots ``t_i = i - 3`` (``i = 0 .. n + 6``),
+``C(t) = sum_i N_{i,3}(t) P_{i mod n}`` on ``[0, n]``, C^2 everywhere. Here for any degree ``p``,
+with uniform, chord-length or centripetal parameters, and periodic knot vectors built from the
+parameters (see :func:`interpolate_closed`).
+
+**Input convention.** A closed section is given as ``m`` *distinct* points ``(..., m, dim)``
+(``dim >= 2``), each listed once, in order around the curve. A closed input that repeats its
+first point at the end (``D_0 = D_m``, the reference's notation) is accepted too: with
+``repeated_first=None`` (the default) an exact repeat is detected and dropped, while a last point
+that is *almost* the first (closer than a tenth of the median spacing, but not equal) is
+rejected as ambiguous; pass ``repeated_first=True/False`` to say which is meant.
+
+All functions take leading batch axes: ``points`` of shape ``B + (m, dim)`` is fitted in one
+jitted, vmapped call. :func:`approximate_closed` also takes a list of sections with different
+point counts; they are padded to a common length (rounded up to a multiple of 8, so similar
+batches share one compilation) and masked out of the fit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import FittingError, ShapeError
+from ..splines.basis import design_matrix
+from ..splines.knots import uniform_periodic_knot_vector
+from ._common import (
+    CurveFit,
+    as_points,
+    check_degree,
+    check_parametrization,
+    check_points_host,
+    closed_parameters,
+    is_concrete,
+    masked_residual_stats,
+    norm_safe,
+    periodic_knots_jax,
+    project_points,
+    raise_if_failed,
+    resolve_repeated_first,
+    solve_linear,
+    unflatten_batch,
+    span_quadrature,
+)
+
+__all__ = [
+    "interpolate_closed",
+    "approximate_closed",
+    "project_closed",
+    "closed_breakpoints",
+    "KNOT_PLACEMENTS",
+]
+
+KNOT_PLACEMENTS = ("data", "averaging")
+
+
+def closed_breakpoints(params: jax.Array, period, degree: int, placement: str = "data") -> jax.Array:
+    """Breakpoints of one period for closed interpolation at ``params``.
+
+    Args:
+        params: ``t_0 = 0 < ... < t_{m-1} < period``, shape ``(..., m)``.
+        period: the period ``T``.
+        degree: ``p``.
+        placement: ``"data"``: for odd ``p`` the knots are the parameters themselves, for even
+            ``p`` the midpoints between them (the seam knot stays at ``t_0``) - the rule of
+            ``scipy.interpolate.make_interp_spline(bc_type="periodic")`` and, for uniform
+            parameters and ``p = 3``, the reference's ``t_i = i - 3``. ``"averaging"``: the
+            periodic analogue of The NURBS Book eq. 9.8, each breakpoint the mean of the ``p``
+            parameters centred on it (uniform knots for uniform parameters, any ``p``).
+
+    Returns:
+        ``(..., m + 1)`` breakpoints ``b_0 < ... < b_m = b_0 + T``.
+    """
+    p = int(degree)
+    m = params.shape[-1]
+    tt = jnp.concatenate([params, params[..., :1] + period], axis=-1)  # (..., m + 1)
+    if placement == "data":
+        if p % 2 == 1:
+            return tt
+        mid = 0.5 * (tt[..., :-2] + tt[..., 1:-1])  # between t_{k-1} and t_k, k = 1..m-1
+        return jnp.concatenate([tt[..., :1], mid, tt[..., -1:]], axis=-1)
+    if placement == "averaging":
+        lo = -((p - 1) // 2) if p % 2 == 1 else -(p // 2) + 1
+        idx = np.arange(m + 1)[:, None] + np.arange(lo, lo + p)[None, :]  # (m + 1, p)
+        ext = params[..., np.mod(idx, m)] + np.floor_divide(idx, m) * period
+        return jnp.mean(ext, axis=-1)
+    raise FittingError(f"knot_placement must be one of {KNOT_PLACEMENTS}, got {placement!r}")
+
+
+def project_closed(knots, degree: int, control_points, points, t0, n_iter: int = 8):
+    """Foot-point projection onto a closed curve; see :func:`project_points` (``periodic=True``,
+    ``control_points`` the ``n`` distinct, unwrapped control points)."""
+    return project_points(knots, degree, control_points, points, t0, periodic=True, n_iter=n_iter)
+
+
+# --- interpolation ---------------------------------------------------------------------------
+def _interp_one(D, p, parametrization, placement, solver, linear_solver):
+    m = D.shape[0]
+    period = float(m)
+    t = closed_parameters(D, parametrization, period)
+    U = periodic_knots_jax(closed_breakpoints(t, period, p, placement), p)
+    A = design_matrix(U, p, t, periodic=True)  # (m, m), cyclic banded
+    P, ok, steps = solve_linear(A, D, solver, linear_solver)
+    resid = norm_safe(A @ P - D)
+    rmax, rms = masked_residual_stats(resid, None)
+    net = jnp.concatenate([P, P[:p]], axis=0)
+    return CurveFit(net, U, t, rmax, rms, rmax, rms, ok, steps, p, True)
+
+
+@eqx.filter_jit
+def _interp_batch(D, p, parametrization, placement, solver, linear_solver):
+    return jax.vmap(lambda d: _interp_one(d, p, parametrization, placement, solver, linear_solver))(D)
+
+
+def _prepare_closed(points, degree, repeated_first, what, min_points):
+    """Host checks for a batch ``B + (m, dim)``; drop a repeated last point. Returns the
+    flattened ``(b, m, dim)`` array and the batch shape."""
+    pts = as_points(points, min_dim=2)
+    batch = tuple(pts.shape[:-2])
+    flat = pts.reshape((-1,) + tuple(pts.shape[-2:]))
+    if is_concrete(flat):
+        host = np.asarray(flat)
+        if host.shape[0] == 0:
+            raise ShapeError(f"{what}: empty batch")
+        if resolve_repeated_first(host, repeated_first, what):
+            host = host[:, :-1]
+            flat = flat[:, :-1]
+        check_points_host(host, closed=True, min_points=min_points, what=what)
+    elif repeated_first:
+        flat = flat[:, :-1]
+    return flat, batch
+
+
+def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform", *,
+                       knot_placement: str = "data", repeated_first: bool | None = None,
+                       solver=None, linear_solver=None) -> CurveFit:
+    """Closed (periodic, C^{p-1}) B-spline through every point.
+
+    Args:
+        points: ``B + (m, dim)`` in mm, ``dim >= 2``, each point once in order around the curve
+            (or with the first repeated at the end; see the module docstring and
+            ``repeated_first``). Needs ``m >= degree + 1`` distinct points.
+        degree: ``p >= 1``.
+        parametrization: ``"uniform"`` (the reference: unit spacing, knots ``t_i = i - p`` for
+            odd ``p``), ``"chord"`` or ``"centripetal"``; the period is always ``m``.
+        knot_placement: ``"data"`` or ``"averaging"``, see :func:`closed_breakpoints`.
+        repeated_first: see the module docstring.
+        solver: ``None`` (default) for a direct lineax solve of the cyclic banded ``m x m``
+            collocation system (LU with partial pivoting; no inverse is formed); or any
+            optimistix least-squares solver, e.g. ``optx.GaussNewton(rtol, atol)``, which then
+            minimises the residual ``A P - D`` with the implicit adjoint.
+        linear_solver: lineax solver of the direct solve (default ``lineax.LU()``).
+
+    Returns:
+        :class:`CurveFit` with ``m`` segments, ``m`` distinct control points (net ``m + p``)
+        and periodic knots of length ``m + 2p + 1`` on ``[0, m]``.
+
+    Raises:
+        FittingError: NaN, fewer than ``p + 1`` points, duplicate consecutive points, all
+            points collinear, ambiguous closure, or a failed solve.
+    """
+    p = check_degree(degree)
+    check_parametrization(parametrization)
+    if knot_placement not in KNOT_PLACEMENTS:
+        raise FittingError(f"knot_placement must be one of {KNOT_PLACEMENTS}, got {knot_placement!r}")
+    flat, batch = _prepare_closed(points, p, repeated_first, "interpolate_closed", p + 1)
+    fit = _interp_batch(flat, p, parametrization, knot_placement, solver, linear_solver)
+    return raise_if_failed(unflatten_batch(fit, batch), "interpolate_closed")
+
+
+# --- least squares ---------------------------------------------------------------------------
+def closed_lsq_system(D, w, t, knots, degree: int, smoothing, n_unique: int):
+    """Rows of the weighted, smoothed closed least-squares problem (one section).
+
+    Minimises ``sum_k w_k |C(t_k) - D_k|^2 / sum_k w_k + lambda * E`` with the bending energy
+    ``E = int_0^1 |d^2 C / ds^2|^2 ds`` in the normalised parameter ``s = t / T`` (mm^2, so
+    ``lambda`` is dimensionless; a circle of radius ``r`` has ``E = (2 pi)^4 r^2``). ``E`` is
+    integrated exactly by ``max(p - 1, 1)`` Gauss points per span.
+
+    Returns:
+        ``(matrix (m + q, n), rhs (m + q, dim), A (m, n))``; ``q = 0`` when ``smoothing`` is
+        ``None``.
+    """
+    p = int(degree)
+    A = design_matrix(knots, p, t, periodic=True)
+    sw = jnp.sqrt(w / jnp.sum(w))[:, None]
+    rows, rhs = [sw * A], [sw * D]
+    if smoothing is not None:
+        period = knots[n_unique + p] - knots[p]
+        bp = knots[p:n_unique + p + 1]
+        q, wq = span_quadrature(bp, max(p - 1, 1))
+        B2 = design_matrix(knots, p, q, n_derivs=2, periodic=True)[2]
+        rows.append(jnp.sqrt(smoothing * period**3 * wq)[:, None] * B2)
+        rhs.append(jnp.zeros((q.shape[0], D.shape[-1]), D.dtype))
+    return jnp.concatenate(rows, axis=0), jnp.concatenate(rhs, axis=0), A
+
+
+def _approx_one(D, w, mask, smoothing, n, p, parametrization, solver, linear_solver, n_project):
+    knots = jnp.asarray(uniform_periodic_knot_vector(n, p))  # t_i = i - p on [0, n]
+    t = closed_parameters(D, parametrization, float(n), mask)
+    M, R, A = closed_lsq_system(D, w, t, knots, p, smoothing, n)
+    P, ok, steps = solve_linear(M, R, solver, linear_solver)
+    resid = norm_safe(A @ P - D)
+    rmax, rms = masked_residual_stats(resid, w)
+    _, dist = project_closed(knots, p, P, D, t, n_project)
+    dist = jnp.minimum(dist, resid)
+    dmax, drms = masked_residual_stats(dist, w)
+    net = jnp.concatenate([P, P[:p]], axis=0)
+    return CurveFit(net, knots, t, rmax, rms, dmax, drms, ok, steps, p, True)
+
+
+@eqx.filter_jit
+def _approx_batch(D, w, mask, smoothing, n, p, parametrization, solver, linear_solver, n_project):
+    f = lambda d, ww, mm: _approx_one(d, ww, mm, smoothing, n, p, parametrization, solver,
+                                      linear_solver, n_project)
+    return jax.vmap(f)(D, w, mask)
+
+
+def _pad_sections(sections: Sequence, repeated_first, p, what):
+    """Ragged list of ``(m_i, dim)`` sections -> padded ``(b, M, dim)`` and mask ``(b, M)``."""
+    host = []
+    for i, s in enumerate(sections):
+        a = np.asarray(as_points(s, min_dim=2))
+        if a.ndim != 2:
+            raise ShapeError(f"{what}: section {i} must have shape (m, dim), got {a.shape}")
+        if resolve_repeated_first(a, repeated_first, f"{what} (section {i})"):
+            a = a[:-1]
+        check_points_host(a, closed=True, min_points=p + 1, what=f"{what} (section {i})")
+        host.append(a)
+    dims = {a.shape[1] for a in host}
+    if len(dims) != 1:
+        raise ShapeError(f"{what}: sections have different coordinate counts {sorted(dims)}")
+    big = max(a.shape[0] for a in host)
+    big = int(8 * np.ceil(big / 8))  # bucket: batches of similar sizes share a compilation
+    out = np.zeros((len(host), big, dims.pop()))
+    mask = np.zeros((len(host), big), dtype=bool)
+    for i, a in enumerate(host):
+        out[i, : a.shape[0]] = a
+        out[i, a.shape[0]:] = a[-1]  # padding repeats a valid point (harmless, weight 0)
+        mask[i, : a.shape[0]] = True
+    return jnp.asarray(out), jnp.asarray(mask)
+
+
+def approximate_closed(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
+                       smoothing: float | None = None, weights=None,
+                       repeated_first: bool | None = None, solver=None, linear_solver=None,
+                       n_project: int = 8) -> CurveFit:
+    """Closed least-squares B-spline with ``n_control`` distinct control points.
+
+    The curve has ``n_control`` uniform segments on ``[0, n_control]`` (knots
+    ``t_i = i - p``: every section of a batch shares the knot vector, which is what lofting
+    needs). Data parameters are uniform / chord / centripetal, scaled to that period.
+
+    Args:
+        points: ``B + (m, dim)`` (same ``m`` for the batch), or a list of ``(m_i, dim)`` arrays
+            with different ``m_i`` (padded and masked; see the module docstring).
+        n_control: number of distinct control points ``n`` with ``p + 1 <= n``; without
+            smoothing also ``n <= m``.
+        degree: ``p``.
+        parametrization: ``"uniform"``, ``"chord"`` (default) or ``"centripetal"``.
+        smoothing: weight ``lambda >= 0`` of the bending energy (see :func:`closed_lsq_system`);
+            ``None`` (default) leaves it out.
+        weights: optional per-point weights ``B + (m,)``, ``>= 0``.
+        repeated_first: see the module docstring.
+        solver: ``None`` for the direct lineax solve (QR of the stacked ``(m + q) x n`` matrix;
+            measured fastest, see docs/performance.md), or any optimistix least-squares solver
+            (the same residual, implicit adjoint, ``throw=False``).
+        linear_solver: lineax solver of the direct solve (default ``lineax.QR()``;
+            ``lineax.Cholesky()`` solves the normal equations instead).
+        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``.
+
+    Returns:
+        :class:`CurveFit`: residuals at the data parameters and geometric distances.
+
+    Raises:
+        FittingError: bad points (see :func:`interpolate_closed`), ``n_control`` out of range,
+            negative smoothing or weights, or a failed (singular) solve - e.g. when the data
+            leave a knot span without points and no smoothing is given.
+    """
+    p = check_degree(degree)
+    check_parametrization(parametrization)
+    n = int(n_control)
+    if n < p + 1:
+        raise FittingError(f"n_control={n} is too small for degree {p}: need at least {p + 1}")
+    what = "approximate_closed"
+    if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2 and \
+            len({np.shape(s)[0] for s in points}) > 1:
+        flat, mask = _pad_sections(points, repeated_first, p, what)
+        batch = (flat.shape[0],)
+        if weights is not None:
+            raise FittingError(f"{what}: weights are not supported with ragged sections")
+        w = mask.astype(jnp.float64)
+        counts = np.asarray(jnp.sum(mask, axis=1))
+    else:
+        flat, batch = _prepare_closed(points, p, repeated_first, what, p + 1)
+        mask = jnp.ones(flat.shape[:2], dtype=bool)
+        if weights is None:
+            w = jnp.ones(flat.shape[:2], dtype=jnp.float64)
+        else:
+            w = jnp.asarray(weights, dtype=jnp.float64)
+            if w.shape[-1] == flat.shape[1] + 1:  # weights given with the repeated point
+                w = w[..., :-1]
+            w = jnp.broadcast_to(w, batch + flat.shape[1:2]).reshape(flat.shape[:2])
+            if is_concrete(w) and (not np.all(np.isfinite(np.asarray(w))) or np.any(np.asarray(w) < 0)
+                                   or np.any(np.asarray(w).sum(axis=1) <= 0)):
+                raise FittingError(f"{what}: weights must be finite, >= 0 and not all zero")
+        counts = np.full(flat.shape[0], flat.shape[1])
+    lam = None
+    if smoothing is not None:
+        if is_concrete(smoothing) and not (np.isfinite(smoothing) and float(smoothing) >= 0):
+            raise FittingError(f"{what}: smoothing must be finite and >= 0, got {smoothing!r}")
+        lam = jnp.asarray(smoothing, dtype=jnp.float64)
+    if lam is None and np.any(counts < n):
+        raise FittingError(
+            f"{what}: {int(counts.min())} points cannot determine {n} control points; use "
+            "n_control <= number of points, or add smoothing"
+        )
+    fit = _approx_batch(flat, w, mask, lam, n, p, parametrization, solver, linear_solver,
+                        int(n_project))
+    return raise_if_failed(unflatten_batch(fit, batch), what)
