@@ -1,8 +1,7 @@
-"""IGES entity 128 export: no IGES reader is available on PyPI for this machine (pythonocc /
-OpenCASCADE is conda-only), so the file is checked at file level by an independent reader
-written here against IGES 5.3 (fixed 80-column records, section counts, DE/PD pointers,
-entity 128 parameter layout) and the surface it describes is evaluated with scipy and compared
-with ours."""
+"""IGES entity 128 export, checked twice: by an independent reader written here against
+IGES 5.3 (fixed 80-column records, section counts, DE/PD pointers, entity 128 parameter layout)
+whose surface is evaluated with scipy, and by a real CAD kernel (OpenCASCADE's IGES importer,
+through the ``gmsh`` wheel from PyPI)."""
 
 from __future__ import annotations
 
@@ -90,3 +89,32 @@ def test_iges_bad_input(tmp_path):
     with pytest.raises(ExportError, match="surface"):
         export(construct.circle(1.0), "iges", tmp_path / "a.igs")
     assert not (tmp_path / "a.igs").exists()
+
+
+@pytest.mark.parametrize("case", ["cylinder", "random_periodic", "random_open"])
+def test_opencascade_reads_our_iges(tmp_path, case):
+    """A real CAD kernel: gmsh's OpenCASCADE IGES importer loads the entity-128 surface and its
+    evaluation agrees with ours."""
+    gmsh = pytest.importorskip("gmsh")
+    rng = np.random.default_rng(8)
+    s = construct.cylinder(4.0, 9.0, periodic=True) if case == "cylinder" else \
+        random_surface(rng, periodic_u=case == "random_periodic")
+    path = export(s, "iges", tmp_path / "s.igs")
+    gmsh.initialize()
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.occ.importShapes(str(path))
+        gmsh.model.occ.synchronize()
+        faces = gmsh.model.getEntities(2)
+        assert len(faces) == 1
+        tag = faces[0][1]
+        assert "BSpline" in gmsh.model.getType(2, tag)
+        lo, hi = gmsh.model.getParametrizationBounds(2, tag)
+        (u0, u1), (v0, v1) = s.domain
+        np.testing.assert_allclose([lo[0], hi[0], lo[1], hi[1]], [u0, u1, v0, v1], atol=1e-12)
+        u, v = rng.uniform(u0, u1, 50), rng.uniform(v0, v1, 50)
+        X = np.array(gmsh.model.getValue(2, tag, np.stack([u, v], 1).ravel().tolist())).reshape(-1, 3)
+    finally:
+        gmsh.finalize()
+    scale = 1 + float(np.abs(np.asarray(s.control_points)).max())
+    np.testing.assert_allclose(X, reference_points(s, u, v), atol=1e-10 * scale, rtol=0)
