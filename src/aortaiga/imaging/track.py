@@ -254,7 +254,44 @@ def _polar_profile(mask, vals, lumen, background, centre_rc, step_mm):
     win = _N_ANGLES // 4 + 1
     wrapped = np.concatenate([r[-(win // 2) :], r, r[: win // 2]])
     med = ndimage.median_filter(wrapped, size=win, mode="nearest")[win // 2 : win // 2 + _N_ANGLES]
-    return np.minimum(r, med + 0.25) * step_mm, b_ok
+    r = np.minimum(r, med + 0.25)
+    # ... and wide bumps (a large branch's oblique ostium) to a robustly fitted ellipse.
+    ell = _fit_ellipse_radii(r)
+    if ell is not None:
+        r = np.minimum(r, ell + 0.25)
+    return r * step_mm, b_ok
+
+
+_THETA = np.arange(_N_ANGLES) * (2 * np.pi / _N_ANGLES)
+_COS, _SIN = np.cos(_THETA), np.sin(_THETA)
+
+
+def _fit_ellipse_radii(r: np.ndarray, iterations: int = 4, tol: float = 0.5):
+    """Radii along the rays of the ellipse fitted to a polar profile, or None.
+
+    Conic ``A x^2 + B xy + C y^2 + D x + E y = 1`` by least squares on the profile points
+    (centre at the origin, so a non-degenerate section gives a well-posed system), refitted
+    without the points more than ``tol`` pixels outside the fit (outward bumps)."""
+    x, y = r * _COS, r * _SIN
+    use = np.ones(_N_ANGLES, bool)
+    rho = None
+    for _ in range(iterations):
+        if use.sum() < 8:
+            return None
+        M = np.stack([x * x, x * y, y * y, x, y], axis=1)
+        coef, *_ = np.linalg.lstsq(M[use], np.ones(int(use.sum())), rcond=None)
+        A, B, C, D, E = coef
+        a = A * _COS**2 + B * _COS * _SIN + C * _SIN**2
+        b = D * _COS + E * _SIN
+        disc = b * b + 4 * a
+        if np.any(a <= 0) or np.any(disc < 0) or 4 * A * C - B * B <= 0:
+            return None
+        rho = (-b + np.sqrt(disc)) / (2 * a)
+        new_use = r - rho <= tol
+        if np.array_equal(new_use, use):
+            break
+        use = new_use
+    return rho
 
 
 def _open_by_disc(inside: np.ndarray, radius_px: float) -> np.ndarray:
@@ -505,8 +542,11 @@ def _descending_pass(sampler: _Sampler, vol: Volume, centre, r, lumen, bg, last_
     return np.asarray(conv), np.asarray(slices), arch
 
 
-def _rejection(sec: _Section, ref_area: float) -> str | None:
-    """Why a segmented plane is not a continuation of the tracked tube (None: it is)."""
+def _rejection(sec: _Section, ref_area: float, ref_elongation: float = 1.0) -> str | None:
+    """Why a segmented plane is not a continuation of the tracked tube (None: it is).
+
+    ``ref_area`` and ``ref_elongation`` (``d_max / d_min``) are the medians of the neighbouring
+    accepted planes: a tube changes slowly, a junction (heart, bifurcation) abruptly."""
     if not sec.ok:
         return sec.reason
     if sec.occupancy > 0.25:
@@ -515,7 +555,8 @@ def _rejection(sec: _Section, ref_area: float) -> str | None:
         return "lost"
     if sec.area > 1.35 * ref_area:
         return "size jump"
-    if sec.d_max / max(sec.d_min, 1e-9) > 1.8 or sec.solidity < 0.85:
+    elongation = sec.d_max / max(sec.d_min, 1e-9)
+    if elongation > min(1.8, 1.2 * max(ref_elongation, 1.0)) or sec.solidity < 0.85:
         return "split"
     return None
 
@@ -526,7 +567,7 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
     t = direction / np.linalg.norm(direction)
     c = np.asarray(centre, float)
     u_hint = np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    areas, rmaxs = [], []
+    areas, rmaxs, elong = [], [], []
     reason = "steps"
     for step in range(max_steps):
         h = max(sampler.step, 0.2 * r)
@@ -537,7 +578,7 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
         sec = _segment_plane(vals, outside, lo, hi, r_ref, sampler.step)
         med_a = float(np.median(areas[-8:])) if areas else np.pi * r * r
         ratio = sec.d_max / max(sec.d_min, 1e-9) if sec.ok else 0.0
-        why = _rejection(sec, med_a)
+        why = _rejection(sec, med_a, float(np.median(elong[-8:])) if elong else 1.0)
         if why is not None:
             reason = why
             break
@@ -554,6 +595,7 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
         u_hint = u
         r = float(np.sqrt(sec.area / np.pi))
         areas.append(sec.area)
+        elong.append(sec.d_max / max(sec.d_min, 1e-9))
         rmaxs.append(float(np.max(sec.profile)))
         # Running local levels (exponential average: slow MR coil-sensitivity drift is followed).
         lumen = 0.7 * lumen + 0.3 * sec.lumen
@@ -564,6 +606,10 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
                   f"ratio={ratio:.2f} lum={sec.lumen:.0f} bg={sec.background:.0f}")
         if progress is not None:
             progress(step, q)
+    if reason in ("chamber", "size jump", "split") and len(planes) > 3:
+        # The junction begins somewhere between the last good plane and the rejected one:
+        # give up the last good plane too, so that nothing of the chamber/branch enters the mask.
+        planes = planes[:-1]
     return planes, reason
 
 
@@ -585,14 +631,16 @@ def _refine(sampler: _Sampler, planes: list[_Plane], iterations: int = 2) -> lis
         T[-1] = C[-1] - C[-2]
         T /= np.linalg.norm(T, axis=1, keepdims=True)
         A = np.array([p.sec.area for p in planes])
+        EL = np.array([p.sec.d_max / max(p.sec.d_min, 1e-9) for p in planes])
         out = []
         for i, (p, t) in enumerate(zip(planes, T)):
             r_ref = float(np.max(p.sec.profile))
             vals, outside, u, w, n = sampler.plane(p.centre, t, p.sec.u, 1.9 * r_ref + 4 * sampler.step)
             lo, hi = _levels(p.sec.lumen, p.sec.background)
             sec = _segment_plane(vals, outside, lo, hi, r_ref, sampler.step)
-            ref_area = float(np.median(A[max(0, i - 4) : i + 5]))
-            if _rejection(sec, ref_area) is not None:
+            nb = np.r_[max(0, i - 4) : i, i + 1 : min(len(planes), i + 5)]
+            ref_area = float(np.median(A[nb]))
+            if _rejection(sec, ref_area, float(np.median(EL[nb]))) is not None:
                 if i == 0 or i == len(planes) - 1:
                     continue
                 sec = p.sec  # keep the tracked cut rather than open a hole in the path
