@@ -34,6 +34,8 @@ __all__ = [
 
 # Array axis a of an axial stack runs along LPS axis _AXIAL_LPS[a] (z, y, x).
 _AXIAL_LPS = (2, 1, 0)
+# Fractional-index tolerance for points on the boundary of a source grid.
+_EDGE = 1e-6
 
 
 def permute_axes(volume: Volume, axes: Sequence[int], flip: Sequence[bool] = (False, False, False)) -> Volume:
@@ -140,6 +142,11 @@ def resample_to_grid(
         i = np.arange(start, min(shape[0], start + step), dtype=np.float64)
         idx = np.stack(np.broadcast_arrays(i[:, None, None], j[None], k[None]), axis=0).reshape(3, -1)
         coords = to_src[:3, :3] @ idx + to_src[:3, 3:4]
+        # Target points on the source's boundary voxel centres may fall 1e-15 outside by
+        # round-off; snap them in so they are interpolated rather than filled.
+        upper = np.asarray(volume.shape, dtype=np.float64)[:, None] - 1.0
+        coords = np.where((coords < 0) & (coords > -_EDGE), 0.0, coords)
+        coords = np.where((coords > upper) & (coords < upper + _EDGE), upper, coords)
         out[start : start + len(i)] = ndimage.map_coordinates(
             src, coords, order=order, mode="constant", cval=fill, prefilter=False
         ).reshape(len(i), shape[1], shape[2])
@@ -184,7 +191,8 @@ def to_axial(volume: Volume, order: int = 1, *, fill: float | None = None, tol: 
     lps = volume.index_to_lps(corners)
     lo, hi = lps.min(axis=0), lps.max(axis=0)
     counts = np.floor((hi - lo) / spacing_xyz + 1e-9).astype(int) + 1  # x, y, z
-    affine = np.eye(4)
+    affine = np.zeros((4, 4))
+    affine[3, 3] = 1.0
     for a, lps_axis in enumerate(_AXIAL_LPS):
         affine[lps_axis, a] = spacing_xyz[lps_axis]
     affine[:3, 3] = lo
