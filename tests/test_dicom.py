@@ -460,3 +460,27 @@ def test_writer_rejects_bad_input(tmp_path):
         write_dicom_series(vol.with_array(np.full(vol.shape, np.nan)), tmp_path)
     with pytest.raises(InputError, match="32 x 32"):
         write_dicom_series(vol, tmp_path, transfer_syntax="jpeg2000 lossless")
+
+
+@pytest.mark.parametrize("name", ["MR_small_RLE.dcm", "MR_small_jp2klossless.dcm"])
+def test_third_party_compressed_files_decode_like_the_uncompressed_original(tmp_path, name):
+    """pydicom's bundled vendor files (RLE, JPEG 2000 lossless) of the same MR image, made into
+    two-slice series by a shifted copy, read back to the uncompressed original's values."""
+    from pydicom.data import get_testdata_file
+
+    def series(src, folder):
+        folder.mkdir()
+        ds = pydicom.dcmread(src)
+        ds.save_as(folder / "a.dcm")
+        normal = np.cross([float(v) for v in ds.ImageOrientationPatient[:3]], [float(v) for v in ds.ImageOrientationPatient[3:]])
+        ds.ImagePositionPatient = [f"{float(p) + 1.5 * n:.6f}" for p, n in zip(ds.ImagePositionPatient, normal)]
+        ds.SOPInstanceUID = generate_uid()
+        ds.save_as(folder / "b.dcm")
+        return load_series(folder)
+
+    ref = series(get_testdata_file("MR_small.dcm"), tmp_path / "ref")
+    vol = series(get_testdata_file(name), tmp_path / "cmp")
+    assert vol.meta["transfer_syntax_uid"] != ref.meta["transfer_syntax_uid"]
+    np.testing.assert_array_equal(vol.array, ref.array)
+    np.testing.assert_allclose(vol.affine, ref.affine, atol=1e-9)
+    assert vol.spacing[0] == pytest.approx(1.5, abs=1e-5)

@@ -90,6 +90,8 @@ class SeriesInfo:
         transfer_syntax: name of the transfer syntax (e.g. ``"JPEG 2000 Image Compression
             (Lossless Only)"``).
         multiframe: whether the images come from multi-frame (enhanced) files.
+        slice_thickness: the header's SliceThickness in mm (``None`` if absent); informative
+            only, it often differs from the slice spacing.
         problem: ``""`` when :func:`load_series` can read the series as is; otherwise why not
             (missing slices, uneven spacing, mixed sizes, a single image, ...).
     """
@@ -106,6 +108,7 @@ class SeriesInfo:
     spacing: tuple[float, float, float] | None
     transfer_syntax: str
     multiframe: bool
+    slice_thickness: float | None
     problem: str
 
     @property
@@ -508,6 +511,7 @@ def _info(group: _Group, spacing_tolerance: float = 0.01) -> SeriesInfo:
         spacing=spacing,
         transfer_syntax=h["transfer_syntax"],
         multiframe=h["multiframe"],
+        slice_thickness=h["slice_thickness"],
         problem=problem,
     )
 
@@ -549,12 +553,14 @@ def describe_series(path, *, spacing_tolerance: float = 0.01) -> str:
         lines.append(f"[{i}] {s.uid or '(no SeriesInstanceUID)'}{mark}")
         lines.append(
             f"    {s.modality or '?'} | {s.description or '(no description)'} | "
-            f"{s.manufacturer or '(unknown manufacturer)'} | series number {s.series_number}"
+            f"{s.manufacturer or '(unknown manufacturer)'} | series number "
+            f"{s.series_number if s.series_number is not None else '-'}"
         )
         lines.append(
             f"    {s.n_files} file(s), {s.n_slices} image(s){' (multi-frame)' if s.multiframe else ''}; "
             f"shape {s.shape[0]} x {s.shape[1]} x {s.shape[2]} (slices x rows x columns); {s.orientation}; "
             f"spacing {spacing} (slice, row, column)"
+            + (f"; header SliceThickness {s.slice_thickness:.4g} mm" if s.slice_thickness is not None else "")
         )
         lines.append(f"    transfer syntax: {s.transfer_syntax or '(unknown)'}")
         if s.problem:
