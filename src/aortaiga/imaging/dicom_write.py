@@ -89,29 +89,34 @@ def _quantize(array: np.ndarray, rescale) -> tuple[np.ndarray, float, float]:
     """Stored 16-bit integers and (slope, intercept) with ``array ~= stored * slope + intercept``.
 
     ``rescale=None`` (auto): integer-valued data that fit in int16/uint16 are stored as they are
-    (slope 1, intercept 0); other data are mapped linearly onto 0..65535. A ``(slope,
-    intercept)`` pair is used as given (values outside the 16-bit range raise).
+    (slope 1, intercept 0); other data are mapped linearly onto 0..65535 (error at most half a
+    step, ``slope / 2``). A ``(slope, intercept)`` pair is used as given (values outside the
+    16-bit range raise). Slope and intercept are rounded to DICOM decimal strings *before*
+    quantizing, so a reader applying the written values gets exactly ``stored * slope +
+    intercept``.
     """
-    a = np.asarray(array, dtype=np.float64)
-    if not np.all(np.isfinite(a)):
+    arr = np.asarray(array)
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         raise InputError("the volume holds NaN or infinite values; DICOM cannot store them")
-    lo, hi = float(a.min()), float(a.max())
+    lo, hi = float(arr.min()), float(arr.max())
+    integral = arr.dtype.kind in "iub" or bool(np.array_equal(arr, np.rint(arr)))
     if rescale is None:
-        if np.array_equal(a, np.rint(a)) and lo >= -32768 and hi <= 65535 and (hi <= 32767 or lo >= 0):
-            slope, intercept = 1.0, 0.0
-        else:
-            intercept = float(_ds(lo))
-            slope = float(_ds((hi - lo) / 65535.0 if hi > lo else 1.0))
-            # The DS-rounded slope may be slightly smaller: grow it until hi fits.
-            for _ in range(60):  # DS keeps >= ~10 significant digits: 1e-9 steps survive
-                if (hi - intercept) / slope <= 65535.0:
-                    break
-                slope = float(_ds(slope * (1.0 + 1e-9)))
+        if integral and lo >= -32768 and hi <= 65535 and (hi <= 32767 or lo >= 0):
+            dtype = np.uint16 if lo >= 0 else np.int16
+            return arr.astype(dtype), 1.0, 0.0
+        intercept = float(_ds(lo))
+        if intercept > lo:  # the DS rounding must not cut off the minimum
+            intercept = float(_ds(lo - abs(lo) * 1e-9 - 1e-12))
+        slope = float(_ds((hi - intercept) / 65535.0 if hi > intercept else 1.0))
+        for _ in range(60):  # DS keeps >= ~10 significant digits: 1e-9 steps survive rounding
+            if (hi - intercept) / slope <= 65535.0:
+                break
+            slope = float(_ds(slope * (1.0 + 1e-9)))
     else:
         slope, intercept = float(_ds(rescale[0])), float(_ds(rescale[1]))
         if slope == 0:
             raise InputError("RescaleSlope must not be 0")
-    stored = np.rint((a - intercept) / slope)
+    stored = np.rint((np.asarray(arr, dtype=np.float64) - intercept) / slope)
     smin, smax = float(stored.min()), float(stored.max())
     if smin >= 0 and smax <= 65535:
         return stored.astype(np.uint16), slope, intercept
