@@ -733,7 +733,8 @@ def load_series(
     frames = [group.frames[i] for i in geo.order]
     fr0 = frames[0]
     n = len(frames)
-    stack = np.empty((n, fr0.rows, fr0.cols), dtype=np.float64)
+    # Rescale in float64 per image, store in the output dtype (half the memory of a float64 stack).
+    stack = np.empty((n, fr0.rows, fr0.cols), dtype=np.float64 if geo.resampled else dtype)
     cache: dict[Path, np.ndarray] = {}
     rgb = False
     for k, fr in enumerate(frames):
@@ -756,7 +757,7 @@ def load_series(
         image = pixels[fr.frame if fr.frame is not None else 0]
         if image.ndim == 3:
             image = rgb_to_gray(image)
-        stack[k] = image * fr.slope + fr.intercept
+        stack[k] = np.asarray(image, dtype=np.float64) * fr.slope + fr.intercept
     if geo.resampled:
         stack = _resample_slices(stack, geo.slice_index, geo.n_slices)
     h = group.header
