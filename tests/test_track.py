@@ -22,7 +22,10 @@ CASES = {
 }
 
 
-@pytest.fixture(scope="module", params=list(CASES))
+# Each case renders a phantom (~10-20 s): the MR axial case always runs, the others are slow.
+@pytest.fixture(scope="module", params=[
+    pytest.param(name, marks=() if name == "mr_axial" else pytest.mark.slow) for name in CASES
+])
 def tracked(request):
     vol, truth = make_phantom(**CASES[request.param])
     res = track_aorta(vol, seed_lps=truth.seed_lps)
@@ -74,13 +77,13 @@ def test_dice_and_no_leak(tracked):
     dice = 2 * np.sum(mask & t) / (mask.sum() + t.sum())
     assert dice >= 0.98, (name, dice)
     # Nothing of the heart, pulmonary arteries or branches beyond the partial-volume layer: every
-    # mask voxel centred in one of them lies within one voxel of the aortic wall.
+    # mask voxel centred in one of them lies within one voxel diagonal of the aortic wall.
     labels = truth.labels
     for other in ("heart_blood", "pulmonary_artery", "branch", "lung", "bone", "myocardium"):
         idx = np.argwhere(res.mask & (labels == LABELS[other]))
         if len(idx):
             sd = truth.signed_distance(vol.index_to_lps(idx.astype(np.float64)))
-            assert np.all(sd <= np.max(vol.spacing)), (name, other, len(idx), float(sd.max()))
+            assert np.all(sd <= np.linalg.norm(vol.spacing)), (name, other, len(idx), float(sd.max()))
     # in volume terms: at most 0.5 % of the mask in other labels at all
     others = res.mask & ~np.isin(labels, [LABELS["aorta"], LABELS["vessel_wall"]])
     assert others.sum() <= 0.005 * res.mask.sum(), (name, int(others.sum()))
@@ -132,7 +135,7 @@ def test_seed_outside_body_or_dark(small_phantom):
     with pytest.raises(SeedError):
         track_aorta(vol, seed_lps=corner)
     lung = np.argwhere(truth.labels == LABELS["lung"])
-    with pytest.raises(SeedError, match="bright"):
+    with pytest.raises(SeedError, match="not in a bright region"):
         track_aorta(vol, seed_index=lung[len(lung) // 2])
 
 

@@ -55,7 +55,7 @@ def minmax_scale(image, out_range: tuple[float, float] = (0.0, 255.0)) -> np.nda
     mn, mx = float(arr.min()), float(arr.max())
     if mx == mn:
         return np.full_like(arr, lo)
-    return lo + (arr - mn) * ((hi - lo) / (mx - mn))
+    return lo + (hi - lo) * ((arr - mn) / (mx - mn))  # x = max gives exactly hi
 
 
 def gamma_correction(image, gamma: float, in_range: tuple[float, float] | None = None) -> np.ndarray:

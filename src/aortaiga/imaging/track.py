@@ -447,33 +447,55 @@ def _vessel_direction(vol: Volume, image: np.ndarray, seed_lps, max_radius_mm: f
     return axis / np.linalg.norm(axis)
 
 
-def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float, axis=None):
-    """Lumen/background levels and radius from the axial slice through the seed.
+def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float, axes):
+    """Vessel axis, lumen/background levels and radius at the seed.
 
     Everything is local to the seed (no global threshold: in CT bone is brighter than blood):
     the lumen intensity ``L`` and the noise ``s`` are the median and MAD of the seed's
-    neighbourhood; the region of intensities within ``L +- 4 s`` connected to the seed gives a
-    first radius; the background is the median of the ring around it; the level is then refined
-    to the midpoint between lumen and background by segmenting the section (3 rounds)."""
-    t = np.array([0.0, 0.0, 1.0]) if axis is None else np.asarray(axis, float)
-    u0 = np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    vals, outside, u, w, n = sampler.plane(seed_lps, t, u0, 2.0 * max_radius_mm)
-    good = vals[~outside]
-    if good.size < 16 or float(good.max()) == float(good.min()):
-        raise SeedError("the region around the seed is empty or uniform; put the seed inside the bright aorta")
-    yy, xx = np.ogrid[: vals.shape[0], : vals.shape[1]]
-    dist_c = np.sqrt((yy - n) ** 2 + (xx - n) ** 2)
-    nb = vals[(dist_c <= max(2.0, 2.0 / sampler.step)) & ~outside]
-    lum = float(np.median(nb))
-    noise = 1.4826 * float(np.median(np.abs(nb - lum)))
-    tol = max(4.0 * noise, 0.02 * float(good.max() - good.min()))
-    band = (np.abs(vals - lum) <= tol) & ~outside
-    lab, _ = ndimage.label(band)
-    if lab[n, n] == 0:
-        raise SeedError("the seed lies on an edge, not inside a homogeneous region; move it into the aorta")
-    region = lab == lab[n, n]
+    neighbourhood; the region of intensities within ``L +- 4 s`` connected to the seed is cut
+    by a plane through the seed for each candidate axis (the Hessian's, and the three LPS
+    axes), and the axis whose cut is smallest is the vessel's (the cross-section perpendicular
+    to a tube is its smallest section); the background is the median of the ring around that
+    cut; the level is then refined to the midpoint between lumen and background by segmenting
+    the section (3 rounds).
+
+    Returns:
+        ``(centre_lps, axis, radius_mm, lumen, background)``.
+    """
+    best = None
+    for t in axes:
+        t = np.asarray(t, float) / np.linalg.norm(t)
+        u0 = np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        vals, outside, u, w, n = sampler.plane(seed_lps, t, u0, 2.0 * max_radius_mm)
+        good = vals[~outside]
+        if good.size < 16 or float(good.max()) == float(good.min()):
+            continue
+        yy, xx = np.ogrid[: vals.shape[0], : vals.shape[1]]
+        dist_c = np.sqrt((yy - n) ** 2 + (xx - n) ** 2)
+        nb = vals[(dist_c <= max(2.0, 2.0 / sampler.step)) & ~outside]
+        lum = float(np.median(nb))
+        if lum < float(np.median(good)):
+            raise SeedError(
+                f"the seed is not in a bright region (intensity {lum:.4g}, below the median {np.median(good):.4g} "
+                "of its surroundings): it is outside the body or in dark tissue; put it inside the "
+                "contrast-filled descending aorta"
+            )
+        noise = 1.4826 * float(np.median(np.abs(nb - lum)))
+        tol = max(4.0 * noise, 0.02 * float(good.max() - good.min()))
+        band = (np.abs(vals - lum) <= tol) & ~outside
+        lab, _ = ndimage.label(band)
+        if lab[n, n] == 0:
+            continue
+        region = lab == lab[n, n]
+        touches = region[0].any() or region[-1].any() or region[:, 0].any() or region[:, -1].any()
+        area = float(region.sum()) + (1e12 if touches else 0.0)
+        if best is None or area < best[0]:
+            best = (area, t, vals, outside, u, w, n, dist_c, lum, tol, region)
+    if best is None:
+        raise SeedError("the seed lies on an edge or in an empty region; move it into the aorta")
+    area, t, vals, outside, u, w, n, dist_c, lum, tol, region = best
     r = float(np.sqrt(region.sum() / np.pi)) * sampler.step
-    if r > max_radius_mm or region[0].any() or region[-1].any() or region[:, 0].any() or region[:, -1].any():
+    if area >= 1e12 or r > max_radius_mm:
         raise SeedError(
             "the homogeneous region around the seed is wider than an aorta "
             f"(max_radius_mm={max_radius_mm}): the seed is outside the body or in a large structure; "
@@ -502,7 +524,7 @@ def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float, axis=None):
             f"(max_radius_mm={max_radius_mm}); move the seed into the descending aorta"
         )
     centre = sampler.to_lps(seed_lps, u, w, n, sec.centroid)
-    return centre, r, sec.lumen, sec.background
+    return centre, t, r, sec.lumen, sec.background
 
 
 def _levels(lumen, background, hi_factor=0.75):
@@ -826,8 +848,10 @@ def track_aorta(
     if k_last - k_first < 2:
         raise TrackingError(f"the slice range [{k_first}, {k_last}] is too short to track; widen it")
     sampler = _Sampler(ax, image, step)
-    axis = _vessel_direction(ax, image, seed, max_radius_mm)
-    centre, r, lumen, bg = _init_at_seed(sampler, seed, max_radius_mm, axis)
+    candidates = [_vessel_direction(ax, image, seed, max_radius_mm), *np.eye(3)[::-1]]
+    centre, axis, r, lumen, bg = _init_at_seed(sampler, seed, max_radius_mm, candidates)
+    if axis[2] < 0:
+        axis = -axis
     if axis[2] >= np.cos(np.radians(45.0)):
         conv, conv_slices, arch = _descending_pass(sampler, ax, centre, r, lumen, bg, k_last)
     else:  # the vessel at the seed is not cut across by axial slices: no axial pass
