@@ -166,9 +166,10 @@ def circle(radius: float, center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), x_axis
             instead of the open one (``2 n_arcs + 1`` points, first == last).
         n_arcs: segments, ``>= 3``.
     """
+    r = _positive(radius, "radius")
     if int(n_arcs) < 3:
         raise InputError(f"a full circle needs n_arcs >= 3 rational quadratic segments, got {n_arcs}")
-    return ellipse(radius, radius, center, normal, x_axis, periodic, n_arcs)
+    return ellipse(r, r, center, normal, x_axis, periodic, n_arcs)
 
 
 def ellipse(semi_axis_1: float, semi_axis_2: float, center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0),
