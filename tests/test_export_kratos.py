@@ -1,0 +1,155 @@
+"""Kratos export, proven with the real Kratos Kirchhoff–Love shell (KratosMultiphysics +
+IgaApplication + StructuralMechanicsApplication + LinearSolversApplication from PyPI):
+
+* Scordelis–Lo roof (R = 25, L = 50, 40°, t = 0.25, E = 4.32e8, nu = 0, self-weight 90 per
+  area), built by aortaiga.splines.construct, refined by aortaiga.splines.refine to cubic,
+  exported by us: vertical displacement at the free-edge midpoint within 0.5% of 0.3006.
+* A straight tube under internal pressure, one end clamped and the other free: the radial
+  displacement away from the ends is p R^2 / (E t) within 1%. Kirchhoff–Love shells need a
+  C^1 surface (rotations are not coupled across C^0 lines), and the exact rational circle is
+  C^0 at its arc joints, so the tube is a C^2 periodic cubic interpolating the circle (its
+  radius error is measured and is far below the tolerance).
+
+Kratos runs in a subprocess (its applications register globally) from the export folder; the
+displacements of the control points come back as json and are evaluated here with scipy.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.interpolate import BSpline
+
+pytest.importorskip("KratosMultiphysics")
+pytest.importorskip("KratosMultiphysics.IgaApplication")
+
+from aortaiga.errors import ExportError  # noqa: E402
+from aortaiga.iga.export import export  # noqa: E402
+from aortaiga.splines import NURBS, construct, design_matrix  # noqa: E402
+from aortaiga.splines.knots import open_uniform_knot_vector, uniform_periodic_knot_vector  # noqa: E402
+from aortaiga.splines.refine import refine  # noqa: E402
+
+RUNNER = r'''
+import json, sys
+import KratosMultiphysics as KM
+import KratosMultiphysics.IgaApplication  # noqa: F401
+import KratosMultiphysics.StructuralMechanicsApplication  # noqa: F401
+import KratosMultiphysics.LinearSolversApplication  # noqa: F401
+from KratosMultiphysics.StructuralMechanicsApplication.structural_mechanics_analysis import (
+    StructuralMechanicsAnalysis)
+KM.Logger.GetDefaultOutput().SetSeverity(KM.Logger.Severity.WARNING)
+name = sys.argv[1]
+with open(name + ".project_parameters.json") as f:
+    params = KM.Parameters(f.read())
+model = KM.Model()
+StructuralMechanicsAnalysis(model, params).Run()
+mp = model["IgaModelPart"]
+d = {int(n.Id): [n.GetSolutionStepValue(v) for v in (KM.DISPLACEMENT_X, KM.DISPLACEMENT_Y,
+     KM.DISPLACEMENT_Z)] for n in mp.Nodes}
+json.dump(d, open(name + ".displacements.json", "w"))
+'''
+
+
+def _run_kratos(folder, name):
+    (folder / "run_kratos.py").write_text(RUNNER)
+    proc = subprocess.run([sys.executable, "run_kratos.py", name], cwd=folder, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    disp = json.loads((folder / f"{name}.displacements.json").read_text())
+    return {int(k): np.array(v) for k, v in disp.items()}
+
+
+def _field(face, disp, u, v):
+    """Points and displacements of one CAD face at parameters (u, v), from the file."""
+    S = face["surface"]
+    ids = [c[0] for c in S["control_points"]]
+    X = np.array([c[1][:3] for c in S["control_points"]])
+    W = np.array([c[1][3] for c in S["control_points"]])
+    D = np.array([disp[i] for i in ids])
+    (U, V), (p, q) = [np.array(k) for k in S["knot_vectors"]], S["degrees"]
+    nu, nv = len(U) - p - 1, len(V) - q - 1
+    Bu = BSpline(U, np.eye(nu), p)(np.asarray(u, float))
+    Bv = BSpline(V, np.eye(nv), q)(np.asarray(v, float))
+    N = (Bu[:, None, :] * Bv[:, :, None]).reshape(len(Bu), -1) * W  # u fastest
+    N /= N.sum(1, keepdims=True)
+    return N @ X, N @ D
+
+
+def test_scordelis_lo_roof(tmp_path):
+    roof = refine(construct.scordelis_lo_roof(), elevate=[1, 2], h=[12, 12])  # cubic, 12 x 12
+    assert roof.degrees == (3, 3)
+    export(roof, "kratos", tmp_path / "roof.cad.json", thickness=0.25, young_modulus=4.32e8,
+           poisson_ratio=0.0, surface_load=(0.0, 0.0, -90.0),
+           supports={"diaphragm_0": ("v_start", (False, True, True)),  # rigid diaphragms
+                     "diaphragm_1": ("v_end", (False, True, True)),
+                     "anchor": (("point", 0, (0, 0)), (True, False, False))})  # axial rigid mode
+    for suffix in ("cad.json", "physics.iga.json", "materials.json", "project_parameters.json"):
+        assert (tmp_path / f"roof.{suffix}").exists()
+    disp = _run_kratos(tmp_path, "roof")
+    face = json.loads((tmp_path / "roof.cad.json").read_text())["breps"][0]["faces"][0]
+    (u0, u1), _ = roof.domain
+    X, D = _field(face, disp, [u0, u1, 0.5 * (u0 + u1)], [0.5, 0.5, 0.5])
+    # free edges at +-40 deg (z = R cos 40), mid-span x = 25
+    np.testing.assert_allclose(X[:2, 0], 25.0, atol=1e-9)
+    np.testing.assert_allclose(X[:2, 2], 25.0 * np.cos(np.deg2rad(40)), atol=1e-9)
+    w_mid = -D[0, 2]
+    print(f"Scordelis-Lo free-edge midpoint vertical displacement {w_mid:.6f} (reference 0.3006)")
+    assert abs(w_mid / 0.3006 - 1) < 0.005
+    assert abs(D[1, 2] - D[0, 2]) < 1e-8 and abs(D[0, 1] + D[1, 1]) < 1e-8  # symmetry
+
+
+def _smooth_tube(R, L, m=24, nv=40):
+    """C^2 periodic cubic interpolating the circle of radius R at m points, extruded to L."""
+    U = uniform_periodic_knot_vector(m, 3)
+    u0, u1 = U[3], U[-4]
+    par = u0 + (u1 - u0) * np.arange(m) / m
+    A = np.asarray(design_matrix(U, 3, par, periodic=True))
+    th = 2 * np.pi * (par - u0) / (u1 - u0)
+    C = np.linalg.solve(A, np.stack([R * np.cos(th), R * np.sin(th)], 1))
+    C = np.concatenate([C, C[:3]])
+    V = open_uniform_knot_vector(nv, 3)
+    cp = np.zeros((m + 3, nv, 3))
+    for j, z in enumerate(np.linspace(0.0, L, nv)):
+        cp[:, j, :2], cp[:, j, 2] = C, z
+    return NURBS((U, V), cp, (3, 3), periodic=(True, False))
+
+
+def test_tube_under_internal_pressure(tmp_path):
+    R, L, t, E, nu, p = 10.0, 60.0, 0.2, 1.0e4, 0.3, 0.1  # mm, MPa
+    tube = _smooth_tube(R, L)
+    export(tube, "kratos", tmp_path / "tube.cad.json", thickness=t, young_modulus=E, poisson_ratio=nu,
+           pressure=p, supports={"inlet": ("v_start", (True, True, True))})  # outlet end free
+    disp = _run_kratos(tmp_path, "tube")
+    cad = json.loads((tmp_path / "tube.cad.json").read_text())
+    faces = cad["breps"][0]["faces"]
+    assert len(faces) == 1  # periodic: one patch, wrapped control points are shared nodes
+    ids = [c[0] for c in faces[0]["surface"]["control_points"]]
+    assert len(set(ids)) == 24 * 40
+    (u0, u1), _ = tube.domain
+    w_exact = p * R**2 / (E * t)
+    for v in (0.3, 0.5, 0.8):  # away from the clamped end (boundary layer ~ sqrt(R t) = 1.4 mm)
+        uu = np.linspace(u0, u1, 13)[:-1]
+        X, D = _field(faces[0], disp, uu, np.full(uu.size, v))
+        r = np.hypot(X[:, 0], X[:, 1])
+        assert np.max(np.abs(r / R - 1)) < 1e-4  # the interpolated circle
+        w = np.einsum("ij,ij->i", X[:, :2], D[:, :2]) / r
+        print(f"tube v={v}: radial displacement / (p R^2 / E t) = {w / w_exact}")
+        assert np.max(np.abs(w / w_exact - 1)) < 0.01
+
+
+def test_kratos_bad_input(tmp_path):
+    roof = construct.scordelis_lo_roof()
+    with pytest.raises(ExportError, match="cad.json"):
+        export(roof, "kratos", tmp_path / "roof.json")
+    with pytest.raises(ExportError, match="thickness"):
+        export(roof, "kratos", tmp_path / "roof.cad.json", thickness=-1.0)
+    with pytest.raises(ExportError, match="unknown side"):
+        export(roof, "kratos", tmp_path / "roof.cad.json", supports={"a": ("top", (True, True, True))})
+    with pytest.raises(ExportError, match="periodic"):
+        export(construct.cylinder(1.0, 2.0, periodic=True), "kratos", tmp_path / "c.cad.json",
+               supports={"a": ("u_start", (True, True, True))})
+    assert list(tmp_path.iterdir()) == []
