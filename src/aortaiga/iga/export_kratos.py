@@ -10,18 +10,22 @@ each other by file name, so run Kratos from that folder)::
                                3-D edge curves with their topology (face, trim, direction)
     NAME.physics.iga.json      IgaModeler: Shell3pElement on every face ("StructuralAnalysis"),
                                LoadCondition on every face ("Load"), GeometrySurfaceNodes for
-                               every named support, CouplingPenaltyCondition on every seam edge
-    NAME.materials.json        LinearElasticPlaneStress2DLaw with E, nu, thickness; penalty
-                               factors of the couplings
+                               every named support
+    NAME.materials.json        LinearElasticPlaneStress2DLaw with E, nu, thickness
     NAME.project_parameters.json
                                linear static StructuralMechanicsAnalysis (sparse LU), the
                                supports as DISPLACEMENT Dirichlet processes, the load as
                                SURFACE_LOAD (force per area) or PRESSURE (along the normal)
 
-* A periodic direction is cut into ``>= 3`` open patches exactly as for MFEM; neighbouring
-  patches share an edge brep whose topology names both trims (``relative_direction`` false
-  for the second), coupled by penalty (``CouplingPenaltyCondition``: displacement and rotation),
-  the way Kratos couples multi-patch shells.
+* One patch, in the stored form. A periodic direction stays periodic: the unclamped periodic
+  knot vector is written as it is, the trimming loop is the domain ``[U[p], U[n]]``, and the
+  ``p`` wrapped control points carry the node ids of the first ``p``, so Kratos assembles one
+  closed surface that is ``C^{p-1}`` across the seam (no seam edge, no coupling). (Cutting
+  into patches coupled by ``CouplingPenaltyCondition`` on ``SurfaceEdgeSurfaceEdge`` edges was
+  tried: with Kratos 10.4.4 those conditions assembled to zero stiffness for our breps, so the
+  patches stayed unconnected; it is not offered.)
+* Kirchhoff–Love shells need a ``C^1`` surface: rotations are not coupled across ``C^0``
+  lines (e.g. the arc joints of the exact rational circle), which act as hinges.
 * Supports are the control points of a side (``GeometrySurfaceNodes`` with
   ``local_parameters`` ``[-1, 0]`` = v-start, ``[-1, 1]`` = v-end, ``[0, -1]`` = u-start,
   ``[1, -1]`` = u-end, on every patch touching that side) with chosen displacement components
@@ -41,7 +45,7 @@ import numpy as np
 
 from .._atomic import StagedOutputs
 from ..errors import ExportError
-from .export_common import OpenPatch, PatchGrid, check_surface, split_into_patches
+from .export_common import OpenPatch, PatchGrid, check_surface
 
 __all__ = ["kratos_files", "write_kratos", "KRATOS_SIDES"]
 
@@ -137,9 +141,6 @@ def kratos_files(
     supports: Mapping[str, tuple[str, Sequence[bool]]] | None = None,
     surface_load: Sequence[float] | None = None,
     pressure: float | None = None,
-    penalty_factor: float | None = None,
-    min_segments: int = 3,
-    periodic: str = "shared",
 ) -> dict[str, dict]:
     """The four Kratos json objects of a surface (module docstring), keyed by file name.
 
@@ -148,20 +149,12 @@ def kratos_files(
         name: file stem: ``NAME.cad.json``, ``NAME.physics.iga.json``, ...
         thickness, young_modulus, poisson_ratio: shell material (units of the spline).
         supports: ``{model part name: (side, (fix_x, fix_y, fix_z))}`` with side one of
-            ``v_start | v_end | u_start | u_end`` (its control points on every patch), or
-            ``("point", k, (i, j))``: the corner ``u = i, v = j`` (0 = start, 1 = end) of patch
-            ``k`` (patch order of :meth:`PatchGrid.flat`, u fastest) — e.g. to remove rigid-body
-            modes. Default: ``inlet`` = v-start and ``outlet`` = v-end fully fixed (a direction
-            that is periodic has no sides).
+            ``v_start | v_end | u_start | u_end`` (the control points of that side), or
+            ``("point", 0, (i, j))``: the corner control point ``i, j`` (0 = first, 1 = last of
+            the stored net) — e.g. to remove a rigid-body mode. Default: ``inlet`` = v-start
+            and ``outlet`` = v-end fully fixed (a periodic direction has no sides).
         surface_load: force per unit area ``(fx, fy, fz)`` (``SURFACE_LOAD``), or
         pressure: along the surface normal (``PRESSURE``).
-        penalty_factor: coupling penalty for seams (default ``1e3 E t / h_min``-like scale:
-            ``1e4 * young_modulus * thickness``).
-        periodic: how a closed direction is written: ``"shared"`` (default) one patch in the
-            stored periodic form whose wrapped control points are the same Kratos nodes (exact
-            ``C^{p-1}``, no coupling needed), or ``"patches"``: cut into ``min_segments >= 3``
-            patches coupled by penalty on their seam edges.
-        min_segments: patches around a periodic direction for ``periodic="patches"``.
 
     Raises:
         ExportError: bad material values, unknown side, side on a periodic direction.
@@ -176,28 +169,20 @@ def kratos_files(
         raise ExportError("give either surface_load or pressure, not both")
     node_ids = _Ids(1)
     id_grids = {}
-    if any(spline.periodic) and periodic == "shared":
-        # one patch in the stored periodic form; the p wrapped control points reuse the node
-        # ids of the first p, so Kratos sees one closed C^{p-1} surface (no seam, no coupling)
-        cp = np.asarray(spline.control_points, dtype=np.float64)
-        w = np.asarray(spline.weights, dtype=np.float64)
-        shape = cp.shape[:2]
-        uniq = [n - p if per else n for n, p, per in zip(shape, spline.degrees, spline.periodic)]
-        base = np.array([node_ids() for _ in range(uniq[0] * uniq[1])]).reshape(uniq[1], uniq[0]).T
-        ii = np.arange(shape[0]) % uniq[0]
-        jj = np.arange(shape[1]) % uniq[1]
-        id_grids[(0, 0)] = base[np.ix_(ii, jj)]
-        patch = OpenPatch(knots=tuple(np.asarray(k, dtype=np.float64) for k in spline.knots),
-                          degrees=tuple(spline.degrees), control_points=cp, weights=w,
-                          source_bounds=spline.domain)
-        grid = PatchGrid([[patch]], tuple(bool(x) for x in spline.periodic))
-    elif periodic in ("shared", "patches"):
-        grid = split_into_patches(spline, min_segments=min_segments)
-    else:
-        raise ExportError(f"periodic must be 'shared' or 'patches', got {periodic!r}")
+    # one patch in the stored form; in a periodic direction the p wrapped control points reuse
+    # the node ids of the first p, so Kratos sees one closed C^{p-1} surface (no seam)
+    cp = np.asarray(spline.control_points, dtype=np.float64)
+    w = np.asarray(spline.weights, dtype=np.float64)
+    shape = cp.shape[:2]
+    uniq = [n - p if per else n for n, p, per in zip(shape, spline.degrees, spline.periodic)]
+    base = np.array([node_ids() for _ in range(uniq[0] * uniq[1])]).reshape(uniq[1], uniq[0]).T
+    id_grids[(0, 0)] = base[np.ix_(np.arange(shape[0]) % uniq[0], np.arange(shape[1]) % uniq[1])]
+    patch = OpenPatch(knots=tuple(np.asarray(k, dtype=np.float64) for k in spline.knots),
+                      degrees=tuple(spline.degrees), control_points=cp, weights=w,
+                      source_bounds=spline.domain)
+    grid = PatchGrid([[patch]], tuple(bool(x) for x in spline.periodic))
     mu, mv = grid.shape
     per_u, per_v = grid.periodic
-    shared = bool(id_grids)
     if supports is None:
         supports = {} if per_v else {"inlet": ("v_start", (True, True, True)),
                                      "outlet": ("v_end", (True, True, True))}
@@ -229,28 +214,14 @@ def kratos_files(
                                         id_grids.get((a, b)))
             faces.append(face)
             curves_of[(a, b)] = curves
-    coupling_edges = []
     # trims: 0 bottom (v start), 1 right (u end), 2 top (v end), 3 left (u start)
     for b in range(mv):
         for a in range(mu):
             fid, base = face_ids[(a, b)], 4 * (a + mu * b)
             for k in range(4):
-                if shared and ((k in (1, 3) and per_u) or (k in (0, 2) and per_v)):
+                if (k in (1, 3) and per_u) or (k in (0, 2) and per_v):
                     continue  # a closed direction has no edge there (shared nodes)
-                # skip the half of a shared edge that the neighbour writes
-                if k == 3 and (a > 0 or per_u):
-                    continue
-                if k == 0 and (b > 0 or per_v):
-                    continue
                 topo = [{"brep_id": fid, "trim_index": base + k, "relative_direction": True}]
-                if k == 1 and (a + 1 < mu or per_u):
-                    nb = ((a + 1) % mu, b)
-                    topo.append({"brep_id": face_ids[nb], "trim_index": 4 * (nb[0] + mu * nb[1]) + 3,
-                                 "relative_direction": False})
-                if k == 2 and (b + 1 < mv or per_v):
-                    nb = (a, (b + 1) % mv)
-                    topo.append({"brep_id": face_ids[nb], "trim_index": 4 * (nb[0] + mu * nb[1]) + 0,
-                                 "relative_direction": False})
                 c = curves_of[(a, b)][k]
                 P, W = c["points"]
                 eid = brep_ids()
@@ -261,8 +232,6 @@ def kratos_files(
                                  "control_points": _cp_list(P, W, node_ids)},
                     "topology": topo,
                 })
-                if len(topo) == 2:
-                    coupling_edges.append(eid)
     cad = {"tolerances": {"model_tolerance": 1e-3}, "version_number": 1,
            "breps": [{"brep_id": 1, "faces": faces, "edges": edges, "vertices": []}]}
 
@@ -287,11 +256,6 @@ def kratos_files(
             elements.append({"brep_ids": [face_ids[key]], "geometry_type": "GeometrySurfaceNodes",
                              "iga_model_part": f"Support_{mp_name}",
                              "parameters": {"local_parameters": local}})
-    if coupling_edges:
-        elements.append({"brep_ids": coupling_edges, "geometry_type": "SurfaceEdgeSurfaceEdge",
-                         "iga_model_part": "Coupling",
-                         "parameters": {"type": "condition", "name": "CouplingPenaltyCondition",
-                                        "shape_function_derivatives_order": 2, "variables": []}})
     physics = {"element_condition_list": elements}
 
     props = [{"model_part_name": "IgaModelPart.StructuralAnalysis", "properties_id": 1,
@@ -299,10 +263,6 @@ def kratos_files(
                            "Variables": {"THICKNESS": float(thickness), "YOUNG_MODULUS": float(young_modulus),
                                          "POISSON_RATIO": float(poisson_ratio)},
                            "Tables": {}}}]
-    if coupling_edges:
-        pen = float(penalty_factor) if penalty_factor is not None else 1e4 * float(young_modulus) * float(thickness)
-        props.append({"model_part_name": "IgaModelPart.Coupling", "properties_id": 2,
-                      "Material": {"Variables": {"PENALTY_FACTOR": pen}, "Tables": {}}})
     materials = {"properties": props}
 
     dirichlet = []
