@@ -46,6 +46,14 @@ def is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
+def parametrization_index(parametrization) -> jax.Array:
+    """``"uniform"/"chord"/"centripetal"`` -> int32 ``0/1/2`` (arrays pass through)."""
+    if isinstance(parametrization, str):
+        return jnp.asarray(PARAMETRIZATIONS.index(check_parametrization(parametrization)),
+                           dtype=jnp.int32)
+    return jnp.asarray(parametrization)
+
+
 def check_parametrization(parametrization: str) -> str:
     if parametrization not in PARAMETRIZATIONS:
         raise FittingError(
@@ -131,7 +139,7 @@ def resolve_repeated_first(pts: np.ndarray, repeated_first: bool | None, what: s
 
     ``True``: the caller says so; the last point must equal the first (to round-off).
     ``False``: every point is distinct. ``None``: equal first and last points mean a repeat; a
-    last point nearer to the first than a tenth of the median point spacing, but not equal,
+    last point nearer to the first than a tenth of the smallest other spacing (but not equal)
     is ambiguous and rejected (it is either a sloppy repeat or a bad sample). Every section of a
     batch must be given the same way.
     """
@@ -151,8 +159,9 @@ def resolve_repeated_first(pts: np.ndarray, repeated_first: bool | None, what: s
         return True
     if repeated_first is False:
         return False
-    spacing = np.linalg.norm(np.diff(pts, axis=-2), axis=-1)
-    near = ~equal & (d_close < 0.1 * np.median(spacing, axis=-1))
+    spacing = np.linalg.norm(np.diff(pts[:, :-1], axis=-2), axis=-1)
+    ref = np.min(spacing, axis=-1) if spacing.shape[-1] else np.full(b, np.inf)
+    near = ~equal & (d_close < 0.1 * ref)
     if np.any(near):
         i = int(np.flatnonzero(near)[0])
         raise FittingError(
@@ -184,16 +193,15 @@ def _chords(points: jax.Array, parametrization: str, closed: bool, mask=None) ->
         diff = nxt - points
     else:
         diff = points[..., 1:, :] - points[..., :-1, :]
-    if parametrization == "uniform":
-        d = jnp.ones(diff.shape[:-1], dtype=points.dtype)
-    else:
-        # sqrt(sum^2) without the NaN gradient of sqrt at 0 (padding rows are zero-length).
-        sq = jnp.sum(diff**2, axis=-1)
-        safe = jnp.where(sq > 0, sq, 1.0)
-        d = jnp.where(sq > 0, jnp.sqrt(safe), 0.0)
-        if parametrization == "centripetal":
-            safe = jnp.where(d > 0, d, 1.0)
-            d = jnp.where(d > 0, jnp.sqrt(safe), 0.0)
+    # ``parametrization`` may be a traced index (see :func:`parametrization_index`) so that one
+    # compilation serves all three; the chord and its square root cost nothing next to the solve.
+    kind = parametrization_index(parametrization)
+    sq = jnp.sum(diff**2, axis=-1)
+    safe = jnp.where(sq > 0, sq, 1.0)
+    chord = jnp.where(sq > 0, jnp.sqrt(safe), 0.0)  # sqrt without a NaN gradient at 0
+    safe_c = jnp.where(chord > 0, chord, 1.0)
+    centripetal = jnp.where(chord > 0, jnp.sqrt(safe_c), 0.0)
+    d = jnp.where(kind == 0, jnp.ones_like(chord), jnp.where(kind == 1, chord, centripetal))
     if mask is not None:
         valid = mask if closed else (mask[..., 1:] & mask[..., :-1])
         d = jnp.where(valid, d, 0.0)
@@ -303,7 +311,7 @@ def _is_cholesky(linear_solver) -> bool:
 
 
 def solve_linear(matrix: jax.Array, rhs: jax.Array, solver=None, linear_solver=None,
-                 max_steps: int = 16):
+                 max_steps: int = 64):
     """Solve ``min_X ||matrix @ X - rhs||_F`` for one problem.
 
     Args:

@@ -11,7 +11,7 @@ parameters (see :func:`interpolate_closed`).
 (``dim >= 2``), each listed once, in order around the curve. A closed input that repeats its
 first point at the end (``D_0 = D_m``, the reference's notation) is accepted too: with
 ``repeated_first=None`` (the default) an exact repeat is detected and dropped, while a last point
-that is *almost* the first (closer than a tenth of the median spacing, but not equal) is
+that is *almost* the first (closer than a tenth of the smallest other spacing, not equal) is
 rejected as ambiguous; pass ``repeated_first=True/False`` to say which is meant.
 
 All functions take leading batch axes: ``points`` of shape ``B + (m, dim)`` is fitted in one
@@ -42,6 +42,7 @@ from ._common import (
     is_concrete,
     masked_residual_stats,
     norm_safe,
+    parametrization_index,
     periodic_knots_jax,
     project_points,
     raise_if_failed,
@@ -81,18 +82,23 @@ def closed_breakpoints(params: jax.Array, period, degree: int, placement: str = 
     """
     p = int(degree)
     m = params.shape[-1]
+    if isinstance(placement, str):
+        if placement not in KNOT_PLACEMENTS:
+            raise FittingError(
+                f"knot_placement must be one of {KNOT_PLACEMENTS}, got {placement!r}")
+        placement = KNOT_PLACEMENTS.index(placement)
     tt = jnp.concatenate([params, params[..., :1] + period], axis=-1)  # (..., m + 1)
-    if placement == "data":
-        if p % 2 == 1:
-            return tt
+    if p % 2 == 1:
+        data = tt
+    else:
         mid = 0.5 * (tt[..., :-2] + tt[..., 1:-1])  # between t_{k-1} and t_k, k = 1..m-1
-        return jnp.concatenate([tt[..., :1], mid, tt[..., -1:]], axis=-1)
-    if placement == "averaging":
-        lo = -((p - 1) // 2) if p % 2 == 1 else -(p // 2) + 1
-        idx = np.arange(m + 1)[:, None] + np.arange(lo, lo + p)[None, :]  # (m + 1, p)
-        ext = params[..., np.mod(idx, m)] + np.floor_divide(idx, m) * period
-        return jnp.mean(ext, axis=-1)
-    raise FittingError(f"knot_placement must be one of {KNOT_PLACEMENTS}, got {placement!r}")
+        data = jnp.concatenate([tt[..., :1], mid, tt[..., -1:]], axis=-1)
+    lo = -((p - 1) // 2) if p % 2 == 1 else -(p // 2) + 1
+    idx = np.arange(m + 1)[:, None] + np.arange(lo, lo + p)[None, :]  # (m + 1, p)
+    ext = params[..., np.mod(idx, m)] + np.floor_divide(idx, m) * period
+    averaging = jnp.mean(ext, axis=-1)
+    # ``placement`` may be traced (0 = data, 1 = averaging): one compilation serves both.
+    return jnp.where(jnp.asarray(placement) == 0, data, averaging)
 
 
 def project_closed(knots, degree: int, control_points, points, t0, n_iter: int = 8):
@@ -172,7 +178,9 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
     if knot_placement not in KNOT_PLACEMENTS:
         raise FittingError(f"knot_placement must be one of {KNOT_PLACEMENTS}, got {knot_placement!r}")
     flat, batch = _prepare_closed(points, p, repeated_first, "interpolate_closed", p + 1)
-    fit = _interp_batch(flat, p, parametrization, knot_placement, solver, linear_solver)
+    fit = _interp_batch(flat, p, parametrization_index(parametrization),
+                        jnp.asarray(KNOT_PLACEMENTS.index(knot_placement), dtype=jnp.int32),
+                        solver, linear_solver)
     return raise_if_failed(unflatten_batch(fit, batch), "interpolate_closed")
 
 
@@ -323,6 +331,6 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             f"{what}: {int(counts.min())} points cannot determine {n} control points; use "
             "n_control <= number of points, or add smoothing"
         )
-    fit = _approx_batch(flat, w, mask, lam, n, p, parametrization, solver, linear_solver,
-                        int(n_project))
+    fit = _approx_batch(flat, w, mask, lam, n, p, parametrization_index(parametrization), solver,
+                        linear_solver, int(n_project))
     return raise_if_failed(unflatten_batch(fit, batch), what)

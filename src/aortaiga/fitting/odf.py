@@ -52,6 +52,7 @@ from ._common import (
     check_degree,
     check_parametrization,
     closed_parameters,
+    parametrization_index,
     is_concrete,
     masked_residual_stats,
     norm_safe,
@@ -229,6 +230,6 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
         raise FittingError(f"{what}: anchor_weight must be >= 0, got {anchor_weight!r}")
     alpha = jnp.asarray(tangential_weight, dtype=jnp.float64)
     mu = jnp.asarray(anchor_weight, dtype=jnp.float64)
-    fit = _odf_batch(flat, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver,
+    fit = _odf_batch(flat, w, lam, alpha, mu, n, p, parametrization_index(parametrization), solver, linear_solver,
                      int(max_steps), int(n_project))
     return raise_if_failed(unflatten_batch(fit, batch), what)

@@ -26,6 +26,7 @@ from ._common import (
     masked_residual_stats,
     norm_safe,
     open_parameters,
+    parametrization_index,
     project_points,
     raise_if_failed,
     solve_linear,
@@ -140,7 +141,8 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
     p = check_degree(degree)
     check_parametrization(parametrization)
     flat, prm, batch = _prepare_open(points, parameters, "interpolate_open", p + 1)
-    fit = _interp_batch(flat, prm, p, parametrization, solver, linear_solver)
+    fit = _interp_batch(flat, prm, p, parametrization_index(parametrization), solver,
+                        linear_solver)
     return raise_if_failed(unflatten_batch(fit, batch), "interpolate_open")
 
 
@@ -235,6 +237,7 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         if is_concrete(smoothing) and not (np.isfinite(smoothing) and float(smoothing) >= 0):
             raise FittingError(f"{what}: smoothing must be finite and >= 0, got {smoothing!r}")
         lam = jnp.asarray(smoothing, dtype=jnp.float64)
-    fit = _approx_batch(flat, w, prm, lam, n, p, parametrization, bool(fix_ends), solver,
+    fit = _approx_batch(flat, w, prm, lam, n, p, parametrization_index(parametrization),
+                        bool(fix_ends), solver,
                         linear_solver, int(n_project))
     return raise_if_failed(unflatten_batch(fit, batch), what)
