@@ -8,3 +8,16 @@ from .formats import load_volume, read_metaimage, read_nifti, read_nrrd, write_n
 from .reformat import lps_permutation, minmax_to_uint8, permute_axes, resample_to_grid, to_axial, uint8_to_intensity
 from .dicom_write import write_dicom_series
 from .phantom import PhantomTruth, TubeTruth, make_phantom, write_phantom_series
+from .enhance import enhancement_figure, equalize_adaptive, equalize_histogram, gamma_correction, minmax_scale
+from .segment import (
+    SectionProperties,
+    bridge_gaps,
+    canny_edges,
+    fill_from_seed,
+    link_edges,
+    region_grow,
+    section_properties,
+    segment_cross_section,
+)
+from .track import SectionRecord, TrackingResult, track_aorta, track_aorta_reference
+from .surface import estimate_lumen_level, lumen_surface, mesh_signed_volume, write_mesh

@@ -42,7 +42,7 @@ from ..errors import InputError, SeedError, TrackingError
 from .segment import _solidity, section_properties
 from .volume import Volume
 
-__all__ = ["SectionRecord", "TrackingResult", "track_aorta"]
+__all__ = ["SectionRecord", "TrackingResult", "track_aorta", "track_aorta_reference"]
 
 _N_ANGLES = 48
 import os as _os
@@ -929,4 +929,168 @@ def track_aorta(
         lumen_level=float(np.median(levels)),
         volume=ax,
         stop_reasons=(up_reason, down_reason),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# the reference's algorithm, as published (for comparison)
+# ---------------------------------------------------------------------------------------------
+def _axial_section(image2d, seed_rc, spacing_rc, window_px):
+    """The reference's per-slice pipeline (Canny -> linking -> fill) on a window around the
+    seed; returns the section mask on the full slice, or None when the contour is open."""
+    from ..errors import SegmentationError
+    from .segment import segment_cross_section
+
+    r0, c0 = (int(round(v)) for v in seed_rc)
+    a0, b0 = max(r0 - window_px, 0), min(r0 + window_px + 1, image2d.shape[0])
+    a1, b1 = max(c0 - window_px, 0), min(c0 + window_px + 1, image2d.shape[1])
+    try:
+        sub, _ = segment_cross_section(image2d[a0:b0, a1:b1], (r0 - a0, c0 - a1), spacing_rc)
+    except (SegmentationError, SeedError):
+        return None
+    out = np.zeros(image2d.shape, bool)
+    out[a0:b0, a1:b1] = sub
+    return out
+
+
+def track_aorta_reference(
+    volume: Volume,
+    seed_lps=None,
+    seed_index=None,
+    first_slice: int | None = None,
+    last_slice: int | None = None,
+    max_radius_mm: float = 25.0,
+    arch_fraction: float = 0.17,
+) -> TrackingResult:
+    """The reference's semi-automatic axial algorithm (§4.1.3), for comparison with
+    :func:`track_aorta`.
+
+    Descending part upwards from the seed slice (each seed = the previous centroid; per slice
+    Canny -> edge linking -> region growing inside the closed contour); the first arch slice
+    ``K`` where the distance between consecutive centroids jumps; the ascending seed by the
+    symmetry construction (the previous centroid reflected through the centroid on slice K);
+    the ascending part downwards from K to ``first_slice``; the arch: on ``arch_fraction`` of
+    the slices above K (the reference's 17 %), the closed contours are labelled and the one
+    whose centroid is closest to the aortic axis (the centroid on slice K) is kept.
+
+    Returns:
+        :class:`TrackingResult` (``path_lps``: ascending centroids from the lowest slice up,
+        then the arch and the descending centroids from K down to the seed; ``lumen_level``:
+        estimated from the mask).
+
+    Raises:
+        SeedError, TrackingError: as :func:`track_aorta`.
+    """
+    if (seed_lps is None) == (seed_index is None):
+        raise SeedError("give exactly one of seed_lps (LPS mm) or seed_index (array index)")
+    if seed_lps is None:
+        seed_lps = volume.index_to_lps(np.asarray(seed_index, np.float64).reshape(3))
+    seed = np.asarray(seed_lps, np.float64).reshape(3)
+    if min(volume.shape) < 5:
+        raise TrackingError(f"the volume {volume.shape} is too small to track a vessel")
+    if not volume.contains_index(volume.lps_to_index(seed)):
+        raise SeedError("the seed lies outside the volume; give a point inside the descending aorta")
+    ax = _axial(volume)
+    arr = np.asarray(ax.array, np.float64)
+    sp = ax.spacing
+    n = ax.shape[0]
+    k_first = 0 if first_slice is None else max(0, int(first_slice))
+    k_last = n - 1 if last_slice is None else min(n - 1, int(last_slice))
+    window = int(np.ceil(2.0 * max_radius_mm / min(sp[1:])))
+    k0, r0, c0 = ax.lps_to_index(seed)
+    k0 = int(round(k0))
+    mask = np.zeros(arr.shape, bool)
+    cents: dict[int, tuple[str, np.ndarray, float]] = {}
+
+    def record(k, sec, segment):
+        p = section_properties(sec, sp[1:])
+        cents[k] = (segment, p.centroid_rc, p.area_mm2)
+        mask[k] |= sec
+        return p
+
+    # descending, upwards
+    seed_rc = np.array([r0, c0])
+    conv, conv_k, arch, prev = [0.0], [k0], None, None
+    for k in range(k0, k_last + 1):
+        sec = _axial_section(arr[k], seed_rc, sp[1:], window)
+        if sec is None:
+            # the contour opened: the descending part ends here (the reference's K)
+            arch = k if k > k0 + 4 else None
+            break
+        p = section_properties(sec, sp[1:])
+        if prev is not None:
+            d = float(np.hypot(*((p.centroid_rc - prev.centroid_rc) * sp[1:])))
+            conv.append(d)
+            conv_k.append(k)
+            if len(conv) > 4 and d > 3.0 * float(np.median(conv[1:-1])) + 0.25 * np.sqrt(prev.area_mm2 / np.pi):
+                arch = k
+                break
+        record(k, sec, "descending")
+        prev, seed_rc = p, p.centroid_rc
+    if prev is None:
+        raise TrackingError("the reference pipeline found no closed contour at the seed")
+    if arch is not None:
+        # K: the merged band; the ascending seed by the symmetry construction
+        band = _axial_section(arr[arch], seed_rc, sp[1:], window)
+        if band is None:  # open band contour: its centroid from the largest closed region near it
+            from .segment import canny_edges, link_edges
+
+            band = ndimage.binary_fill_holes(link_edges(canny_edges(arr[arch]), arr[arch]))
+            lab, nl = ndimage.label(band)
+            band = lab == lab[int(round(seed_rc[0])), int(round(seed_rc[1]))] if nl else None
+            if band is not None and not band.any():
+                band = None
+        if band is not None:
+            cK = section_properties(band, sp[1:]).centroid_rc
+            asc_seed = 2.0 * cK - prev.centroid_rc
+            s_rc = asc_seed
+            for k in range(arch - 1, k_first - 1, -1):
+                sec = _axial_section(arr[k], s_rc, sp[1:], window)
+                if sec is None or not sec[int(round(s_rc[0])), int(round(s_rc[1]))]:
+                    break
+                s_rc = record(k, sec, "ascending").centroid_rc
+            # arch: label the closed contours, keep the one closest to the aortic axis (cK)
+            from .segment import canny_edges, link_edges
+
+            for k in range(arch, min(k_last, arch + int(np.ceil(arch_fraction * n))) + 1):
+                e = link_edges(canny_edges(arr[k]), arr[k])
+                lab, nl = ndimage.label(~e)
+                best, best_d = None, np.inf
+                for j in range(1, nl + 1):
+                    reg = lab == j
+                    if reg[0].any() or reg[-1].any() or reg[:, 0].any() or reg[:, -1].any():
+                        continue
+                    c = np.argwhere(reg).mean(axis=0)
+                    d = float(np.hypot(*((c - cK) * sp[1:])))
+                    if d < best_d and reg.sum() * sp[1] * sp[2] < np.pi * (2 * max_radius_mm) ** 2:
+                        best, best_d = reg, d
+                if best is None:
+                    break
+                record(k, best | (ndimage.binary_dilation(best, np.ones((3, 3))) & e), "arch")
+    order = sorted(k for k in cents if cents[k][0] == "ascending")
+    order += sorted(k for k in cents if cents[k][0] == "arch")
+    order += sorted((k for k in cents if cents[k][0] == "descending"), reverse=True)
+    records, path = [], []
+    for i, k in enumerate(order):
+        segment, c_rc, area = cents[k]
+        c = ax.index_to_lps([float(k), c_rc[0], c_rc[1]])
+        path.append(c)
+        records.append(SectionRecord(i, segment, c, np.array([0.0, 0.0, 1.0]), area, 0.0, 0.0, 0.0, 0.0, float(k)))
+    from .surface import estimate_lumen_level
+
+    try:
+        level = estimate_lumen_level(arr, mask)
+    except Exception:  # noqa: BLE001 - a degenerate mask has no level; report NaN
+        level = float("nan")
+    return TrackingResult(
+        mask=_to_given_grid(mask, ax, volume),
+        records=tuple(records),
+        path_lps=np.array(path),
+        radius_mm=np.sqrt(np.array([r.area_mm2 for r in records]) / np.pi),
+        convergence=np.asarray(conv),
+        convergence_slices=np.asarray(conv_k),
+        arch_slice=arch,
+        lumen_level=level,
+        volume=ax,
+        stop_reasons=("reference", "reference"),
     )
