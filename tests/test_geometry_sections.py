@@ -155,3 +155,222 @@ def test_point_k_sits_at_the_same_polar_angle_in_the_rotation_minimizing_frame(t
     # Points are in the plane of their section.
     off = np.einsum("skj,sj->sk", sec.points - sec.centres[:, None], sec.frames[:, :, 2])
     assert np.abs(off).max() < 1e-9
+
+
+# --- straight tubes: kidney-shaped (non-convex) section, touching neighbour, mask only ---------
+def kidney_radius(phi):
+    """Polar outline r(phi) = 10 - 6 cos(phi) (mm): a dent on the +x side (non-convex there)."""
+    return 10.0 - 6.0 * np.cos(phi)
+
+
+def _extruded_volume(inside_fn, spacing=(2.0, 0.8, 0.8), half=(18.0, 18.0), length=24.0, sub=4):
+    """A straight z-aligned tube with the cross-section ``inside_fn(x, y)``; voxel values are
+    the in-plane occupancy of each voxel (``sub x sub`` sub-samples: the box model in-plane)."""
+    shape = (int(length / spacing[0]) + 1, int(2 * half[1] / spacing[1]) + 1,
+             int(2 * half[0] / spacing[2]) + 1)
+    aff, _ = _grid(spacing, shape, (-half[0], -half[1], 0.0))
+    off = (np.arange(sub) + 0.5) / sub - 0.5
+    xs = -half[0] + (np.arange(shape[2])[:, None] + off[None]).ravel() * spacing[2]
+    ys = -half[1] + (np.arange(shape[1])[:, None] + off[None]).ravel() * spacing[1]
+    Y, X = np.meshgrid(ys, xs, indexing="ij")
+    frac = inside_fn(X, Y).astype(float).reshape(shape[1], sub, shape[2], sub).mean(axis=(1, 3))
+    img = BACKGROUND + (LUMEN - BACKGROUND) * np.broadcast_to(frac, shape)
+    return np.ascontiguousarray(img), aff
+
+
+def _straight_centerline(length=24.0, x=0.0, y=0.0):
+    z = np.linspace(2.0, length - 2.0, 30)
+    return fit_centerline(np.stack([np.full_like(z, x), np.full_like(z, y), z], 1), knot_spacing_mm=6.0)
+
+
+def _distance_to_polar_curve(pts2d, rfun, centre=(0.0, 0.0)):
+    phi = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
+    curve = np.stack([centre[0] + rfun(phi) * np.cos(phi), centre[1] + rfun(phi) * np.sin(phi)], 1)
+    return np.min(np.linalg.norm(pts2d[:, None, :] - curve[None], axis=-1), axis=1)
+
+
+KIDNEY_R, BITE_R, BITE_X = 12.0, 6.0, 14.0  # a disk with a round bite: a 4 mm deep dent
+
+
+def kidney_sdf(x, y):
+    return np.maximum(np.hypot(x, y) - KIDNEY_R, BITE_R - np.hypot(x - BITE_X, y))
+
+
+def kidney_area():
+    r1, r2, d = KIDNEY_R, BITE_R, BITE_X
+    lens = (r1**2 * np.arccos((d**2 + r1**2 - r2**2) / (2 * d * r1))
+            + r2**2 * np.arccos((d**2 + r2**2 - r1**2) / (2 * d * r2))
+            - 0.5 * np.sqrt((-d + r1 + r2) * (d + r1 - r2) * (d - r1 + r2) * (d + r1 + r2)))
+    return np.pi * r1**2 - lens
+
+
+def test_convex_hull_is_wrong_for_a_non_convex_section():
+    img, aff = _extruded_volume(lambda x, y: kidney_sdf(x, y) <= 0)
+    cl = _straight_centerline()
+    out = {}
+    for hull in (False, True):
+        sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=4, convex_hull=hull,
+                              n_points=36)
+        d = np.abs(kidney_sdf(sec.points[..., 0], sec.points[..., 1]))
+        out[hull] = (round(float(d.mean()), 3), round(float(d.max()), 3),
+                     round(float(np.abs(sec.areas_mm2 / kidney_area() - 1).max()), 4))
+    print(f"kidney section (4 mm dent), wall distance mean/max (mm) and relative area error: "
+          f"no hull {out[False]}, hull {out[True]}")
+    # Without the hull the dent is kept (its sharp corners are rounded by the regression).
+    assert out[False][0] < 0.15 and out[False][2] < 0.01
+    # The hull bridges the dent: millimetres off and a too-large area.
+    assert out[True][1] > 2.0 and out[True][2] > 0.03
+
+
+def test_atan2_ordering_equals_contour_order_on_a_star_shaped_section():
+    phi = np.linspace(0, 2 * np.pi, 300, endpoint=False)
+    pts = np.stack([kidney_radius(phi) * np.cos(phi), kidney_radius(phi) * np.sin(phi)], 1)
+    rng = np.random.default_rng(0)
+    shuffled = pts[rng.permutation(pts.shape[0])]
+    a = process_contour(shuffled, ordering="atan2", n_control=40)
+    b = process_contour(pts[::-1], ordering="contour", n_control=40)
+    assert np.abs(a.points - b.points).max() < 1e-6
+    assert a.star_shaped
+    d = _distance_to_polar_curve(a.points, kidney_radius)
+    assert d.max() < 0.02
+    assert abs(a.area_mm2 / (0.5 * (2 * np.pi * 100.0 + 36.0 * np.pi)) - 1) < 1e-3
+
+
+def test_touching_neighbour_is_kept_out_by_the_mask_and_flagged_without_it():
+    r_main, r_nb, gap = 9.0, 7.0, 0.2  # a fifth of a voxel: partial volume joins the lumina
+    cx_nb = r_main + gap + r_nb
+
+    def main(x, y):
+        return np.hypot(x, y) <= r_main
+
+    def nb_at(z):
+        # a neighbouring vessel only over part of the length (so the area jumps)
+        return 9.0 <= z <= 15.0
+
+    spacing = (2.0, 0.8, 0.8)
+    img_main, aff = _extruded_volume(main, spacing=spacing, half=(28.0, 18.0))
+    img_both, _ = _extruded_volume(lambda x, y: main(x, y) | (np.hypot(x - cx_nb, y) <= r_nb),
+                                   spacing=spacing, half=(28.0, 18.0))
+    z = np.arange(img_main.shape[0]) * spacing[0]
+    img = np.where(np.array([nb_at(zz) for zz in z])[:, None, None], img_both, img_main)
+    mask = img_main > LEVEL  # the tracker's aorta mask: the neighbour is not in it
+    cl = _straight_centerline()
+    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=12)
+    hit = (sec.centres[:, 2] > 9.5) & (sec.centres[:, 2] < 14.5)
+    print("without mask, flags:", sec.flags.tolist())
+    assert np.all(sec.flags[hit] & 4)  # FLAG_NEIGHBOUR
+    assert np.all(sec.flags[~hit & (np.abs(sec.centres[:, 2] - 12) > 6)] == 0)
+    sec_m = sample_sections(cl, img, aff, level=LEVEL, mask=mask, n_sections=12)
+    assert np.all(sec_m.flags == 0), sec_m.warnings
+    err = np.abs(np.linalg.norm(sec_m.points[..., :2], axis=-1) - r_main)
+    dd = np.abs(np.concatenate([sec_m.d_min_mm, sec_m.d_max_mm]) - 2 * r_main)
+    print(f"with mask: wall error max {err.max():.3f}, diameter error max {dd.max():.3f} mm")
+    # At the 0.2 mm contact the wall is split at the midline of the bright rim: <= ~0.7 mm.
+    assert err.max() < 0.8 and np.median(err) < 0.05 and dd.max() < 0.8
+
+
+def test_mask_only_sections_and_level_estimate():
+    def main(x, y):
+        return np.hypot(x, y) <= 9.0
+
+    img, aff = _extruded_volume(main)
+    mask = img > LEVEL
+    assert abs(estimate_lumen_level(img, mask) - LEVEL) < 1.0
+    cl = _straight_centerline()
+    sec = sample_sections(cl, None, aff, mask=mask, n_sections=5)
+    dd = np.concatenate([sec.d_min_mm, sec.d_max_mm]) - 18.0
+    print(f"mask-only diameters error {np.abs(dd).max():.3f} mm (binary staircase)")
+    assert np.abs(dd).max() < 0.8
+    with pytest.raises(GeometryError, match="lumen level"):
+        sample_sections(cl, img, aff, n_sections=5)
+    with pytest.raises(GeometryError, match="image or a mask"):
+        sample_sections(cl, None, aff, n_sections=5)
+
+
+def test_station_outside_the_lumen_is_dropped_or_raises():
+    def main(x, y):
+        return np.hypot(x, y) <= 6.0
+
+    img, aff = _extruded_volume(main)
+    z = np.linspace(2.0, 22.0, 30)
+    # a centerline that leaves the lumen sideways in its second half
+    x = np.where(z > 14.0, (z - 14.0) * 2.0, 0.0)
+    cl = fit_centerline(np.stack([x, np.zeros_like(z), z], 1), knot_spacing_mm=4.0)
+    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=10)
+    assert len(sec) < 10 and any("dropped" in w for w in sec.warnings)
+    with pytest.raises(GeometryError, match="station s ="):
+        sample_sections(cl, img, aff, level=LEVEL, n_sections=10, on_failure="raise")
+
+
+# --- mesh source, intersection flag, segment labels --------------------------------------------
+def tube_mesh(points, tangents, radius, n_around=48):
+    """Triangulated tube (open ends) around a polyline, with rotation-minimizing rings."""
+    from aortaiga.geometry import double_reflection_frames
+
+    f = double_reflection_frames(points, tangents)
+    phi = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
+    ring = np.cos(phi)[:, None, None] * f[None, :, :, 0] + np.sin(phi)[:, None, None] * f[None, :, :, 1]
+    v = (points[None] + radius * ring).transpose(1, 0, 2).reshape(-1, 3)
+    faces = []
+    m = n_around
+    for i in range(points.shape[0] - 1):
+        for j in range(m):
+            a, b = i * m + j, i * m + (j + 1) % m
+            c, d = a + m, b + m
+            faces += [(a, b, d), (a, d, c)]
+    return v, np.array(faces)
+
+
+def test_mesh_sections_of_a_torus_tube():
+    torus = Torus(R=30.0, r0=8.0)
+    th = np.linspace(0.2, 2.8, 400)
+    pts = torus.centre(th)
+    tan = np.stack([-np.sin(th), np.zeros_like(th), np.cos(th)], 1)
+    v, f = tube_mesh(pts, tan, 8.0, n_around=96)
+    cl = fit_centerline(torus.centre(np.linspace(0.3, 2.7, 60)), knot_spacing_mm=8.0)
+    sec = sections_from_mesh(cl, v, f, n_sections=10)
+    assert len(sec) == 10 and np.all(sec.flags == 0), sec.warnings
+    err = np.abs(torus.signed_distance(sec.points.reshape(-1, 3))[0])
+    # the mesh's chords sit inside the circle by at most r (1 - cos(pi / 96)) = 4e-3 mm
+    assert err.max() < 0.01
+    assert np.abs(sec.d_max_mm - 16.0).max() < 0.02
+    with pytest.raises(GeometryError, match="vertices"):
+        sections_from_mesh(cl, v[:, :2], f, n_sections=4)
+
+
+def test_sections_crossing_each_other_are_flagged():
+    z = np.linspace(0.0, 60.0, 600)
+    pts = np.stack([np.zeros_like(z), np.zeros_like(z), z], 1)
+    v, f = tube_mesh(pts, np.tile([0.0, 0.0, 1.0], (z.size, 1)), 9.0)
+    # a centerline wiggling inside the wide tube: its planes tilt and cut each other
+    zc = np.linspace(5.0, 55.0, 200)
+    wig = np.stack([4.0 * np.sin(2 * np.pi * zc / 12.0), np.zeros_like(zc), zc], 1)
+    cl = fit_centerline(wig, knot_spacing_mm=2.0)
+    sec = sections_from_mesh(cl, v, f, spacing_mm=2.0)
+    assert np.any(sec.flags & 8)  # FLAG_INTERSECTS
+    straight = fit_centerline(np.stack([np.zeros_like(zc), np.zeros_like(zc), zc], 1), knot_spacing_mm=10.0)
+    sec2 = sections_from_mesh(straight, v, f, spacing_mm=5.0)
+    assert np.all(sec2.flags == 0)
+
+
+def test_segment_labels_of_a_candy_cane():
+    Rc, r = 30.0, 10.0
+    leg = np.linspace(-80.0, 0.0, 81)
+    ang = np.linspace(np.pi, 0.0, 95)[1:-1]
+    pts = np.concatenate([
+        np.stack([np.full_like(leg, -Rc), np.zeros_like(leg), leg], 1),
+        np.stack([Rc * np.cos(ang), np.zeros_like(ang), Rc * np.sin(ang)], 1),
+        np.stack([np.full_like(leg, Rc), np.zeros_like(leg), leg[::-1]], 1),
+    ])
+    cl = fit_centerline(pts, knot_spacing_mm=5.0)
+    s = cl.stations(count=120)
+    lab = label_segments(cl, s, r)
+    order = {"ascending": 0, "arch": 1, "descending": 2}
+    seq = np.array([order[x] for x in lab])
+    assert np.all(np.diff(seq) >= 0) and set(lab) == set(order)
+    # analytic: arch where the two limbs at that height are closer than 2 r, i.e. where the
+    # point on the half circle has |x| < r
+    p = cl.points(s)
+    expect_arch = (p[:, 2] > 0) & (np.abs(p[:, 0]) < r)
+    mismatch = np.flatnonzero(expect_arch != (lab == "arch"))
+    assert mismatch.size <= 2  # at the boundary stations only

@@ -352,8 +352,8 @@ def _resample_polar(knots, cp, degree, n_points, start_angle_rad) -> ContourResu
     period = hi - lo
     for j, th in enumerate(theta):
         f0 = _wrap(phi - th)
-        f1 = f0 + dphi
-        cross = np.flatnonzero((f0 <= 0) & (f1 > 0) & (np.abs(dphi) < np.pi / 2))
+        # Sign change of the wrapped angle between consecutive samples (not at the +-pi jump).
+        cross = np.flatnonzero((f0 <= 0) & (f0[nxt] > 0) & (np.abs(dphi) < np.pi / 2))
         if cross.size == 0:
             raise GeometryError("a polar ray misses the section contour (degenerate contour)")
         if cross.size > 1:
@@ -560,7 +560,15 @@ def _plane_contour(sampler, centre, frame, half_mm, pixel_mm, level, curvature_n
     if sampler.image is not None and sampler.mask is not None:
         inside = sampler.sample(sampler.mask, pts, 1) >= 0.5
         dist = _ndi.distance_transform_edt(~inside) * pixel_mm
-        blank |= dist > mask_margin_mm
+        far = dist > mask_margin_mm
+        # Bright pixels beyond the margin belong to something else (a touching vessel). Split
+        # the rim between it and the mask at the midline (a Voronoi split, like a watershed),
+        # so that the contour runs through the gap and not along the margin.
+        foreign = far & (field > lev)
+        if np.any(foreign):
+            dist_foreign = _ndi.distance_transform_edt(~foreign) * pixel_mm
+            far |= ~inside & (dist_foreign < dist)
+        blank |= far
     if curvature_normal is not None and np.isfinite(curvature_radius):
         beyond = (aa * (curvature_normal @ frame[:, 0]) + bb * (curvature_normal @ frame[:, 1])
                   ) >= curvature_radius
@@ -681,15 +689,18 @@ def sample_sections(
         max_plane_radius_mm: cap on the half-width (default 8 times the first estimate).
         pixel_mm: in-plane sampling step (default half the smallest voxel spacing).
         order: interpolation order of the intensity (1 trilinear, 3 cubic spline).
-        mask_margin_mm: how far outside the mask the wall may lie (default 1.5 voxels: the
-            partial-volume rim).
+        mask_margin_mm: how far outside the mask the wall may lie (default: half the sum of
+            the voxel's edges projected on the section plane, the partial-volume rim; the
+            interpolated mask already reaches half a voxel out).
         ordering, convex_hull: see :func:`process_contour`.
         contour_knot_spacing_mm: arclength per control point of the circular regression
             (default three times the largest voxel spacing: the iso-contour of a sampled image
             carries a ripple at the voxel scale, up to ~0.1 mm, which a spline with knots
             farther apart than the voxels averages out).
-        neighbour_tolerance: relative deviation of a section's area from the median of its
-            four neighbours above which it is flagged ``FLAG_NEIGHBOUR``.
+        neighbour_tolerance: ``FLAG_NEIGHBOUR`` when a section's area deviates from the median
+            of the sections within a quarter of the count on either side by more than this
+            fraction, or when its solidity (area / convex-hull area) is below
+            ``1 - neighbour_tolerance / 4`` (default 0.35: solidity 0.9125).
         segments: labels passed through: a sequence of ``S`` strings, or a callable
             ``f(stations_mm) -> S strings``; default all ``""`` (see :func:`label_segments`).
         on_failure: ``"drop"`` a station whose contour cannot be found (recorded in
@@ -728,7 +739,8 @@ def sample_sections(
         raise GeometryError(f"order must be 0..5, got {order!r}")
     spacing = np.linalg.norm(aff[:3, :3], axis=0)
     pixel = float(pixel_mm) if pixel_mm is not None else 0.5 * float(np.min(spacing))
-    margin = float(mask_margin_mm) if mask_margin_mm is not None else 1.5 * float(np.max(spacing))
+    margin = None if mask_margin_mm is None else float(mask_margin_mm)
+    axes_unit = aff[:3, :3] / spacing
     knot_len = (float(contour_knot_spacing_mm) if contour_knot_spacing_mm is not None
                 else 3.0 * float(np.max(spacing)))
 
@@ -774,10 +786,17 @@ def sample_sections(
                 r0 = max(r0, 0.5 * r_prev)
             half = 2.0 * max(r0, 2 * pixel)
             cap = float(cap_default) if cap_default is not None else bound
+        if margin is None:
+            # The voxel's extent within this plane: the partial-volume rim of the wall.
+            cosines = np.abs(fr[:, 2] @ axes_unit)
+            margin_i = 0.5 * float(np.sum(spacing * np.sqrt(np.clip(1 - cosines**2, 0, 1))))
+        else:
+            margin_i = margin
         why = ""
         while True:
             poly, fl, why = _plane_contour(sampler, c, fr, half, pixel, level,
-                                           normals[i] if acc_n[i] > 1e-12 else None, rho[i], margin)
+                                           normals[i] if acc_n[i] > 1e-12 else None, rho[i],
+                                           margin_i)
             if poly is None or not (fl & FLAG_BORDER) or half >= cap:
                 break
             half = min(2 * half, cap)
@@ -836,14 +855,25 @@ def _assemble(centerline, s, centres, frames, keep, results, flags, warns, conto
     dmin = np.array([r.d_min_mm for r in results])
     dmax = np.array([r.d_max_mm for r in results])
     fl = np.asarray(flags, dtype=np.int64)
-    # Neighbour test: deviation from the median of up to four neighbours.
+    # Neighbour test. (a) The area deviates from the median over a window of a quarter of the
+    # sections on each side (wide, so that a neighbour merged over several sections still
+    # stands out); (b) the solidity (area / convex-hull area) is low: two round lumina joined
+    # by partial volume have a waist (two touching equal circles: 0.79; a lumen with a 4 mm
+    # dent: 0.96).
     S = len(keep)
+    half = max(2, S // 4)
     for j in range(S):
-        nb = [area[k] for k in range(max(0, j - 2), min(S, j + 3)) if k != j]
+        nb = [area[k] for k in range(max(0, j - half), min(S, j + half + 1)) if k != j]
         if len(nb) >= 2:
             med = float(np.median(nb))
             if abs(area[j] - med) > neighbour_tolerance * med:
                 fl[j] |= FLAG_NEIGHBOUR
+        try:
+            hull_area = ConvexHull(results[j].dense).volume
+        except QhullError:
+            hull_area = area[j]
+        if area[j] < (1.0 - 0.25 * neighbour_tolerance) * hull_area:
+            fl[j] |= FLAG_NEIGHBOUR
     # Adjacent planes must not cut each other's section (a loft would fold there).
     dense3d = [c_k[j] + r.dense @ f_k[j][:, :2].T for j, r in enumerate(results)]
     for j in range(S - 1):
