@@ -12,6 +12,7 @@ from .frames import (
     frame_twist,
     parallel_transport_frames,
 )
+from .reformat import ReformatCheck, sagittal_check
 from .sections import (
     FLAG_BORDER,
     FLAG_CURVATURE,
@@ -58,4 +59,6 @@ __all__ = [
     "FLAG_NOT_STAR",
     "FLAG_OUTSIDE",
     "FLAG_NAMES",
+    "ReformatCheck",
+    "sagittal_check",
 ]
