@@ -76,7 +76,9 @@ def test_ellipse_is_exact(a, b, center, normal, periodic):
     x = np.linspace(0, 1, 301)[:-1]
     Q = scipy_eval(c, [x]) - np.asarray(center)
     X, Y = Q @ e1, Q @ e2
-    assert np.max(np.abs((X / a) ** 2 + (Y / b) ** 2 - 1)) < 1e-13
+    # round-off of the translation, |c| eps, is amplified by 1/min(a, b) in the implicit form
+    tol = 5e-14 * (1.0 + float(np.max(np.abs(center))) / min(a, b))
+    assert np.max(np.abs((X / a) ** 2 + (Y / b) ** 2 - 1)) < tol
     np.testing.assert_allclose(Q[0], a * e1, atol=1e-13 * max(a, b))
 
 

@@ -105,6 +105,16 @@ def _check_meta(meta) -> dict | None:
     return meta
 
 
+def _with_units_frame_meta(obj: dict, units: str, frame: str, meta) -> dict:
+    """Append the common ``units``, ``frame`` and optional ``meta`` keys (validated)."""
+    obj["units"] = _check_text(units, "units")
+    obj["frame"] = _check_text(frame, "frame")
+    meta = _check_meta(meta)
+    if meta is not None:
+        obj["meta"] = meta
+    return obj
+
+
 def _floats(a) -> list:
     return np.asarray(a, dtype=np.float64).tolist()
 
@@ -127,13 +137,8 @@ def nurbs_to_dict(spline: NURBS, units: str = "mm", frame: str = "LPS", meta: di
         "periodic": [bool(x) for x in spline.periodic],
         "control_points": _floats(spline.control_points),
         "weights": _floats(spline.weights),
-        "units": _check_text(units, "units"),
-        "frame": _check_text(frame, "frame"),
     }
-    meta = _check_meta(meta)
-    if meta is not None:
-        obj["meta"] = meta
-    return obj
+    return _with_units_frame_meta(obj, units, frame, meta)
 
 
 def bezier_to_dict(extraction: BezierExtraction, units: str = "mm", frame: str = "LPS",
@@ -156,13 +161,8 @@ def bezier_to_dict(extraction: BezierExtraction, units: str = "mm", frame: str =
         "control_points": cp.tolist(),
         "weights": _floats(extraction.weights),
         "elements": elements,
-        "units": _check_text(units, "units"),
-        "frame": _check_text(frame, "frame"),
     }
-    meta = _check_meta(meta)
-    if meta is not None:
-        obj["meta"] = meta
-    return obj
+    return _with_units_frame_meta(obj, units, frame, meta)
 
 
 def _dumps(obj: dict) -> str:
