@@ -149,11 +149,14 @@ def _noise_sigma(arr: np.ndarray) -> float:
 # plane sampling and per-plane segmentation
 # ---------------------------------------------------------------------------------------------
 class _Sampler:
-    """Samples planes from the (smoothed) axial volume in LPS mm."""
+    """Samples planes (pixel ``step_mm``) from the axial volume in LPS mm, smoothed in-plane by
+    a Gaussian of ``smoothing_mm`` (smoothing the plane, not the whole volume, keeps the cost
+    proportional to the vessel, not to the field of view)."""
 
-    def __init__(self, vol: Volume, image: np.ndarray, step_mm: float):
+    def __init__(self, vol: Volume, image: np.ndarray, step_mm: float, smoothing_mm: float = 0.0):
         self.vol = vol
         self.image = image
+        self.smoothing_mm = float(smoothing_mm)
         self.inv = np.linalg.inv(vol.affine)
         self.step = step_mm
         self.shape = np.asarray(image.shape)
@@ -173,6 +176,8 @@ class _Sampler:
         vals = ndimage.map_coordinates(
             self.image, idx.reshape(-1, 3).T, order=1, mode="nearest"
         ).reshape(out.shape)
+        if self.smoothing_mm > 0:
+            vals = ndimage.gaussian_filter(vals, self.smoothing_mm / self.step, mode="nearest")
         return vals, out, u, w, n
 
     def to_lps(self, centre, u, w, n, rc):
@@ -202,9 +207,9 @@ class _Section:
     occupancy: float = 0.0
 
 
-def _rays(centre_rc, shape, ds=0.25):
+def _rays(centre_rc, shape, ds=0.25, rmax=None):
     theta = np.arange(_N_ANGLES) * (2 * np.pi / _N_ANGLES)
-    s = np.arange(0.0, 0.5 * max(shape), ds)
+    s = np.arange(0.0, 0.5 * max(shape) if rmax is None else rmax, ds)
     rr = centre_rc[0] + s[None, :] * np.cos(theta)[:, None]
     cc = centre_rc[1] + s[None, :] * np.sin(theta)[:, None]
     return s, rr, cc
@@ -225,7 +230,9 @@ def _polar_profile(mask, vals, lumen, background, centre_rc, step_mm):
         ``(radius_mm (A,), background (A,))``.
     """
     ds = 0.25
-    s, rr, cc = _rays(centre_rc, mask.shape, ds)
+    pix = np.argwhere(mask)
+    reach = float(np.sqrt(((pix - np.asarray(centre_rc)) ** 2).sum(axis=1)).max()) if len(pix) else 0.0
+    s, rr, cc = _rays(centre_rc, mask.shape, ds, rmax=min(0.5 * max(mask.shape), reach + 6.0))
     ri = np.clip(np.rint(rr).astype(int), 0, mask.shape[0] - 1)
     ci = np.clip(np.rint(cc).astype(int), 0, mask.shape[1] - 1)
     inside = mask[ri, ci]
@@ -352,7 +359,7 @@ def _segment_plane(vals, outside, lo, hi, r_ref_mm, step_mm, centre_rc=None) -> 
     comp = ndimage.binary_fill_holes(comp)
     props = section_properties(comp, (step_mm, step_mm))
     sec = _Section(True, "")
-    sec.solidity = _solidity(comp)
+    sec.solidity = props.solidity
     # Lumen and background first (pixel medians), then sub-pixel geometry from the partial-volume
     # fraction f = (I - bg) / (lumen - bg) in [0, 1] over the section and a 2-pixel rim around it
     # (pixels of *other* bright objects excluded): the area is sum(f) * step^2 and the centroid
@@ -629,13 +636,15 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
         if progress is not None:
             progress(step, q)
     if reason in ("chamber", "size jump", "split") and len(planes) > 3:
-        # The junction begins somewhere between the last good plane and the rejected one:
-        # give up the last good plane too, so that nothing of the chamber/branch enters the mask.
-        planes = planes[:-1]
+        # The junction begins somewhere between the last good plane and the rejected one, and
+        # the mask of the last planes reaches sideways by a radius: give up the planes within
+        # half a radius of the rejected one, so that nothing of the chamber enters the mask.
+        h = max(sampler.step, 0.2 * r)
+        planes = planes[: max(3, len(planes) - int(np.ceil(0.5 * r / h)))]
     return planes, reason
 
 
-def _refine(sampler: _Sampler, planes: list[_Plane], iterations: int = 2) -> list[_Plane]:
+def _refine(sampler: _Sampler, planes: list[_Plane], iterations: int = 1) -> list[_Plane]:
     """Re-segment every plane perpendicular to the *centred* tangent of the path.
 
     While tracking, the plane normal is extrapolated from the planes behind, so it lags on
@@ -677,7 +686,7 @@ def _refine(sampler: _Sampler, planes: list[_Plane], iterations: int = 2) -> lis
 # ---------------------------------------------------------------------------------------------
 # the mask from the tracked planes
 # ---------------------------------------------------------------------------------------------
-def _build_mask(vol: Volume, image: np.ndarray, planes: list[_Plane], margin_mm: float) -> np.ndarray:
+def _build_mask(vol: Volume, image: np.ndarray, planes: list[_Plane], margin_mm: float, smoothing_mm: float = 0.0) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     C = np.array([p.centre for p in planes])
@@ -713,6 +722,8 @@ def _build_mask(vol: Volume, image: np.ndarray, planes: list[_Plane], margin_mm:
     a = np.clip(a, 0, np.asarray(image.shape))
     b = np.clip(b, 0, np.asarray(image.shape))
     sub = image[a[0] : b[0], a[1] : b[1], a[2] : b[2]]
+    if smoothing_mm > 0:  # the same light smoothing as the planes, on the tube's box only
+        sub = ndimage.gaussian_filter(sub, smoothing_mm / vol.spacing, mode="nearest")
     cand = np.argwhere(sub >= float(L.min()))
     mask = np.zeros(image.shape, bool)
     if len(cand) == 0:
@@ -732,7 +743,7 @@ def _build_mask(vol: Volume, image: np.ndarray, planes: list[_Plane], margin_mm:
     k1 = (k0 + 1) % _N_ANGLES
     ft = theta - np.floor(theta)
     r_th = (1 - ft) * Rd[j, k0] + ft * Rd[j, k1]
-    keep = (rho <= r_th + margin_mm) & (image[tuple(idx.T)] >= Ld[j])
+    keep = (rho <= r_th + margin_mm) & (sub[tuple((idx - a).T)] >= Ld[j])
     # Beyond the end planes nothing belongs to the tracked aorta.
     end = len(Cd) - 1
     keep &= ~((j == 0) & (along < -0.5 * fine)) & ~((j == end) & (along > 0.5 * fine))
@@ -841,15 +852,17 @@ def track_aorta(
     sp = ax.spacing
     if smoothing_mm is None:
         smoothing_mm = 0.5 * float(np.min(sp))
-    image = ndimage.gaussian_filter(arr, smoothing_mm / sp) if smoothing_mm > 0 else arr
     step = float(np.min(sp))
     k_first = 0 if first_slice is None else max(0, int(first_slice))
     k_last = ax.shape[0] - 1 if last_slice is None else min(ax.shape[0] - 1, int(last_slice))
     if k_last - k_first < 2:
         raise TrackingError(f"the slice range [{k_first}, {k_last}] is too short to track; widen it")
-    sampler = _Sampler(ax, image, step)
-    candidates = [_vessel_direction(ax, image, seed, max_radius_mm), *np.eye(3)[::-1]]
+    sampler = _Sampler(ax, arr, step, smoothing_mm)
+    candidates = [_vessel_direction(ax, arr, seed, max_radius_mm), *np.eye(3)[::-1]]
     centre, axis, r, lumen, bg = _init_at_seed(sampler, seed, max_radius_mm, candidates)
+    # Plane pixels: the voxel size, or r / 12 for large vessels (sub-pixel weighting keeps the
+    # accuracy; the cost per plane falls with the square).
+    sampler.step = max(step, r / 12.0)
     if axis[2] < 0:
         axis = -axis
     if axis[2] >= np.cos(np.radians(45.0)):
@@ -890,7 +903,7 @@ def track_aorta(
         if len(up) > 2 and up[-1].centre[2] < z.max() - 2 * r:
             top = np.array([p.centre for p in planes])[int(np.argmax(z))]
             arch = int(np.floor(ax.lps_to_index(top - np.array([0, 0, r]))[0]))
-    mask_ax = _build_mask(ax, image, planes, margin_mm=0.35 * float(np.min(sp)))
+    mask_ax = _build_mask(ax, arr, planes, margin_mm=0.35 * float(np.min(sp)), smoothing_mm=smoothing_mm)
 
     path = np.array([p.centre for p in planes])
     z_k = ax.index_to_lps([arch, 0, 0])[2] if arch is not None else np.inf
