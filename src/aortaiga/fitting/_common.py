@@ -177,6 +177,33 @@ def resolve_repeated_first(pts: np.ndarray, repeated_first: bool | None, what: s
     return bool(np.all(equal))
 
 
+def prepare_weights(weights, flat: jax.Array, batch: tuple[int, ...], what: str) -> jax.Array:
+    """Per-point weights ``(b, m)`` for flattened points ``(b, m, dim)``: ones by default;
+    given weights broadcast from ``B + (m,)`` (one extra trailing entry, for a repeated closing
+    point that was dropped, is dropped too) and checked finite, ``>= 0``, not all zero."""
+    if weights is None:
+        return jnp.ones(flat.shape[:2], dtype=jnp.float64)
+    w = jnp.asarray(weights, dtype=jnp.float64)
+    if w.shape[-1] == flat.shape[1] + 1:
+        w = w[..., :-1]
+    w = jnp.broadcast_to(w, batch + flat.shape[1:2]).reshape(flat.shape[:2])
+    if is_concrete(w):
+        h = np.asarray(w)
+        if not np.all(np.isfinite(h)) or np.any(h < 0) or np.any(h.sum(axis=1) <= 0):
+            raise FittingError(f"{what}: weights must be finite, >= 0 and not all zero")
+    return w
+
+
+def prepare_smoothing(smoothing, what: str):
+    """``None`` (no energy term) or the bending-energy weight as a traced float64 scalar (so a
+    new value does not recompile), checked finite and ``>= 0``."""
+    if smoothing is None:
+        return None
+    if is_concrete(smoothing) and not (np.isfinite(smoothing) and float(smoothing) >= 0):
+        raise FittingError(f"{what}: smoothing must be finite and >= 0, got {smoothing!r}")
+    return jnp.asarray(smoothing, dtype=jnp.float64)
+
+
 # --- parametrization ---------------------------------------------------------------------
 def _chords(points: jax.Array, parametrization: str, closed: bool, mask=None) -> jax.Array:
     """Per-interval lengths used for the parameters: shape ``(..., m)`` closed (the last one is

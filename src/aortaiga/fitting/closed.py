@@ -43,6 +43,8 @@ from ._common import (
     masked_residual_stats,
     norm_safe,
     parametrization_index,
+    prepare_smoothing,
+    prepare_weights,
     periodic_knots_jax,
     project_points,
     raise_if_failed,
@@ -310,22 +312,9 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
     else:
         flat, batch = _prepare_closed(points, p, repeated_first, what, p + 1)
         mask = jnp.ones(flat.shape[:2], dtype=bool)
-        if weights is None:
-            w = jnp.ones(flat.shape[:2], dtype=jnp.float64)
-        else:
-            w = jnp.asarray(weights, dtype=jnp.float64)
-            if w.shape[-1] == flat.shape[1] + 1:  # weights given with the repeated point
-                w = w[..., :-1]
-            w = jnp.broadcast_to(w, batch + flat.shape[1:2]).reshape(flat.shape[:2])
-            if is_concrete(w) and (not np.all(np.isfinite(np.asarray(w))) or np.any(np.asarray(w) < 0)
-                                   or np.any(np.asarray(w).sum(axis=1) <= 0)):
-                raise FittingError(f"{what}: weights must be finite, >= 0 and not all zero")
+        w = prepare_weights(weights, flat, batch, what)
         counts = np.full(flat.shape[0], flat.shape[1])
-    lam = None
-    if smoothing is not None:
-        if is_concrete(smoothing) and not (np.isfinite(smoothing) and float(smoothing) >= 0):
-            raise FittingError(f"{what}: smoothing must be finite and >= 0, got {smoothing!r}")
-        lam = jnp.asarray(smoothing, dtype=jnp.float64)
+    lam = prepare_smoothing(smoothing, what)
     if lam is None and np.any(counts < n):
         raise FittingError(
             f"{what}: {int(counts.min())} points cannot determine {n} control points; use "

@@ -31,13 +31,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
-from ..splines.knots import uniform_periodic_knot_vector
 from ..splines.spline import NURBS
 from ._common import CurveFit
 from .closed import interpolate_closed
@@ -135,7 +133,8 @@ def _angle_resample(sec, centre, normal, e1, n_u: int, what: str) -> np.ndarray:
 
 
 def _v_parameters(nets: np.ndarray, parametrization: str) -> np.ndarray:
-    """Averaged column parameters (The NURBS Book eq. 9.? / A9.3): ``(S,)`` on ``[0, 1]``."""
+    """Column parameters averaged over the ``n_u`` columns (The NURBS Book section 9.2.5,
+    A9.3): ``nets (S, n_u, 3) -> (S,)`` on ``[0, 1]``."""
     S = nets.shape[0]
     if parametrization == "uniform":
         return np.linspace(0.0, 1.0, S)
@@ -253,13 +252,12 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
                 cur = nets[i] - nets[i].mean(axis=0)
                 cost = [np.sum((np.roll(cur, -k, axis=0) - prev) ** 2) for k in range(n_u)]
                 nets[i] = np.roll(nets[i], -int(np.argmin(cost)), axis=0)
-            # a shift by k spans moves the parameter origin; the knots are uniform, so U holds
     # columns along v
     p_v = min(int(degree_v), S - 1)
     if p_v < 1:
         raise FittingError("loft: degree_v must be >= 1")
     v = _v_parameters(nets, v_parametrization)
-    cols = jnp.asarray(nets.transpose(0, 1, 2).reshape(S, n_u * 3))
+    cols = jnp.asarray(nets.reshape(S, n_u * 3))  # every column coordinate is one 'dimension'
     if n_control_v is None:
         col_fit = interpolate_open(cols, p_v, parameters=v)
     else:

@@ -41,7 +41,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optimistix as optx
 
 from ..errors import FittingError
@@ -53,7 +52,8 @@ from ._common import (
     check_parametrization,
     closed_parameters,
     parametrization_index,
-    is_concrete,
+    prepare_smoothing,
+    prepare_weights,
     masked_residual_stats,
     norm_safe,
     project_points,
@@ -206,22 +206,8 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
             f"{what}: {flat.shape[1]} points cannot determine {n} control points; use fewer "
             "control points or add smoothing"
         )
-    if weights is None:
-        w = jnp.ones(flat.shape[:2], dtype=jnp.float64)
-    else:
-        w = jnp.asarray(weights, dtype=jnp.float64)
-        if w.shape[-1] == flat.shape[1] + 1:
-            w = w[..., :-1]
-        w = jnp.broadcast_to(w, batch + flat.shape[1:2]).reshape(flat.shape[:2])
-        if is_concrete(w):
-            h = np.asarray(w)
-            if not np.all(np.isfinite(h)) or np.any(h < 0) or np.any(h.sum(axis=1) <= 0):
-                raise FittingError(f"{what}: weights must be finite, >= 0 and not all zero")
-    lam = None
-    if smoothing is not None:
-        if is_concrete(smoothing) and not (np.isfinite(smoothing) and float(smoothing) >= 0):
-            raise FittingError(f"{what}: smoothing must be finite and >= 0, got {smoothing!r}")
-        lam = jnp.asarray(smoothing, dtype=jnp.float64)
+    w = prepare_weights(weights, flat, batch, what)
+    lam = prepare_smoothing(smoothing, what)
     if solver is None:
         solver = optx.FixedPointIteration(rtol=1e-6, atol=1e-6)
     if not (0.0 < float(tangential_weight) <= 1.0):

@@ -27,6 +27,8 @@ from ._common import (
     norm_safe,
     open_parameters,
     parametrization_index,
+    prepare_smoothing,
+    prepare_weights,
     project_points,
     raise_if_failed,
     solve_linear,
@@ -223,20 +225,8 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
             f"{what}: {flat.shape[1]} points cannot determine {n} control points; use "
             "n_control <= number of points (or interpolate_open)"
         )
-    if weights is None:
-        w = jnp.ones(flat.shape[:2], dtype=jnp.float64)
-    else:
-        w = jnp.broadcast_to(jnp.asarray(weights, dtype=jnp.float64), batch + flat.shape[1:2])
-        w = w.reshape(flat.shape[:2])
-        if is_concrete(w):
-            h = np.asarray(w)
-            if not np.all(np.isfinite(h)) or np.any(h < 0) or np.any(h.sum(axis=1) <= 0):
-                raise FittingError(f"{what}: weights must be finite, >= 0 and not all zero")
-    lam = None
-    if smoothing is not None:
-        if is_concrete(smoothing) and not (np.isfinite(smoothing) and float(smoothing) >= 0):
-            raise FittingError(f"{what}: smoothing must be finite and >= 0, got {smoothing!r}")
-        lam = jnp.asarray(smoothing, dtype=jnp.float64)
+    w = prepare_weights(weights, flat, batch, what)
+    lam = prepare_smoothing(smoothing, what)
     fit = _approx_batch(flat, w, prm, lam, n, p, parametrization_index(parametrization),
                         bool(fix_ends), solver,
                         linear_solver, int(n_project))
