@@ -68,23 +68,34 @@ def main() -> None:
         outside = int(np.sum(mask & ~np.isin(truth.labels, [LABELS["aorta"], LABELS["vessel_wall"]])))
         return dice, outside
 
-    times_ours, times_peer = [], []
+    times_ours, times_peer, cpu_ours, cpu_peer = [], [], [], []
     level = None
     for _ in range(args.repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         m_ours, v, f, level = ours()
         times_ours.append(time.perf_counter() - t)
-        t = time.perf_counter()
+        cpu_ours.append(time.process_time() - c)
+        t, c = time.perf_counter(), time.process_time()
         m_peer, vp, fp = peer(level)
         times_peer.append(time.perf_counter() - t)
+        cpu_peer.append(time.process_time() - c)
     to, tp = min(times_ours), min(times_peer)
+    # CPU seconds of this process: the wall time on an otherwise idle machine (the pipeline is
+    # single-threaded), whatever else runs on the machine now.
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    print(f"load average {load:.1f} on {os.cpu_count()} cores during the run")
     d_o, out_o = quality(m_ours)
     d_p, out_p = quality(m_peer)
-    print(f"aortaiga track+surface: best {to:.2f} s (runs {', '.join(f'{x:.2f}' for x in times_ours)}); "
+    print(f"aortaiga track+surface: best {to:.2f} s wall, {min(cpu_ours):.2f} s CPU "
+          f"(runs {', '.join(f'{x:.2f}' for x in times_ours)}); "
           f"{len(f)} faces; Dice(path) {d_o:.4f}; voxels outside the aorta {out_o}")
-    print(f"peer threshold+label+MC: best {tp:.2f} s; {len(fp)} faces; Dice(path) {d_p:.4f}; "
+    print(f"peer threshold+label+MC: best {tp:.2f} s wall, {min(cpu_peer):.2f} s CPU; {len(fp)} faces; Dice(path) {d_p:.4f}; "
           f"voxels outside the aorta {out_p}")
-    print(f"ratio aortaiga / peer: {to / tp:.2f}; target <= 10 s: {'met' if to <= 10 else 'NOT met'}")
+    print(f"ratio aortaiga / peer: {to / tp:.2f} wall, {min(cpu_ours) / min(cpu_peer):.2f} CPU; "
+          f"target <= 10 s: {'met' if to <= 10 else 'NOT met'} (wall), {'met' if min(cpu_ours) <= 10 else 'NOT met'} (CPU)")
 
 
 if __name__ == "__main__":
