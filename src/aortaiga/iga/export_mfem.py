@@ -36,7 +36,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
 
 from .._atomic import atomic_write_text
 from .export_common import PatchGrid, check_surface, split_into_patches
