@@ -32,6 +32,7 @@ from aortaiga.splines import (
     periodic_knot_vector,
     refine,
     refinement_operator,
+    refinement_plan,
     validate_knot_vector,
 )
 
@@ -273,10 +274,8 @@ def test_refinement_is_differentiable_and_linear():
     W = jnp.asarray(rng.uniform(0.5, 2, 7))
     base = curve(U, P, 3)
 
-    def refined_points(cp):
-        return refine(base.replace(control_points=cp), h=2, elevate=[1]).control_points
-
-    J = jax.jacfwd(refined_points)(P)  # (n_new, 3, 7, 3)
+    plan = refinement_plan(base, h=2, elevate=[1])
+    J = jax.jit(jax.jacfwd(lambda cp: plan.apply(cp)[0]))(P)  # (n_new, 3, 7, 3), jit-able plan
     r = refine(base, h=2, elevate=[1])
     T = refinement_operator(U, 3, np.asarray(r.knots[0]), 4)
     np.testing.assert_allclose(np.asarray(J[:, 0, :, 0]), T, rtol=0, atol=1e-15)
@@ -291,6 +290,14 @@ def test_refinement_is_differentiable_and_linear():
     g = jax.grad(f)(W)
     eps = 1e-6
     fd = np.array([(f(W.at[i].add(eps)) - f(W.at[i].add(-eps))) / (2 * eps) for i in range(7)])
+    # the jitted plan (jnp) and the host path (NumPy) give the same refined spline
+    s = NURBS((U,), P, (3,), weights=W, rational=True)
+    plan = refinement_plan(s, insert=[[0.45]], elevate=[1])
+    cp_j, w_j = jax.jit(plan.apply)(P, W)
+    host = refine(s, insert=[[0.45]], elevate=[1])
+    np.testing.assert_allclose(np.asarray(cp_j), np.asarray(host.control_points), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(w_j), np.asarray(host.weights), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(plan(s).control_points), np.asarray(host.control_points))
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-6, atol=1e-6)
 
 

@@ -24,6 +24,7 @@ from .basis import (
     wrap_periodic_parameter,
 )
 from .refine import (
+    RefinementPlan,
     clamp,
     elevate_degree,
     elevated_knot_vector,
@@ -33,6 +34,7 @@ from .refine import (
     inserted_knot_vector,
     refine,
     refinement_operator,
+    refinement_plan,
     uniform_split_knots,
 )
 from .bezier import (
@@ -57,6 +59,7 @@ from .basis import PiecewiseBasis, SpanLookup, horner
 from .evaluate import (
     PiecewisePolynomial,
     curve_evaluator,
+    piecewise_polynomial,
     derivatives,
     evaluate,
     evaluate_grid,

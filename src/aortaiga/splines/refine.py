@@ -62,6 +62,8 @@ __all__ = [
     "elevate_degree",
     "refine",
     "clamp",
+    "RefinementPlan",
+    "refinement_plan",
 ]
 
 _DIRS = {"u": 0, "v": 1, "w": 2}
@@ -494,6 +496,49 @@ def _apply(spline: NURBS, ops: dict[int, tuple[np.ndarray, np.ndarray, int]]) ->
     return NURBS(tuple(knots), H, tuple(degrees), weights=None, periodic=spline.periodic, rational=False)
 
 
+@dataclass(frozen=True)
+class RefinementPlan:
+    """Precomputed exact refinement: per direction ``operators[k]`` of shape
+    ``(n_new_k, n_old_k)`` (``None``: unchanged), the new ``knots`` and ``degrees``.
+
+    :meth:`apply` is pure ``jax.numpy`` with static shapes, so it can be jitted and
+    differentiated with respect to control points and weights.
+    """
+
+    operators: tuple
+    knots: tuple
+    degrees: tuple
+    periodic: tuple
+
+    def apply(self, control_points, weights=None):
+        """Refined ``(control_points, weights)``; shapes ``(n_1', ..., dim)`` and
+        ``(n_1', ...)`` (weights ``None`` in -> ``None`` out: non-rational)."""
+        cp = jnp.asarray(control_points)
+        if weights is None:
+            H = cp
+        else:
+            w = jnp.asarray(weights)
+            H = jnp.concatenate([cp * w[..., None], w[..., None]], axis=-1)
+        for k, T in enumerate(self.operators):
+            if T is None:
+                continue
+            q = self.degrees[k]
+            rows = T.shape[0] - q if self.periodic[k] else T.shape[0]
+            Hk = jnp.tensordot(jnp.asarray(T[:rows]), jnp.moveaxis(H, k, 0), axes=1,
+                               precision=jax.lax.Precision.HIGHEST)
+            if self.periodic[k]:
+                Hk = jnp.concatenate([Hk, Hk[:q]], axis=0)
+            H = jnp.moveaxis(Hk, 0, k)
+        if weights is None:
+            return H, None
+        return H[..., :-1] / H[..., -1:], H[..., -1]
+
+    def __call__(self, spline: NURBS) -> NURBS:
+        """Apply to a spline with the plan's original structure (same as :func:`refine`)."""
+        ops = {k: (T, self.knots[k], self.degrees[k]) for k, T in enumerate(self.operators) if T is not None}
+        return _apply(spline, ops)
+
+
 def _normalize_per_direction(value, pdim: int, default, what: str) -> list:
     """``None``, a mapping ``{'u': ..., 1: ...}`` or a sequence with one entry per direction."""
     out = [default] * pdim
@@ -514,7 +559,18 @@ def _normalize_per_direction(value, pdim: int, default, what: str) -> list:
     return [default if v is None else v for v in value]
 
 
-def refine(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None, order: str = "k") -> NURBS:
+def refinement_plan(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None,
+                    order: str = "p") -> "RefinementPlan":
+    """The per-direction operators of :func:`refine` (same arguments), to apply many times or
+    inside ``jax.jit`` (where a :class:`NURBS`' knots are traced and cannot decide shapes)."""
+    ops = _refine_ops(spline, insert, h, elevate, order)
+    knots = tuple(ops[k][1] if k in ops else np.asarray(spline.knots[k]) for k in range(spline.pdim))
+    degrees = tuple(ops[k][2] if k in ops else spline.degrees[k] for k in range(spline.pdim))
+    return RefinementPlan(tuple(ops[k][0] if k in ops else None for k in range(spline.pdim)),
+                          knots, degrees, spline.periodic)
+
+
+def refine(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None, order: str = "p") -> NURBS:
     """Exact combined refinement: knot insertion, uniform h-refinement and degree elevation.
 
     Args:
@@ -526,19 +582,25 @@ def refine(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None,
             directions, or one per direction). The split knots are taken from the original
             elements and inserted together with ``insert``.
         elevate: degree elevation ``t >= 0`` per direction (mapping or sequence).
-        order: ``"k"`` (k-refinement: elevate, then insert; new knots are simple, continuity
-            ``C^{p+t-1}`` there) or ``"p"`` (p-refinement: insert, then elevate; new knots
-            get multiplicity ``1 + t``, continuity ``C^{p-1}`` there).
+        order: ``"p"`` (default, as the CLI; p-refinement: insert, then elevate; new knots
+            get multiplicity ``1 + t``, continuity ``C^{p-1}`` there) or ``"k"``
+            (k-refinement: elevate, then insert; new knots are simple, continuity
+            ``C^{p+t-1}`` there). Only matters when both inserting and elevating.
 
     Returns:
         A new :class:`NURBS` with the same geometry (to round-off) and the same parametric
-        domain. Control points and weights are differentiable functions of the input ones.
+        domain. Control points and weights are differentiable functions of the input ones
+        (``jax.grad``/``jacfwd`` work; inside ``jax.jit`` use :func:`refinement_plan`).
 
     Raises:
         KnotVectorError: a knot outside the domain, or a resulting multiplicity above the
             degree.
         InputError: bad direction keys, negative elevation, bad ``order``.
     """
+    return _apply(spline, _refine_ops(spline, insert, h, elevate, order))
+
+
+def _refine_ops(spline: NURBS, insert, h, elevate, order) -> dict:
     pdim = spline.pdim
     ins = _normalize_per_direction(insert, pdim, (), "insert")
     elev = _normalize_per_direction(elevate, pdim, 0, "elevate")
@@ -568,7 +630,7 @@ def refine(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None,
             target = _make_target(d, x, t, order, name)
             T = _operator(d, target)
         ops[k] = (T, target.knot_vector(), target.degree)
-    return _apply(spline, ops)
+    return ops
 
 
 def insert_knots(spline: NURBS, direction, knots: Sequence[float]) -> NURBS:
