@@ -39,6 +39,7 @@ continuity.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -479,14 +480,15 @@ def _apply(spline: NURBS, ops: dict[int, tuple[np.ndarray, np.ndarray, int]]) ->
     knots = list(spline.knots)
     degrees = list(spline.degrees)
     for k, (T, kv, q) in ops.items():
-        Hk = xp.moveaxis(H, k, 0)
-        rows = T.shape[0] - q if spline.periodic[k] else T.shape[0]
         # periodic: compute the unique rows only and copy the wrapped duplicates bit-identically
-        Tk = jnp.asarray(T[:rows]) if traced else T[:rows]
-        Hk = jnp.tensordot(Tk, Hk, axes=1, precision=jax.lax.Precision.HIGHEST) if traced else np.tensordot(Tk, Hk, axes=1)
-        if spline.periodic[k]:
-            Hk = xp.concatenate([Hk, Hk[:q]], axis=0)
-        H = xp.moveaxis(Hk, 0, k)
+        rows = T.shape[0] - q if spline.periodic[k] else T.shape[0]
+        if traced:
+            H = _apply_one(jnp.asarray(T[:rows]), H, k, q, spline.periodic[k])
+        else:
+            Hk = np.tensordot(T[:rows], np.moveaxis(H, k, 0), axes=1)
+            if spline.periodic[k]:
+                Hk = np.concatenate([Hk, Hk[:q]], axis=0)
+            H = np.moveaxis(Hk, 0, k)
         knots[k] = kv
         degrees[k] = q
     if rational:
@@ -494,6 +496,16 @@ def _apply(spline: NURBS, ops: dict[int, tuple[np.ndarray, np.ndarray, int]]) ->
         return NURBS(tuple(knots), H[..., :-1] / w[..., None], tuple(degrees), weights=w,
                      periodic=spline.periodic, rational=True)
     return NURBS(tuple(knots), H, tuple(degrees), weights=None, periodic=spline.periodic, rational=False)
+
+
+@functools.partial(jax.jit, static_argnames=("axis", "q", "periodic"))
+def _apply_one(T_unique, H, axis: int, q: int, periodic: bool):
+    """``T`` along ``axis`` of ``H`` (one compiled kernel instead of an eager op chain);
+    periodic: the ``q`` wrapped duplicates are copied, bit-identical."""
+    Hk = jnp.tensordot(T_unique, jnp.moveaxis(H, axis, 0), axes=1, precision=jax.lax.Precision.HIGHEST)
+    if periodic:
+        Hk = jnp.concatenate([Hk, Hk[:q]], axis=0)
+    return jnp.moveaxis(Hk, 0, axis)
 
 
 @dataclass(frozen=True)
@@ -524,11 +536,7 @@ class RefinementPlan:
                 continue
             q = self.degrees[k]
             rows = T.shape[0] - q if self.periodic[k] else T.shape[0]
-            Hk = jnp.tensordot(jnp.asarray(T[:rows]), jnp.moveaxis(H, k, 0), axes=1,
-                               precision=jax.lax.Precision.HIGHEST)
-            if self.periodic[k]:
-                Hk = jnp.concatenate([Hk, Hk[:q]], axis=0)
-            H = jnp.moveaxis(Hk, 0, k)
+            H = _apply_one(jnp.asarray(T[:rows]), H, k, q, self.periodic[k])
         if weights is None:
             return H, None
         return H[..., :-1] / H[..., -1:], H[..., -1]
