@@ -210,3 +210,30 @@ def test_vmtk_mra_surface_distance(shared_data):
     assert mean <= 0.5
     # tracked down to the bifurcation: the distal end is where the reference splits in two
     assert res.stop_reasons[0] in ("lost", "split", "size jump") or res.stop_reasons[1] in ("lost", "split", "size jump")
+
+
+def test_reference_algorithm_is_beaten(tracked):
+    """The thesis's axial algorithm on the same phantom: its descending pass, K and symmetry
+    seed work, but its arch/ascending masks leak into the heart and neighbours (the failure the
+    thesis admits) -- the oblique tracker's Dice and leak counts are better."""
+    name, vol, truth, res = tracked
+    if name != "mr_axial":
+        pytest.skip("one modality is enough for the comparison")
+    from aortaiga.imaging.track import track_aorta_reference
+
+    ref = track_aorta_reference(vol, seed_lps=truth.seed_lps)
+    assert isinstance(ref, TrackingResult) and ref.arch_slice is not None
+    assert {r.segment for r in ref.records} >= {"descending"}
+    t = truth.path_mask
+
+    def dice(m):
+        m = _on_path(vol, truth, m)
+        return 2 * np.sum(m & t) / (m.sum() + t.sum())
+
+    def leak(m):
+        return int(np.sum(m & np.isin(truth.labels, [LABELS["heart_blood"], LABELS["pulmonary_artery"], LABELS["branch"]])))
+
+    print(f"reference: Dice {dice(ref.mask):.3f}, leak {leak(ref.mask)} voxels; "
+          f"oblique: Dice {dice(res.mask):.3f}, leak {leak(res.mask)} voxels")
+    assert dice(res.mask) > dice(ref.mask)
+    assert leak(res.mask) < leak(ref.mask)
