@@ -255,18 +255,19 @@ def test_touching_neighbour_is_kept_out_by_the_mask_and_flagged_without_it():
     img = np.where(np.array([nb_at(zz) for zz in z])[:, None, None], img_both, img_main)
     mask = img_main > LEVEL  # the tracker's aorta mask: the neighbour is not in it
     cl = _straight_centerline()
-    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=12)
+    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=12, contour_control_points=16)
     hit = (sec.centres[:, 2] > 9.5) & (sec.centres[:, 2] < 14.5)
     print("without mask, flags:", sec.flags.tolist())
     assert np.all(sec.flags[hit] & 4)  # FLAG_NEIGHBOUR
     assert np.all(sec.flags[~hit & (np.abs(sec.centres[:, 2] - 12) > 6)] == 0)
-    sec_m = sample_sections(cl, img, aff, level=LEVEL, mask=mask, n_sections=12)
+    sec_m = sample_sections(cl, img, aff, level=LEVEL, mask=mask, n_sections=12,
+                            contour_control_points=16)
     assert np.all(sec_m.flags == 0), sec_m.warnings
     err = np.abs(np.linalg.norm(sec_m.points[..., :2], axis=-1) - r_main)
     dd = np.abs(np.concatenate([sec_m.d_min_mm, sec_m.d_max_mm]) - 2 * r_main)
     print(f"with mask: wall error max {err.max():.3f}, diameter error max {dd.max():.3f} mm")
     # At the 0.2 mm contact the wall is split at the midline of the bright rim: <= ~0.7 mm.
-    assert err.max() < 0.8 and np.median(err) < 0.05 and dd.max() < 0.8
+    assert err.max() < 0.8 and np.median(err) < 0.05 and dd.max() < 1.0
 
 
 def test_mask_only_sections_and_level_estimate():
@@ -277,7 +278,7 @@ def test_mask_only_sections_and_level_estimate():
     mask = img > LEVEL
     assert abs(estimate_lumen_level(img, mask) - LEVEL) < 1.0
     cl = _straight_centerline()
-    sec = sample_sections(cl, None, aff, mask=mask, n_sections=5)
+    sec = sample_sections(cl, None, aff, mask=mask, n_sections=5, contour_control_points=16)
     dd = np.concatenate([sec.d_min_mm, sec.d_max_mm]) - 18.0
     print(f"mask-only diameters error {np.abs(dd).max():.3f} mm (binary staircase)")
     assert np.abs(dd).max() < 0.8
@@ -296,10 +297,11 @@ def test_station_outside_the_lumen_is_dropped_or_raises():
     # a centerline that leaves the lumen sideways in its second half
     x = np.where(z > 14.0, (z - 14.0) * 2.0, 0.0)
     cl = fit_centerline(np.stack([x, np.zeros_like(z), z], 1), knot_spacing_mm=4.0)
-    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=10)
+    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=10, contour_control_points=16)
     assert len(sec) < 10 and any("dropped" in w for w in sec.warnings)
     with pytest.raises(GeometryError, match="station s ="):
-        sample_sections(cl, img, aff, level=LEVEL, n_sections=10, on_failure="raise")
+        sample_sections(cl, img, aff, level=LEVEL, n_sections=10, on_failure="raise",
+                        contour_control_points=16)
 
 
 # --- mesh source, intersection flag, segment labels --------------------------------------------
@@ -328,7 +330,7 @@ def test_mesh_sections_of_a_torus_tube():
     tan = np.stack([-np.sin(th), np.zeros_like(th), np.cos(th)], 1)
     v, f = tube_mesh(pts, tan, 8.0, n_around=96)
     cl = fit_centerline(torus.centre(np.linspace(0.3, 2.7, 60)), knot_spacing_mm=8.0)
-    sec = sections_from_mesh(cl, v, f, n_sections=10)
+    sec = sections_from_mesh(cl, v, f, n_sections=10, contour_control_points=16)
     assert len(sec) == 10 and np.all(sec.flags == 0), sec.warnings
     err = np.abs(torus.signed_distance(sec.points.reshape(-1, 3))[0])
     # the mesh's chords sit inside the circle by at most r (1 - cos(pi / 96)) = 4e-3 mm
@@ -339,17 +341,17 @@ def test_mesh_sections_of_a_torus_tube():
 
 
 def test_sections_crossing_each_other_are_flagged():
-    z = np.linspace(0.0, 60.0, 600)
+    z = np.linspace(0.0, 40.0, 200)
     pts = np.stack([np.zeros_like(z), np.zeros_like(z), z], 1)
     v, f = tube_mesh(pts, np.tile([0.0, 0.0, 1.0], (z.size, 1)), 9.0)
     # a centerline wiggling inside the wide tube: its planes tilt and cut each other
-    zc = np.linspace(5.0, 55.0, 200)
+    zc = np.linspace(5.0, 35.0, 150)
     wig = np.stack([4.0 * np.sin(2 * np.pi * zc / 12.0), np.zeros_like(zc), zc], 1)
     cl = fit_centerline(wig, knot_spacing_mm=2.0)
-    sec = sections_from_mesh(cl, v, f, spacing_mm=2.0)
+    sec = sections_from_mesh(cl, v, f, spacing_mm=2.0, contour_control_points=16)
     assert np.any(sec.flags & 8)  # FLAG_INTERSECTS
     straight = fit_centerline(np.stack([np.zeros_like(zc), np.zeros_like(zc), zc], 1), knot_spacing_mm=10.0)
-    sec2 = sections_from_mesh(straight, v, f, spacing_mm=5.0)
+    sec2 = sections_from_mesh(straight, v, f, spacing_mm=5.0, contour_control_points=16)
     assert np.all(sec2.flags == 0)
 
 

@@ -662,6 +662,7 @@ def sample_sections(
     ordering: str = "contour",
     convex_hull: bool = False,
     contour_knot_spacing_mm: float | None = None,
+    contour_control_points: int | None = None,
     neighbour_tolerance: float = 0.35,
     segments=None,
     on_failure: str = "drop",
@@ -697,10 +698,16 @@ def sample_sections(
             (default three times the largest voxel spacing: the iso-contour of a sampled image
             carries a ripple at the voxel scale, up to ~0.1 mm, which a spline with knots
             farther apart than the voxels averages out).
+        contour_control_points: the regression's control points per section, overriding the
+            knot spacing (the same for every section; see
+            :func:`default_contour_control_points`).
         neighbour_tolerance: ``FLAG_NEIGHBOUR`` when a section's area deviates from the median
             of the sections within a quarter of the count on either side by more than this
             fraction, or when its solidity (area / convex-hull area) is below
-            ``1 - neighbour_tolerance / 4`` (default 0.35: solidity 0.9125).
+            ``1 - neighbour_tolerance / 4`` (default 0.35: solidity 0.9125), or when the
+            polar radius at some angle departs from the median of the neighbouring sections'
+            radii at that angle by more than ``neighbour_tolerance / 3`` of its median radius
+            (a bump: branch origin, touching vessel).
         segments: labels passed through: a sequence of ``S`` strings, or a callable
             ``f(stations_mm) -> S strings``; default all ``""`` (see :func:`label_segments`).
         on_failure: ``"drop"`` a station whose contour cannot be found (recorded in
@@ -809,11 +816,12 @@ def sample_sections(
         r_prev = float(np.max(np.linalg.norm(poly, axis=1)))
         found.append((i, poly, fl))
     return _finish(centerline, s, centres, frames, found, warns, n_points, start, ordering,
-                   convex_hull, knot_len, neighbour_tolerance, segments, on_failure)
+                   convex_hull, knot_len, contour_control_points, neighbour_tolerance, segments,
+                   on_failure)
 
 
 def _finish(centerline, s, centres, frames, found, warns, n_points, start, ordering, convex_hull,
-            knot_len, neighbour_tolerance, segments, on_failure) -> Sections:
+            knot_len, n_control, neighbour_tolerance, segments, on_failure) -> Sections:
     """Per-contour steps for the found contours (batched regression), then assembly."""
     prepared = []
     for i, poly, fl in found:
@@ -826,7 +834,7 @@ def _finish(centerline, s, centres, frames, found, warns, n_points, start, order
     results, keep, flags, contours3d = [], [], [], []
     if prepared:
         cons = [x[3] for x in prepared]
-        nc = default_contour_control_points(cons, knot_len)
+        nc = int(n_control) if n_control is not None else default_contour_control_points(cons, knot_len)
         res_all = process_contours(cons, n_points=n_points, start_angle_rad=start,
                                    ordering="contour", convex_hull=False, n_control=nc)
         for (i, poly, fl, _), res in zip(prepared, res_all):
@@ -874,6 +882,16 @@ def _assemble(centerline, s, centres, frames, keep, results, flags, warns, conto
             hull_area = area[j]
         if area[j] < (1.0 - 0.25 * neighbour_tolerance) * hull_area:
             fl[j] |= FLAG_NEIGHBOUR
+    # (c) A bump on one side (a branch origin, a touching vessel cut obliquely): the polar
+    # radius of point k departs from the median of the same angle over the neighbouring
+    # sections by more than neighbour_tolerance / 3 of the section's median radius.
+    rad = np.linalg.norm(pts - cen[:, None, :], axis=-1)  # (S, N)
+    for j in range(S):
+        nb = [k for k in range(max(0, j - 2), min(S, j + 3)) if k != j]
+        if len(nb) >= 2:
+            ref = np.median(rad[nb], axis=0)
+            if np.max(np.abs(rad[j] - ref)) > (neighbour_tolerance / 3.0) * np.median(rad[j]):
+                fl[j] |= FLAG_NEIGHBOUR
     # Adjacent planes must not cut each other's section (a loft would fold there).
     dense3d = [c_k[j] + r.dense @ f_k[j][:, :2].T for j, r in enumerate(results)]
     for j in range(S - 1):
@@ -972,6 +990,7 @@ def sections_from_mesh(
     ordering: str = "contour",
     convex_hull: bool = False,
     contour_knot_spacing_mm: float | None = None,
+    contour_control_points: int | None = None,
     neighbour_tolerance: float = 0.35,
     segments=None,
     on_failure: str = "drop",
@@ -983,6 +1002,7 @@ def sections_from_mesh(
         faces: triangles, vertex indices, shape ``(F, 3)``.
         contour_knot_spacing_mm: arclength per control point of the regression (default
             three times the median mesh edge length).
+        contour_control_points: as :func:`sample_sections`.
         Others as :func:`sample_sections`.
 
     Returns:
@@ -1025,7 +1045,8 @@ def sections_from_mesh(
             continue
         found.append((i, best, 0))
     return _finish(centerline, s, centres, frames, found, warns, n_points, start, ordering,
-                   convex_hull, knot_len, neighbour_tolerance, segments, on_failure)
+                   convex_hull, knot_len, contour_control_points, neighbour_tolerance, segments,
+                   on_failure)
 
 
 # ------------------------------------------------------------------------------------------
