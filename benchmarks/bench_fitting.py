@@ -66,7 +66,12 @@ def main():
     D = sections()
     print(f"jax {jax.__version__}, devices {jax.devices()}, batch {D.shape}")
 
-    t_scipy = float(np.median([timed(lambda: scipy_loop(D), 0)[0] for _ in range(max(5, R // 3))]))
+    runs = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        scipy_loop(D)
+        runs.append(time.perf_counter() - t0)
+    t_scipy = float(np.median(runs))
     print(f"scipy make_interp_spline(bc_type='periodic') loop over 100 sections: {t_scipy * 1e3:.2f} ms")
 
     rows = []

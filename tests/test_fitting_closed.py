@@ -298,5 +298,6 @@ def test_bad_input_raises_typed_errors():
     # a gap that leaves knot spans without data and no smoothing: singular, reported
     gap = np.c_[15 * np.cos(np.linspace(0, 0.6, 14)), 15 * np.sin(np.linspace(0, 0.6, 14))]
     gap = np.r_[gap, [[-15.0, 0.0]]]
-    with pytest.raises(FittingError):
-        approximate_closed(gap, 12, parametrization="uniform")
+    with pytest.raises(FittingError, match="without points"):
+        approximate_closed(gap, 12, parametrization="chord")
+    assert np.isfinite(float(approximate_closed(gap, 12, smoothing=1e-6).residual_max))

@@ -35,6 +35,7 @@ from ..splines.knots import uniform_periodic_knot_vector
 from ._common import (
     CurveFit,
     as_points,
+    check_full_rank,
     check_degree,
     check_parametrization,
     check_points_host,
@@ -322,4 +323,6 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
         )
     fit = _approx_batch(flat, w, mask, lam, n, p, parametrization_index(parametrization), solver,
                         linear_solver, int(n_project))
+    if lam is None:
+        check_full_rank(fit, w, what)
     return raise_if_failed(unflatten_batch(fit, batch), what)

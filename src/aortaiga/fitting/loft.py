@@ -10,8 +10,8 @@ Steps (:func:`loft`):
    rotation-minimising frame, so the start line does not twist), and interpolated there
    (uniform parameters, the reference's ``t_i = i - 3``). ``align="shift"``: the sections must
    already be compatible; each net is cyclically shifted by the whole number of spans that best
-   matches the previous section (exact, no resampling; residual misalignment at most half a
-   span). ``align="none"``: compatible sections are used as given.
+   puts its start nearest to the carried reference direction (exact, no resampling; residual
+   misalignment at most half a span, and it does not accumulate). ``align="none"``: compatible sections are used as given.
 2. **Checks** (on the host): all sections wound the same way about the vessel direction
    (otherwise ``FittingError``: the surface would fold), and consecutive sections do not cross:
    every sample of section ``i + 1`` lies strictly ahead of the plane of section ``i`` and every
@@ -214,21 +214,24 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
                 "vessel); sections must be ordered and must not intersect"
             )
 
+    # reference directions: section 0's first point, carried along by the rotations taking one
+    # section normal to the next (discrete rotation-minimising frame: no twist)
+    frames = []
+    e1 = samples[0][0] - centres[0]
+    for i in range(S):
+        if i:
+            e1 = _rotation_between(normals[i - 1], normals[i]) @ e1
+        e1 = e1 - (e1 @ normals[i]) * normals[i]
+        e1 = e1 / np.linalg.norm(e1)
+        frames.append(e1)
+
     if align == "angle":
         p_u = max(s[2] for s in secs)
         n_u = int(n_control_u) if n_control_u is not None else max(s[1].shape[0] for s in secs)
         if n_u < p_u + 1:
             raise FittingError(f"loft: n_control_u={n_u} is too small for degree {p_u}")
-        e1 = samples[0][0] - centres[0]
-        e1 = e1 - (e1 @ normals[0]) * normals[0]
-        e1 /= np.linalg.norm(e1)
-        pts = []
-        for i, sec in enumerate(secs):
-            if i:
-                e1 = _rotation_between(normals[i - 1], normals[i]) @ e1
-                e1 = e1 - (e1 @ normals[i]) * normals[i]
-                e1 /= np.linalg.norm(e1)
-            pts.append(_angle_resample(sec, centres[i], normals[i], e1, n_u, f"loft (section {i})"))
+        pts = [_angle_resample(sec, centres[i], normals[i], frames[i], n_u, f"loft (section {i})")
+               for i, sec in enumerate(secs)]
         fit = interpolate_closed(np.stack(pts), p_u, "uniform", repeated_first=False)
         U = np.asarray(fit.knots[0])
         nets = np.asarray(fit.control_points)[:, :n_u]
@@ -247,11 +250,16 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
             uniform = np.allclose(np.diff(U), np.diff(U)[0], rtol=1e-12, atol=0)
             if not uniform:
                 raise FittingError("loft: align='shift' needs uniform periodic knots")
-            for i in range(1, S):
-                prev = nets[i - 1] - nets[i - 1].mean(axis=0)
-                cur = nets[i] - nets[i].mean(axis=0)
-                cost = [np.sum((np.roll(cur, -k, axis=0) - prev) ** 2) for k in range(n_u)]
-                nets[i] = np.roll(nets[i], -int(np.argmin(cost)), axis=0)
+            # start each section at the span boundary whose curve point lies nearest (in polar
+            # angle) to the section's reference direction; a shift by whole spans of uniform
+            # periodic knots changes the parametrization, not the curve.
+            lo, T = float(U[p_u]), float(U[n_u + p_u] - U[p_u])
+            t_k = lo + T * np.arange(n_u) / n_u
+            for i in range(S):
+                c = _eval(U, p_u, nets[i], t_k) - centres[i]
+                e2 = np.cross(normals[i], frames[i])
+                ang = np.arctan2(c @ e2, c @ frames[i])
+                nets[i] = np.roll(nets[i], -int(np.argmin(np.abs(ang))), axis=0)
     # columns along v
     p_v = min(int(degree_v), S - 1)
     if p_v < 1:

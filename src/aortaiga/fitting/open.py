@@ -19,6 +19,7 @@ from ..splines.basis import design_matrix
 from ._common import (
     CurveFit,
     as_points,
+    check_full_rank,
     check_degree,
     check_parametrization,
     check_points_host,
@@ -230,4 +231,6 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
     fit = _approx_batch(flat, w, prm, lam, n, p, parametrization_index(parametrization),
                         bool(fix_ends), solver,
                         linear_solver, int(n_project))
+    if lam is None:
+        check_full_rank(fit, w, what)
     return raise_if_failed(unflatten_batch(fit, batch), what)
