@@ -36,7 +36,6 @@ from ..errors import InputError, ShapeError
 from .basis import (
     PiecewiseBasis,
     _as_params,
-    _check_n_derivs,
     basis_functions,
     design_matrix,
     horner,
@@ -50,6 +49,7 @@ __all__ = [
     "normals",
     "PiecewisePolynomial",
     "curve_evaluator",
+    "piecewise_polynomial",
 ]
 
 
@@ -115,7 +115,9 @@ class PiecewisePolynomial(eqx.Module):
         return f - 1 if self.rational else f
 
     def _homogeneous(self, u: jax.Array, nd: int) -> jax.Array:
-        s, t = self.basis._locate(u)
+        # The barrier materializes (span, t) once: otherwise XLA re-runs the span lookup for
+        # every output coordinate it fuses the gather into.
+        s, t = jax.lax.optimization_barrier(self.basis._locate(u))
         p = self.degree
         rows = self.coeffs[s].reshape(u.shape[0], p + 1, -1)
         return horner(rows, t, nd)  # (M, nd + 1, F)
@@ -123,18 +125,27 @@ class PiecewisePolynomial(eqx.Module):
     def __call__(self, u) -> jax.Array:
         """Points, shape ``u.shape + (dim,)``."""
         u = _as_params(u)
-        a = self._homogeneous(u.reshape(-1), 0)[:, 0]
-        if self.rational:
-            a = a[:, :-1] / a[:, -1:]
-        return a.reshape(u.shape + (self.dim,))
+        return _pp_points(self, u.reshape(-1)).reshape(u.shape + (self.dim,))
 
     def derivatives(self, u, order: int = 1) -> jax.Array:
         """``C^{(k)}(u)`` for ``k = 0 .. order``: shape ``u.shape + (order + 1, dim)``."""
-        nd = _check_n_derivs(order)
+        nd = _check_order(order)
         u = _as_params(u)
-        a = self._homogeneous(u.reshape(-1), nd)
-        out = _rational_from_homogeneous(a, (nd,)) if self.rational else a
-        return out.reshape(u.shape + (nd + 1, self.dim))
+        return _pp_derivatives(self, u.reshape(-1), nd).reshape(u.shape + (nd + 1, self.dim))
+
+
+# One compiled function per (structure, parameter shape) instead of an XLA compilation per
+# primitive in eager mode; under an outer jit these simply inline.
+@jax.jit
+def _pp_points(pp: PiecewisePolynomial, u: jax.Array) -> jax.Array:
+    a = pp._homogeneous(u, 0)[:, 0]
+    return a[:, :-1] / a[:, -1:] if pp.rational else a
+
+
+@functools.partial(jax.jit, static_argnames=("nd",))
+def _pp_derivatives(pp: PiecewisePolynomial, u: jax.Array, nd: int) -> jax.Array:
+    a = pp._homogeneous(u, nd)
+    return _rational_from_homogeneous(a, (nd,)) if pp.rational else a
 
 
 @functools.lru_cache(maxsize=64)
@@ -165,13 +176,45 @@ def curve_evaluator(spline: NURBS) -> PiecewisePolynomial:
             "evaluate/derivatives (which handle traced knots)"
         )
     pb = _piecewise_basis(spline.knots[0], spline.degrees[0], spline.periodic[0])
-    p = pb.degree
-    net = _net(spline)  # (n, F)
-    idx = pb.first[:, None] + jnp.arange(p + 1)  # (ns, p + 1)
+    return piecewise_polynomial(pb, spline.control_points, spline.weights if spline.rational else None)
+
+
+def piecewise_polynomial(basis: PiecewiseBasis, control_points, weights=None) -> PiecewisePolynomial:
+    """A curve on a fixed :class:`~aortaiga.splines.basis.PiecewiseBasis` from its net.
+
+    Args:
+        basis: built once (outside any transformation) from the concrete knot vector.
+        control_points: shape ``(n, dim)`` (wrapped net if periodic); may be traced.
+        weights: shape ``(n,)`` for a rational curve, or ``None``; may be traced.
+
+    Use this inside ``jax.jit``/``jax.grad`` when differentiating with respect to the net:
+    ``jax.grad(lambda P: piecewise_polynomial(pb, P)(u).sum())``.
+    """
+    p = basis.degree
+    P = jnp.asarray(control_points, dtype=jnp.float64)
+    if P.ndim != 2 or P.shape[0] != basis.n_functions:
+        raise ShapeError(
+            f"control_points must have shape ({basis.n_functions}, dim) for this basis, got "
+            f"{tuple(P.shape)}"
+        )
+    rational = weights is not None
+    if rational:
+        w = jnp.asarray(weights, dtype=jnp.float64)
+        if w.shape != (basis.n_functions,):
+            raise ShapeError(f"weights must have shape ({basis.n_functions},), got {tuple(w.shape)}")
+        P = jnp.concatenate([P * w[:, None], w[:, None]], axis=1)
+    return PiecewisePolynomial(basis, _curve_coefficients(basis, P), rational)
+
+
+@jax.jit
+def _curve_coefficients(basis: PiecewiseBasis, net: jax.Array) -> jax.Array:
+    """``(ns, (p + 1) F)`` Taylor coefficients of the curve: local basis rows times net."""
+    p = basis.degree
+    idx = basis.first[:, None] + jnp.arange(p + 1)  # (ns, p + 1)
     local = net[idx]  # (ns, p + 1, F)
-    c = pb.coeffs.reshape(-1, p + 1, p + 1)  # [s, k, j]
+    c = basis.coeffs.reshape(-1, p + 1, p + 1)  # [s, k, j]
     coeffs = jnp.einsum("skj,sjf->skf", c, local)
-    return PiecewisePolynomial(pb, coeffs.reshape(coeffs.shape[0], -1), spline.rational)
+    return coeffs.reshape(coeffs.shape[0], -1)
 
 
 # --- general path --------------------------------------------------------------------------
@@ -184,14 +227,33 @@ def _homogeneous_derivatives(spline: NURBS, params: tuple[jax.Array, ...], nd: i
         idx.append(span[:, None] - p + jnp.arange(p + 1))
         vals.append(v)
     net = _net(spline)
+    # Contract one direction at a time with broadcast multiply-adds over the (static) local
+    # index: XLA fuses these, whereas an einsum becomes M tiny batched matmuls (~10x slower).
     if d == 1:
         local = net[idx[0]]  # (M, p+1, F)
-        return jnp.einsum("maj,mjf->maf", vals[0], local)
+        return _contract(vals[0], local, axis=1)  # (M, nd+1, F)
     if d == 2:
         local = net[idx[0][:, :, None], idx[1][:, None, :]]  # (M, p+1, q+1, F)
-        return jnp.einsum("maj,mbl,mjlf->mabf", vals[0], vals[1], local)
+        t = _contract(vals[1], local, axis=2)  # (M, p+1, nd+1, F)
+        return _contract(vals[0], t, axis=1)  # (M, nd+1, nd+1, F)
     local = net[idx[0][:, :, None, None], idx[1][:, None, :, None], idx[2][:, None, None, :]]
-    return jnp.einsum("maj,mbl,mcr,mjlrf->mabcf", vals[0], vals[1], vals[2], local)
+    t = _contract(vals[2], local, axis=3)
+    t = _contract(vals[1], t, axis=2)
+    return _contract(vals[0], t, axis=1)
+
+
+def _contract(vals: jax.Array, local: jax.Array, axis: int) -> jax.Array:
+    """``out[m, ..., a, ...] = sum_j vals[m, a, j] local[m, ..., j, ...]`` (``j`` at ``axis``,
+    replaced by the derivative index ``a``)."""
+    n_local = local.shape[axis]
+    out = None
+    for j in range(n_local):
+        lj = jnp.expand_dims(jnp.take(local, j, axis=axis), axis)  # (M, ..., 1, ...)
+        vj = vals[:, :, j].reshape((vals.shape[0],) + (1,) * (axis - 1) + (vals.shape[1],)
+                                   + (1,) * (local.ndim - axis - 1))
+        term = vj * lj
+        out = term if out is None else out + term
+    return out
 
 
 def _rational_from_homogeneous(a: jax.Array, orders: tuple[int, ...]) -> jax.Array:
@@ -213,6 +275,12 @@ def _rational_from_homogeneous(a: jax.Array, orders: tuple[int, ...]) -> jax.Arr
         x[alpha] = acc / w0
     out = jnp.stack([x[al] for al in itertools.product(*ranges)], axis=1)
     return out.reshape((a.shape[0],) + tuple(o + 1 for o in orders) + (A.shape[-1],))
+
+
+def _check_order(order) -> int:
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
+        raise InputError(f"derivative order must be a non-negative Python int, got {order!r}")
+    return int(order)
 
 
 def _use_fast_path(spline: NURBS) -> bool:
@@ -237,11 +305,20 @@ def evaluate(spline: NURBS, *params) -> jax.Array:
     flat, shape = _broadcast_params(spline, params)
     if _use_fast_path(spline):
         return curve_evaluator(spline)(flat[0]).reshape(shape + (spline.dim,))
+    return _general_points(spline, flat).reshape(shape + (spline.dim,))
+
+
+@jax.jit
+def _general_points(spline: NURBS, flat: tuple[jax.Array, ...]) -> jax.Array:
     a = _homogeneous_derivatives(spline, flat, 0)
     a = a.reshape(a.shape[0], a.shape[-1])
-    if spline.rational:
-        a = a[:, :-1] / a[:, -1:]
-    return a.reshape(shape + (spline.dim,))
+    return a[:, :-1] / a[:, -1:] if spline.rational else a
+
+
+@functools.partial(jax.jit, static_argnames=("nd",))
+def _general_derivatives(spline: NURBS, flat: tuple[jax.Array, ...], nd: int) -> jax.Array:
+    a = _homogeneous_derivatives(spline, flat, nd)
+    return _rational_from_homogeneous(a, (nd,) * spline.pdim) if spline.rational else a
 
 
 def derivatives(spline: NURBS, *params, order: int = 1) -> jax.Array:
@@ -264,14 +341,13 @@ def derivatives(spline: NURBS, *params, order: int = 1) -> jax.Array:
         direction are zero for B-splines (not for NURBS).
     """
     spline = _check_spline(spline)
-    nd = _check_n_derivs(order)
+    nd = _check_order(order)
     flat, shape = _broadcast_params(spline, params)
     d = spline.pdim
     if _use_fast_path(spline):
         out = curve_evaluator(spline).derivatives(flat[0], nd)
     else:
-        a = _homogeneous_derivatives(spline, flat, nd)
-        out = _rational_from_homogeneous(a, (nd,) * d) if spline.rational else a
+        out = _general_derivatives(spline, flat, nd)
     return out.reshape(shape + (nd + 1,) * d + (spline.dim,))
 
 
