@@ -327,3 +327,20 @@ def test_bad_refinement_requests():
         refine(c, h=0)
     with pytest.raises(errors.KnotVectorError, match="finite"):
         insert_knot(c, "u", float("nan"))
+
+
+def test_refinement_operator_to_a_differently_aligned_periodic_vector():
+    # The exact periodic circle stores one copy of the seam knot before U[p]; the same closed
+    # space built by periodic_knot_vector stores none. The operator between them (here with a
+    # knot inserted too) must still reproduce the geometry.
+    from aortaiga.splines import circle
+
+    c = circle(2.0, center=(1, 0, 0), periodic=True)
+    U = np.asarray(c.knots[0])
+    new = periodic_knot_vector([0, 0, 0.25, 0.25, 0.4, 0.5, 0.5, 0.75, 0.75, 1], 2)
+    assert new[1] < 0 and U[1] == 0  # different seam alignment
+    T = refinement_operator(U, 2, new, 2, periodic=True)
+    w = np.asarray(c.weights)
+    H = T @ np.concatenate([np.asarray(c.control_points) * w[:, None], w[:, None]], axis=1)
+    r = NURBS((new,), H[:, :3] / H[:, 3:], (2,), weights=H[:, 3], periodic=(True,))
+    assert same_geometry(c, r, np.random.default_rng(1)) < 1e-14
