@@ -217,3 +217,26 @@ def test_bad_input_writes_nothing(tmp_path):
     with pytest.raises(ExportError, match="NURBS"):
         export({"format": "aortaiga.nurbs"}, "bezier", tmp_path / "d.json")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_export_every_format(tmp_path, capsys):
+    """`aortaiga export IN.json --to FORMAT -o FILE` for every format, in-process; a bad input
+    file exits 2 with one line and writes nothing."""
+    from aortaiga.cli import main
+    from aortaiga.iga.export import FORMATS, default_suffix
+    from aortaiga.iga.files import write_nurbs
+
+    src = write_nurbs(tmp_path / "tube.json", construct.cylinder(5.0, 20.0, periodic=True))
+    for fmt in FORMATS:
+        out = tmp_path / f"tube{default_suffix(fmt)}"
+        assert main(["export", str(src), "--to", fmt, "-o", str(out)]) == 0
+        assert out.exists() and out.stat().st_size > 0
+    assert (tmp_path / "tube.physics.iga.json").exists()  # Kratos companions
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "aortaiga.nurbs", "version": 1, "kind": "surface"}')
+    capsys.readouterr()
+    assert main(["export", str(bad), "--to", "mfem", "-o", str(tmp_path / "bad.mesh")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("aortaiga export: error:")
+    assert not (tmp_path / "bad.mesh").exists()
+    assert main(["export", str(src), "--to", "abaqus", "-o", str(tmp_path / "x.inp")]) == 2
