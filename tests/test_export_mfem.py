@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 mfem = pytest.importorskip("mfem.ser")
 
@@ -269,8 +271,12 @@ def test_tube_area_matches_ours_and_laplace_beltrami_converges(tmp_path):
     assert ratio > 2 ** (2 * 3 - 1.5), ratio
 
 
-@pytest.mark.parametrize("seed", range(3))
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
 def test_split_into_patches_is_exact(seed):
+    """Random rational periodic surfaces (degree 1..4, random breakpoints): every patch of
+    the cut equals the source on its parameter box (scipy evaluation), patches are clamped
+    and consecutive patches share their seam control points."""
     from scipy.interpolate import BSpline
 
     rng = np.random.default_rng(seed)
