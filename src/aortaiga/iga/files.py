@@ -276,8 +276,8 @@ class _Reader:
 
 
 def _short(v) -> str:
-    s = json.dumps(v)[:60] if not isinstance(v, (set, bytes)) else repr(v)[:60]
-    return s
+    """A value from a parsed JSON file, cut to 60 characters for a one-line message."""
+    return json.dumps(v)[:60]
 
 
 def _fmt_shape(shape) -> str:
