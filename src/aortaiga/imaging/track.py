@@ -469,6 +469,8 @@ def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float, axes):
     Returns:
         ``(centre_lps, axis, radius_mm, lumen, background)``.
     """
+    from skimage.filters import threshold_otsu
+
     best = None
     for t in axes:
         t = np.asarray(t, float) / np.linalg.norm(t)
@@ -481,11 +483,14 @@ def _init_at_seed(sampler: _Sampler, seed_lps, max_radius_mm: float, axes):
         dist_c = np.sqrt((yy - n) ** 2 + (xx - n) ** 2)
         nb = vals[(dist_c <= max(2.0, 2.0 / sampler.step)) & ~outside]
         lum = float(np.median(nb))
-        if lum < float(np.median(good)):
+        # Dark seed: below both the median and Otsu's threshold of its surroundings (a large
+        # aorta can fill half the window, so neither alone would do).
+        otsu = float(threshold_otsu(good))
+        if lum < float(np.median(good)) and lum < otsu:
             raise SeedError(
                 f"the seed is not in a bright region (intensity {lum:.4g}, below the median {np.median(good):.4g} "
-                "of its surroundings): it is outside the body or in dark tissue; put it inside the "
-                "contrast-filled descending aorta"
+                f"and Otsu's threshold {otsu:.4g} of its surroundings): it is outside the body or in dark "
+                "tissue; put it inside the contrast-filled descending aorta"
             )
         noise = 1.4826 * float(np.median(np.abs(nb - lum)))
         tol = max(4.0 * noise, 0.02 * float(good.max() - good.min()))
@@ -817,8 +822,9 @@ def track_aorta(
         progress: optional callback ``progress(step, centre_lps)`` per tracked plane.
         max_radius_mm: largest plausible aortic radius (a seed region wider than this is not
             the aorta).
-        smoothing_mm: Gaussian smoothing (mm) of the image before tracking; default derived
-            from the noise (none for clean images, ~0.5-1 voxel for noisy ones).
+        smoothing_mm: Gaussian smoothing (mm) of each resampled plane (and of the tube's box
+            for the mask); default half the smallest voxel spacing (partial-volume weighting
+            and the watershed do the rest against noise).
 
     Returns:
         :class:`TrackingResult`.
