@@ -166,3 +166,14 @@ def test_bad_constructor_input():
         circular_arc(1.0, 0, np.pi, n_arcs=1)
     with pytest.raises(errors.InputError, match="sweep"):
         torus_sector(5, 1, -1.0)
+
+
+def test_refined_periodic_tube_with_the_library_evaluator():
+    # H1's evaluator (NURBS.__call__) on the whole closed domain, seam included
+    t = refine(torus_sector(10.0, 2.0, 2.0, periodic=True), h=2, elevate=[1, 0], order="k")
+    u = np.linspace(0, 1, 41)
+    v = np.linspace(0, 1, 5)
+    Q = np.asarray(t(*np.meshgrid(u, v, indexing="ij")))
+    assert np.max(np.abs(np.hypot(np.hypot(Q[..., 0], Q[..., 1]) - 10.0, Q[..., 2]) - 2.0)) < 1e-13
+    np.testing.assert_allclose(Q[0], Q[-1], rtol=0, atol=1e-13)  # closed across the seam
+    np.testing.assert_allclose(Q, scipy_eval(t, [np.r_[u[:-1], 0.0], v]), rtol=0, atol=1e-12)
