@@ -101,7 +101,8 @@ class NURBS(eqx.Module):
                     u, p, n_control=cp.shape[k], periodic=per, name=f"knot vector {k}"
                 )
             kv.append(jnp.asarray(u, dtype=jnp.float64))
-        if _is_concrete(cp) and not bool(jnp.all(jnp.isfinite(cp))):
+        # Checks on concrete inputs run in NumPy: a jnp reduction would compile once per shape.
+        if _is_concrete(cp) and not bool(np.all(np.isfinite(np.asarray(cp)))):
             raise ShapeError("control_points contain NaN or infinite values")
         if _is_concrete(w):
             wn = np.asarray(w)
