@@ -15,11 +15,16 @@ Two stages:
    centerline* (resampled from the volume), so every cross-section, including those of the
    arch, is a near-ellipse. Each plane is segmented with *local* thresholds (the lumen and
    background intensities measured on the previous planes: works for MR, blood bright / bone
-   dark, and for CT, bone brighter than blood, through an upper threshold), a morphological
-   opening whose radius is a fraction of the local vessel radius (cuts partial-volume bridges
-   to touching vessels and branch stubs), and a distance-to-centre constraint. Tracking stops
-   at the field's end, where the section is lost or splits (bifurcation, diaphragm), or where
-   it opens into a chamber (heart: the bright region fills the annulus around the vessel).
+   dark, and for CT, bone brighter than blood, through an upper threshold), a watershed of the
+   distance map that splits touching vessels (partial volume bridges the pulmonary artery to
+   the ascending aorta), a morphological opening whose radius is a fraction of the local
+   vessel radius (cuts branch stubs), a distance-to-centre constraint and a robust ellipse
+   prior on the polar radius profile. Centroids, areas and diameters are weighted by the
+   partial-volume fraction (sub-pixel). Every plane is then re-cut perpendicular to the
+   centred chord of its neighbours (removes the lag of the extrapolated normal on the arch).
+   Tracking stops at the field's end, where the section is lost, splits or elongates
+   abruptly (bifurcation), or where it opens into a chamber (heart: the region attached to
+   the section fills the annulus around it); half a radius is given up before a junction.
 
 The 3D mask is then the set of voxels that are brighter than the local lumen level *and* lie
 inside the measured polar radius profile ``r_j(theta)`` (+ a margin of one voxel) of the nearest
@@ -39,15 +44,12 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError, SeedError, TrackingError
-from .segment import _solidity, section_properties
+from .segment import section_properties
 from .volume import Volume
 
 __all__ = ["SectionRecord", "TrackingResult", "track_aorta", "track_aorta_reference"]
 
-_N_ANGLES = 48
-import os as _os
-
-_DEBUG = bool(_os.environ.get("AORTAIGA_TRACK_DEBUG"))
+_N_ANGLES = 48  # rays of the polar radius profile of each section (7.5 degrees apart)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,12 +141,6 @@ def _axial(volume: Volume) -> Volume:
     return to_axial(volume)
 
 
-def _noise_sigma(arr: np.ndarray) -> float:
-    """Robust noise std: MAD of the difference of neighbouring voxels along the last axis."""
-    d = np.diff(arr[:: max(1, arr.shape[0] // 16)], axis=-1).ravel()
-    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
-
-
 # ---------------------------------------------------------------------------------------------
 # plane sampling and per-plane segmentation
 # ---------------------------------------------------------------------------------------------
@@ -182,12 +178,6 @@ class _Sampler:
 
     def to_lps(self, centre, u, w, n, rc):
         return centre + (rc[0] - n) * self.step * u + (rc[1] - n) * self.step * w
-
-
-def _disk(radius_px: int) -> np.ndarray:
-    r = max(int(radius_px), 1)
-    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
-    return (yy**2 + xx**2) <= r * r + 0.25 * r
 
 
 @dataclasses.dataclass
@@ -299,17 +289,6 @@ def _fit_ellipse_radii(r: np.ndarray, iterations: int = 4, tol: float = 0.5):
             break
         use = new_use
     return rho
-
-
-def _open_by_disc(inside: np.ndarray, radius_px: float) -> np.ndarray:
-    """Morphological opening by a Euclidean disc of ``radius_px`` through two distance
-    transforms (much faster than a structuring element of that size)."""
-    if radius_px < 1.0:
-        return inside
-    eroded = ndimage.distance_transform_edt(inside) > radius_px
-    if not eroded.any():
-        return eroded
-    return ndimage.distance_transform_edt(~eroded) <= radius_px
 
 
 def _segment_plane(vals, outside, lo, hi, r_ref_mm, step_mm, centre_rc=None) -> _Section:
@@ -611,7 +590,6 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
         vals, outside, u, w, n = sampler.plane(p, t, u_hint, 1.9 * r_ref + 4 * sampler.step)
         sec = _segment_plane(vals, outside, lo, hi, r_ref, sampler.step)
         med_a = float(np.median(areas[-8:])) if areas else np.pi * r * r
-        ratio = sec.d_max / max(sec.d_min, 1e-9) if sec.ok else 0.0
         why = _rejection(sec, med_a, float(np.median(elong[-8:])) if elong else 1.0)
         if why is not None:
             reason = why
@@ -634,10 +612,6 @@ def _follow(sampler: _Sampler, vol: Volume, centre, direction, r, lumen, bg, max
         # Running local levels (exponential average: slow MR coil-sensitivity drift is followed).
         lumen = 0.7 * lumen + 0.3 * sec.lumen
         bg = 0.7 * bg + 0.3 * sec.background
-        if _DEBUG:
-            print(f"{q.round(1)} A={sec.area:.0f} occ={sec.occupancy:.2f} sol={sec.solidity:.2f} "
-                  f"pmax/pmed={sec.profile.max() / np.median(sec.profile):.2f} "
-                  f"ratio={ratio:.2f} lum={sec.lumen:.0f} bg={sec.background:.0f}")
         if progress is not None:
             progress(step, q)
     if reason in ("chamber", "size jump", "split") and len(planes) > 3:
