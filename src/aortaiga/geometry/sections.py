@@ -1086,15 +1086,26 @@ def refine_centerline(
     step = float(spacing_mm) if spacing_mm is not None else (h / 3 if math.isfinite(h) else 3.0)
     moves = []
     cl = centerline
+    # One station count and one control-point count for every round: the same array shapes,
+    # so the JAX fits compile once.
+    count = max(2, int(math.floor(cl.length_mm / step)) + 1)
+    n_control = None
     for _ in range(int(iterations)):
-        sec = sample_sections(cl, image, affine, level=level, mask=mask, spacing_mm=step,
+        sec = sample_sections(cl, image, affine, level=level, mask=mask, n_sections=count,
                               n_points=8, **section_kwargs)
         good = sec.ok | (sec.flags == FLAG_NOT_STAR)
         if np.count_nonzero(good) < 6:
             break
+        # Flagged sections (neighbour merged, plane cut by curvature) are left out.
         cen = sec.centroids[good]
-        kwargs = {"knot_spacing_mm": h} if math.isfinite(h) else {}
+        if n_control is None:
+            kwargs = {"knot_spacing_mm": h} if math.isfinite(h) else {}
+        else:
+            kwargs = {"n_control": min(n_control, cen.shape[0])}
         new = fit_centerline(cen, **kwargs)
+        if n_control is not None:
+            new = dataclasses.replace(new, knot_spacing_mm=h)
+        n_control = int(new.spline.shape[0])
         probe = new.sample(step)[1]
         move = float(np.max(cl.distance_to(probe)))
         moves.append(move)
