@@ -15,7 +15,6 @@ import pytest
 
 from aortaiga.errors import GeometryError
 from aortaiga.geometry import (
-    FLAG_NOT_STAR,
     fit_centerline,
     label_segments,
     process_contour,
