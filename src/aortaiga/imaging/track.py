@@ -360,8 +360,10 @@ def _segment_plane(vals, outside, lo, hi, r_ref_mm, step_mm, centre_rc=None) -> 
     th = np.mod(np.arctan2(xx - c_px[1], yy - c_px[0]), 2 * np.pi) * (_N_ANGLES / (2 * np.pi))
     k_pix = np.floor(th).astype(int) % _N_ANGLES
     b_pix = b_theta[k_pix]
-    within = d_cen0 <= r_theta[k_pix] / step_mm + 2.0
-    region = (comp | ((d_out <= 2.0) & (vals < 0.5 * (sec.lumen + b_pix)) & ~outside)) & within
+    r_pix = r_theta[k_pix] / step_mm
+    region = (comp & (d_cen0 <= r_pix + 0.5)) | (
+        (d_out <= 2.0) & (vals < 0.5 * (sec.lumen + b_pix)) & ~outside & (d_cen0 <= r_pix + 2.0)
+    )
     # Not clipped above (noise would bias the sums); clipped at 0 outside the section only.
     f = (vals - b_pix) / np.maximum(sec.lumen - b_pix, 1e-12)
     f = np.where(comp, f, np.clip(f, 0.0, None)) * region
