@@ -27,6 +27,8 @@ __all__ = [
     "GeometryError",
     "ExportError",
     "PipelineError",
+    "MetricError",
+    "EmptyMaskError",
 ]
 
 
@@ -110,3 +112,14 @@ class ExportError(AortaigaError):
 
 class PipelineError(AortaigaError):
     """The reconstruction pipeline failed at a named stage."""
+
+
+# --- metrics ---------------------------------------------------------------------------------
+class MetricError(InputError):
+    """Masks, point sets or meshes cannot be compared (shape mismatch, non-finite values,
+    bad faces, mismatched spacing)."""
+
+
+class EmptyMaskError(MetricError):
+    """A metric is undefined because a mask or surface is empty (e.g. sensitivity with an
+    empty reference)."""
