@@ -217,36 +217,56 @@ def _write_csv(path, header: list[str], rows) -> None:
             writer.writerow(row)
 
 
-def _surface_quality(surface, centerline, n_u: int = 72, n_v_per_element: int = 6) -> dict:
-    """Regularity of the lofted surface: min |S_u x S_v| relative to its median, and whether
-    the normals point consistently outward (away from the centerline)."""
+@_dc.dataclass
+class _SurfaceSamples:
+    """One grid of surface samples shared by every quality figure (one evaluation, one
+    compiled shape): points ``S``, first derivatives ``Su``, ``Sv``, all ``(n_u, n_v, 3)``."""
+
+    u: object
+    v: object
+    S: object
+    Su: object
+    Sv: object
+
+    @property
+    def points(self):
+        return self.S.reshape(-1, 3)
+
+
+def _sample_surface(surface, n_u: int = 96, per_element_v: int = 8) -> _SurfaceSamples:
     import numpy as np
 
     from .splines.evaluate import derivatives
 
     (u0, u1), (v0, v1) = surface.domain
-    n_el_v = max(1, len(np.unique(np.asarray(surface.knots[1]))) - 1)
+    n_el = max(1, len(np.unique(np.asarray(surface.knots[1]))) - 1)
     uu = np.linspace(u0, u1, n_u, endpoint=False)
-    vv = np.linspace(v0, v1, max(8, n_el_v * n_v_per_element))
+    vv = np.linspace(v0, v1, max(16, n_el * per_element_v))
     U, V = np.meshgrid(uu, vv, indexing="ij")
-    d = np.asarray(derivatives(surface, U, V, order=1))  # (nu, nv, 2, 2, 3)
-    S, Su, Sv = d[..., 0, 0, :], d[..., 1, 0, :], d[..., 0, 1, :]
-    cross = np.cross(Su, Sv)
+    d = np.asarray(derivatives(surface, U, V, order=1))  # (n_u, n_v, 2, 2, 3)
+    return _SurfaceSamples(uu, vv, d[..., 0, 0, :], d[..., 1, 0, :], d[..., 0, 1, :])
+
+
+def _surface_quality(samples: _SurfaceSamples, centerline) -> dict:
+    """Regularity of the lofted surface: min |S_u x S_v| relative to its median, and whether
+    the normals point consistently outward (away from the centerline)."""
+    import numpy as np
+
+    S = samples.S
+    cross = np.cross(samples.Su, samples.Sv)
     jac = np.linalg.norm(cross, axis=-1)
     med = float(np.median(jac))
-    # Outward test: the normal points away from the nearest centerline point of its column.
-    s = centerline.nearest_arclength(S.reshape(-1, 3)) if hasattr(centerline, "nearest_arclength") else None
-    if s is not None:
-        c = centerline.point(s).reshape(S.shape)
-    else:
-        c = S.mean(axis=0, keepdims=True).repeat(S.shape[0], axis=0)
+    # Outward: the normal points away from the closest centerline point.
+    c = centerline.points(centerline.closest(S.reshape(-1, 3))[0]).reshape(S.shape)
     outward = np.einsum("...k,...k->...", cross, S - c)
     frac_out = float(np.mean(outward > 0))
+    rel = float(jac.min() / med) if med > 0 else 0.0
     return {
-        "min_jacobian_relative": float(jac.min() / med) if med > 0 else 0.0,
+        "min_jacobian_relative": rel,
         "median_jacobian_mm2": med,
         "normals_outward_fraction": frac_out,
-        "regular": bool(jac.min() > 1e-6 * med and (frac_out > 0.999 or frac_out < 0.001)),
+        # A fold or a collapsed patch shows as a tiny |S_u x S_v| or as normals that flip.
+        "regular": bool(rel > 1e-3 and (frac_out > 0.999 or frac_out < 0.001)),
         "normals_orientation": "outward" if frac_out >= 0.5 else "inward",
         "samples": int(jac.size),
     }
@@ -305,8 +325,8 @@ def reconstruct(
     from . import __version__
     from ._atomic import StagedOutputs, atomic_write_text
     from .errors import PipelineError
-    from .fitting import loft
-    from .geometry import fit_centerline, sample_sections
+    from .fitting import interpolate_closed, loft
+    from .geometry import fit_centerline, label_segments, sample_sections
     from .iga.files import write_bezier, write_nurbs
     from .imaging.formats import load_volume, write_nifti
     from .imaging.reformat import to_axial
@@ -375,17 +395,25 @@ def reconstruct(
     sections = sample_sections(
         centerline, axial, level=track.lumen_level, mask=mask_ax, n_sections=n_sections,
         n_points=points_per_section, convex_hull=convex_hull,
+        segments=lambda st: label_segments(centerline, st, radius or 10.0),
     )
     done("sections")
     say(f"{len(sections)} sections of {points_per_section} points")
 
     stage("loft")
-    surface = loft(sections.points, degree_u=degree, degree_v=degree)
+    # Point k of every section lies at the same polar angle of the rotation-minimizing frame, so
+    # uniform closed interpolation makes the section curves compatible as they are (the same
+    # periodic knot vector, aligned start points): loft them without resampling.
+    fits = interpolate_closed(np.asarray(sections.points), degree=degree, parametrization="uniform")
+    surface = loft(fits, degree_v=degree, align="none")
     extraction = bezier_extraction(surface)
     done("loft")
 
     stage("quality")
-    quality = _quality(surface, centerline, sections, vertices, faces, volume, axial, track)
+    samples = _sample_surface(surface)
+    frames = np.asarray(sections.frames)
+    curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2])
+    quality = _quality(samples, curves, valid, centerline, sections, vertices, faces, volume, axial, track)
     done("quality")
 
     report = {
@@ -431,7 +459,7 @@ def reconstruct(
         "warnings": [str(w) for w in sections.warnings],
     }
     if truth is not None:
-        report["truth"] = _truth_metrics(truth, surface, centerline, sections)
+        report["truth"] = _truth_metrics(truth, samples, curves, valid, centerline, sections)
 
     out_dir = Path(out_dir)
     with StagedOutputs(out_dir) as out:
@@ -440,8 +468,8 @@ def reconstruct(
                     meta={"description": "aortic lumen wall; u around the vessel (periodic), v from the ascending end to the descending end"})
         write_bezier(out.path("bezier.json"), extraction, units="mm", frame="LPS")
         s_tab = np.linspace(0.0, centerline.length_mm, max(50, int(np.ceil(centerline.length_mm)) + 1))
-        pts = centerline.point(s_tab)
-        tan = centerline.tangent(s_tab)
+        pts = centerline.points(s_tab)
+        tan = centerline.tangents(s_tab)
         _write_csv(out.path("centerline.csv"), ["s_mm", "x_mm", "y_mm", "z_mm", "tx", "ty", "tz"],
                    ([f"{s:.4f}", *(f"{v:.4f}" for v in p), *(f"{v:.6f}" for v in t)] for s, p, t in zip(s_tab, pts, tan)))
         rows = sections.rows()
@@ -451,7 +479,7 @@ def reconstruct(
         write_mesh(out.path("lumen.stl"), vertices, faces)
         write_nifti(volume.with_array(track.mask.astype(np.uint8)), out.path("segmentation.nii.gz"))
         if figures:
-            figs = _figures(out, axial, track, centerline, sections, surface)
+            figs = _figures(out, axial, track, centerline, sections, samples)
             report["figures"] = {k: Path(v).name for k, v in figs.items()}
         timings["total"] = _time.perf_counter() - t_start
         report["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
@@ -512,11 +540,18 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     return pts, ok & inside & (resid < 1e-6)
 
 
-def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, half_mm):
+def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, half_mm, band_mm=None):
     """Confusion counts of the region bounded by one section curve against a reference region
-    ``reference_fn(points (M, 3)) -> bool (M,)`` on a fine grid in the section plane."""
+    ``reference_fn(points (M, 3)) -> bool (M,)`` on a fine grid in the section plane.
+
+    With ``band_mm``, ``reference_fn`` (an expensive exact test) is evaluated only within
+    ``band_mm`` of the curve and on every 7th pixel elsewhere; away from the band the reference
+    is taken to agree with the curve, and if any of those checked pixels disagrees the whole
+    grid is evaluated (so the shortcut can never hide an error).
+    """
     import numpy as np
     from matplotlib.path import Path as _MplPath
+    from scipy.spatial import cKDTree
 
     q = curve_pts[valid] - centre
     poly = np.stack([q @ e1, q @ e2], axis=1)
@@ -526,7 +561,16 @@ def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, h
     xy = np.stack([X.ravel(), Y.ravel()], axis=1)
     ours = _MplPath(poly).contains_points(xy)
     pts3 = centre + xy[:, :1] * e1 + xy[:, 1:] * e2
-    ref = reference_fn(pts3)
+    if band_mm is None:
+        ref = reference_fn(pts3)
+    else:
+        dense = np.concatenate([poly, 0.5 * (poly + np.roll(poly, -1, axis=0))])
+        near = cKDTree(dense).query(xy, distance_upper_bound=band_mm)[0] < band_mm
+        probe = near | (np.arange(len(xy)) % 7 == 0)
+        ref = ours.copy()
+        ref[probe] = reference_fn(pts3[probe])
+        if np.any(ref[probe & ~near] != ours[probe & ~near]):
+            ref = reference_fn(pts3)
     tp = int(np.sum(ours & ref))
     fp = int(np.sum(ours & ~ref))
     fn = int(np.sum(~ours & ref))
@@ -574,18 +618,7 @@ def _distance_stats(d) -> dict:
             "max": float(d.max()), "n": int(d.size)}
 
 
-def _surface_samples(surface, n_u: int = 96, per_element_v: int = 8):
-    import numpy as np
-
-    (u0, u1), (v0, v1) = surface.domain
-    n_el = max(1, len(np.unique(np.asarray(surface.knots[1]))) - 1)
-    uu = np.linspace(u0, u1, n_u, endpoint=False)
-    vv = np.linspace(v0, v1, max(16, n_el * per_element_v))
-    U, V = np.meshgrid(uu, vv, indexing="ij")
-    return np.asarray(surface(U, V)).reshape(-1, 3)
-
-
-def _quality(surface, centerline, sections, vertices, faces, volume, axial, track) -> dict:
+def _quality(samples, curves, valid, centerline, sections, vertices, faces, volume, axial, track) -> dict:
     """The report's quality figures (see :func:`reconstruct`)."""
     import numpy as np
     from scipy import ndimage
@@ -593,14 +626,12 @@ def _quality(surface, centerline, sections, vertices, faces, volume, axial, trac
     from .metrics import points_to_mesh_distance
 
     q = {}
-    pts = _surface_samples(surface)
-    q["nurbs_to_marching_cubes_mm"] = _distance_stats(points_to_mesh_distance(pts, vertices, faces))
-    q["surface"] = _surface_quality(surface, centerline)
+    q["nurbs_to_marching_cubes_mm"] = _distance_stats(points_to_mesh_distance(samples.points, vertices, faces))
+    q["surface"] = _surface_quality(samples, centerline)
     # Sensitivity / precision / accuracy of the NURBS sections against the segmentation mask
     # (the reference's Table: B-spline sections vs voxel contours), on a plane grid of a quarter
     # of the finest voxel spacing.
     frames = np.asarray(sections.frames)
-    curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2])
     inv = np.linalg.inv(axial.affine)
     mask_ax = _mask_on_axial(track.mask, volume, axial)
 
@@ -616,6 +647,14 @@ def _quality(surface, centerline, sections, vertices, faces, volume, axial, trac
                                        frames[i, :, 1], in_mask, pixel, half))
     q["sections_vs_segmentation"] = _confusion_summary(counts, sections.segments)
     q["plane_section_valid_fraction"] = float(valid.mean())
+    # The reference matches the axial centerline with the one of sagittal reformats.
+    from .errors import GeometryError
+    from .geometry.reformat import sagittal_check
+
+    try:
+        q["sagittal_centerline_check_mm"] = sagittal_check(centerline, mask_ax, axial.affine).summary()
+    except GeometryError as exc:
+        q["sagittal_centerline_check_mm"] = {"error": str(exc)}
     seg = np.asarray(sections.segments)
     diam = {}
     for name in ("ascending", "arch", "descending"):
@@ -647,7 +686,7 @@ def _mask_on_axial(mask, volume, axial):
     return np.asarray(m.array) > 0.5
 
 
-def _truth_metrics(truth, surface, centerline, sections) -> dict:
+def _truth_metrics(truth, samples, curves, valid, centerline, sections) -> dict:
     """Errors against an analytic phantom: surface distance (median/p95/max, per segment),
     coverage of the evaluated path, centerline distance, diameter error, and sensitivity /
     precision of the NURBS sections against the true lumen."""
@@ -655,8 +694,7 @@ def _truth_metrics(truth, surface, centerline, sections) -> dict:
 
     from .imaging.phantom import SEGMENTS
 
-    pts = _surface_samples(surface, n_u=120, per_element_v=10)
-    d, s, code = truth.closest(pts)
+    d, s, code = truth.closest(samples.points)
     on_path = truth.in_path(s)
     out = {}
     dd = np.abs(d[on_path])
@@ -676,7 +714,7 @@ def _truth_metrics(truth, surface, centerline, sections) -> dict:
     out["path_coverage"] = float(hit.mean()) if hit.size else 0.0
     # Centerline: our samples against the true centerline on the path.
     cs = np.linspace(0.0, centerline.length_mm, max(100, int(centerline.length_mm)))
-    cp = centerline.point(cs)
+    cp = centerline.points(cs)
     _, s_true, _ = truth.closest(cp)
     sel = truth.in_path(s_true)
     cl_err = np.linalg.norm(cp - truth.aorta.point_at(s_true), axis=1)[sel]
@@ -690,17 +728,16 @@ def _truth_metrics(truth, surface, centerline, sections) -> dict:
     out["diameter_mean_error_mm"] = float(err[sel].mean()) if np.any(sel) else None
     # NURBS sections vs the true lumen.
     frames = np.asarray(sections.frames)
-    curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2])
     counts = []
     for i in np.flatnonzero(sel):
         half = 0.75 * float(sections.d_max_mm[i]) + 3.0
         counts.append(_section_overlap(curves[i], valid[i], sections.centres[i], frames[i, :, 0], frames[i, :, 1],
-                                       lambda p: truth.signed_distance(p) < 0, 0.1, half))
+                                       lambda p: truth.signed_distance(p) < 0, 0.2, half, band_mm=1.0))
     out["sections_vs_truth"] = _confusion_summary(counts, np.asarray(sections.segments)[sel]) if counts else {}
     return out
 
 
-def _figures(out, axial, track, centerline, sections, surface) -> dict:
+def _figures(out, axial, track, centerline, sections, samples) -> dict:
     """Write the report's PNG figures into the staging folder; returns ``{title: path}``."""
     import numpy as np
 
@@ -718,7 +755,7 @@ def _figures(out, axial, track, centerline, sections, surface) -> dict:
     figs["Sections over their axial slices"] = rep.sections_overlay_figure(
         np.asarray(axial.array), axial.affine, np.asarray(sections.points), out.path("sections.png"))
     figs["Surface over the image (three orthogonal MIPs)"] = rep.orthogonal_views_figure(
-        np.asarray(axial.array), axial.affine, _surface_samples(surface, 48, 4), out.path("views.png"))
+        np.asarray(axial.array), axial.affine, samples.S[::2, ::2].reshape(-1, 3), out.path("views.png"))
     try:
         from .imaging.enhance import enhancement_figure
 

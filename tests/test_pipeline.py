@@ -1,0 +1,151 @@
+"""End to end: the CLI on real DICOM series written with pydicom; every output read back."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import meshio
+import nibabel as nib
+import numpy as np
+import pydicom
+import pytest
+
+from aortaiga import cli
+from aortaiga.iga.files import read_bezier, read_nurbs
+from aortaiga.imaging.dicom_write import write_dicom_series
+from aortaiga.imaging.phantom import make_phantom
+from aortaiga.pipeline import reconstruct
+
+PHI = {"PatientName": "PHITEST^JANE", "PatientID": "PHITEST-0042", "PatientBirthDate": "19510704"}
+OUTPUTS = {"surface.json", "bezier.json", "centerline.csv", "sections.csv", "lumen.stl",
+           "segmentation.nii.gz", "report.json", "report.html"}
+
+
+def _write_series_with_phi(volume, folder, modality):
+    paths = write_dicom_series(volume, folder, modality=modality, patient_name=PHI["PatientName"], seed=1)
+    for path in paths:  # a real export also carries an ID and a birth date
+        ds = pydicom.dcmread(path)
+        ds.PatientID = PHI["PatientID"]
+        ds.PatientBirthDate = PHI["PatientBirthDate"]
+        ds.save_as(path)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def mr_run(tmp_path_factory):
+    """The CLI on an axial MR phantom series carrying patient identifiers, with no seed."""
+    root = tmp_path_factory.mktemp("mr")
+    vol, truth = make_phantom(modality="MR", orientation="axial", seed=2)
+    _write_series_with_phi(vol, root / "dicom", "MR")
+    out = root / "out"
+    rc = cli.main(["reconstruct", str(root / "dicom"), "-o", str(out), "--quiet"])
+    return rc, out, vol, truth
+
+
+def test_cli_writes_every_output(mr_run):
+    rc, out, vol, truth = mr_run
+    assert rc == 0
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    assert OUTPUTS <= names
+    assert not [p for p in out.iterdir() if p.name.startswith(".aortaiga-staging")]
+
+
+def test_surface_and_bezier_files(mr_run):
+    _, out, vol, truth = mr_run
+    surf = read_nurbs(out / "surface.json")
+    assert surf.kind == "surface" and surf.periodic == (True, False)
+    doc = json.loads((out / "surface.json").read_text())
+    assert doc["units"] == "mm" and doc["frame"] == "LPS"
+    # v runs from the ascending end to the descending end: its start is nearer the root.
+    (u0, u1), (v0, v1) = surf.domain
+    start = np.asarray(surf(np.linspace(u0, u1, 16), np.full(16, v0))).mean(axis=0)
+    end = np.asarray(surf(np.linspace(u0, u1, 16), np.full(16, v1))).mean(axis=0)
+    _, s_start, _ = truth.closest(start[None])
+    _, s_end, _ = truth.closest(end[None])
+    assert s_start[0] < s_end[0]
+    ext = read_bezier(out / "bezier.json")
+    assert ext.ien.shape[0] > 0 and ext.control_points.shape[1] == 3
+
+
+def test_csv_outputs(mr_run):
+    _, out, vol, truth = mr_run
+    with open(out / "centerline.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0])[:4] == ["s_mm", "x_mm", "y_mm", "z_mm"]
+    s = np.array([float(r["s_mm"]) for r in rows])
+    assert s[0] == 0.0 and np.all(np.diff(s) > 0)
+    pts = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
+    _, s_true, _ = truth.closest(pts[[0, -1]])
+    assert s_true[0] < s_true[1]  # root -> distal
+    with open(out / "sections.csv") as fh:
+        sec = list(csv.DictReader(fh))
+    assert list(sec[0])[:8] == ["s_mm", "x_mm", "y_mm", "z_mm", "d_min_mm", "d_max_mm", "area_mm2", "segment"]
+    assert {r["segment"] for r in sec} == {"ascending", "arch", "descending"}
+    d = np.array([[float(r["d_min_mm"]), float(r["d_max_mm"])] for r in sec])
+    assert np.all(d[:, 0] <= d[:, 1] + 1e-9) and 15 < np.median(d) < 35
+
+
+def test_mesh_and_segmentation_files(mr_run):
+    _, out, vol, truth = mr_run
+    mesh = meshio.read(out / "lumen.stl")
+    assert len(mesh.points) > 1000
+    d, s, _ = truth.closest(mesh.points[:: max(1, len(mesh.points) // 4000)])
+    sel = truth.in_path(s)
+    assert np.median(np.abs(d[sel])) < 0.3
+    img = nib.load(out / "segmentation.nii.gz")
+    mask = np.asarray(img.dataobj)
+    assert mask.shape == tuple(reversed(vol.shape)) or mask.shape == vol.shape
+    # The mask overlays the scan: NIfTI voxel -> RAS, converted to LPS, lands in the lumen.
+    ijk = np.argwhere(mask > 0)[::97]
+    ras = ijk @ img.affine[:3, :3].T + img.affine[:3, 3]
+    lps = ras * np.array([-1.0, -1.0, 1.0])
+    assert np.mean(truth.signed_distance(lps) < 1.0) > 0.99
+
+
+def test_report_and_privacy(mr_run):
+    _, out, vol, truth = mr_run
+    report = json.loads((out / "report.json").read_text())
+    for key in ("timings_s", "sizes", "parameters", "software", "quality"):
+        assert key in report
+    q = report["quality"]
+    assert q["surface"]["regular"] is True
+    assert q["surface"]["min_jacobian_relative"] > 0
+    assert q["sections_vs_segmentation"]["all"]["sensitivity"] > 0.9
+    assert q["nurbs_to_marching_cubes_mm"]["p95"] < 1.0
+    for path in out.rglob("*"):
+        if path.is_file():
+            data = path.read_bytes()
+            for value in PHI.values():
+                assert value.encode() not in data, (path.name, value)
+
+
+def test_failed_run_leaves_no_files(tmp_path):
+    vol, truth = make_phantom(shape=(40, 64, 64), spacing=(3.0, 3.0, 3.0), modality="MR", seed=0)
+    write_dicom_series(vol, tmp_path / "dicom", modality="MR")
+    out = tmp_path / "out"
+    far = vol.index_to_lps([20, 2, 2])  # a corner of the field: air, not the aorta
+    rc = cli.main(["reconstruct", str(tmp_path / "dicom"), "-o", str(out), "--quiet",
+                   "--seed", *(str(v) for v in far)])
+    assert rc == 2
+    assert not out.exists() or [p.name for p in out.iterdir()] == []
+
+
+@pytest.mark.parametrize(
+    "modality, orientation, shape, spacing",
+    [("CT", "coronal", (150, 120, 150), (1.6, 2.2, 1.6))],
+)
+def test_acceptance_against_truth(tmp_path, modality, orientation, shape, spacing):
+    """Issue 5's acceptance figures on a CT phantom acquired coronally with anisotropic voxels."""
+    vol, truth = make_phantom(shape=shape, spacing=spacing, modality=modality, orientation=orientation, seed=5)
+    write_dicom_series(vol, tmp_path / "dicom", modality=modality)
+    res = reconstruct(tmp_path / "dicom", tmp_path / "out", truth=truth, figures=False)
+    t = res.report["truth"]
+    assert t["surface_median_mm"] <= 0.15
+    assert t["surface_p95_mm"] <= 0.6
+    assert t["path_coverage"] >= 0.97
+    assert t["centerline_mean_mm"] <= 0.35
+    assert t["diameter_mean_error_mm"] <= 0.35
+    assert t["sections_vs_truth"]["all"]["sensitivity"] >= 0.97
+    assert t["sections_vs_truth"]["all"]["precision"] >= 0.97
