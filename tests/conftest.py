@@ -11,6 +11,10 @@ import pytest
 
 import aortaiga  # noqa: F401  (float64 on)
 
+# Share compiled XLA code between the test processes (pytest-xdist workers) and runs: most of
+# the suite's time is JAX compilation of the same functions at the same shapes.
+aortaiga.enable_compilation_cache()
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
