@@ -70,7 +70,8 @@ def test_loft_never_twists():
         phi = np.arctan2(X[:, 1], X[:, 0])
         er = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=1)
         psi = np.degrees(np.arctan2(X[:, 2], np.einsum("ij,ij->i", X, er) - R_MM))
-        spread = np.max(np.abs(np.angle(np.exp(1j * np.radians(psi - psi[0])), deg=True)))
+        # section 0 starts at its first point (psi = offsets[0]); the start line must stay there
+        spread = np.max(np.abs(np.angle(np.exp(1j * (np.radians(psi) - offsets[0])), deg=True)))
         assert spread < tol_deg, (align, spread)
     # an aligned loft of misaligned sections still lies on the torus
     assert _torus_error(_surface_points(loft(fit), 101, 101)).max() < 5e-3

@@ -50,12 +50,10 @@ def test_odf_lowers_geometric_residual_and_distance_to_truth():
             assert np.median(np.array(t_lsq) / np.array(t_odf)) > 2.0
 
 
-def test_variable_projection_solver_lowers_residual_too():
+def test_newton_type_solvers_are_not_implemented():
     pts = _noisy_ellipses(5, 1)[0]
-    lsq = approximate_closed(pts, 12, smoothing=1e-7)
-    vp = fit_orthogonal_closed(pts, 12, smoothing=1e-7,
-                               solver=optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8))
-    assert float(vp.distance_rms) < float(lsq.distance_rms)
+    with pytest.raises(NotImplementedError, match="fixed-point"):
+        fit_orthogonal_closed(pts, 12, solver=optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8))
 
 
 def test_odf_bad_input():

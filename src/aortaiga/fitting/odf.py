@@ -11,9 +11,9 @@ parametrization"; Wang, Pottmann & Liu 2006 call this the point-distance-minimis
 The structure is exploited, not a dense joint solve over ``(P, t)``: given the parameters the
 control points are the solution of a small linear least-squares problem, and given the control
 points the parameters are independent one-dimensional foot-point problems. Two formulations,
-both optimistix problems in the parameters alone (``m`` unknowns):
+posed as one ``optimistix.fixed_point`` problem:
 
-* **Alternation** (default; ``solver`` an ``optimistix.AbstractFixedPointSolver``, default
+* **Alternation** (``solver`` an ``optimistix.AbstractFixedPointSolver``, default
   ``optx.FixedPointIteration``): the fixed point of ``(P, t) -> (P', t')`` where ``t'`` are the
   foot points of the data on the current curve (a few safeguarded Newton steps per point,
   independent of each other) and ``P'`` solves one *linear* least-squares problem: the
@@ -24,12 +24,13 @@ both optimistix problems in the parameters alone (``m`` unknowns):
   the control points are coupled along the curve; the tangent-distance step removes most of
   that coupling, and its fixed points are still exactly the stationary points of the geometric
   objective (at a foot point the error is normal to the curve).
-* **Variable projection** (``solver`` an optimistix least-squares solver, e.g.
-  ``optx.LevenbergMarquardt``): Golub & Pereyra (1973); the residual ``r(t) = A(t) P(t) - D``
-  with ``P(t)`` eliminated by the linear solve, differentiated exactly by JAX.
+* **Not implemented**: Newton-type solvers (variable projection, Golub & Pereyra 1973, with
+  ``optx.LevenbergMarquardt`` over the parameters). Tried: differentiating the inner lineax
+  least-squares solve inside the Levenberg-Marquardt Jacobian raised lineax non-finite-input
+  errors on nearly rank-deficient trial steps; such solvers raise ``NotImplementedError``.
 
-Regularization: every parameter is softly anchored to its start value (``anchor_weight``;
-in the variable-projection form the mean parameter is held instead), which removes the
+Regularization: every parameter is softly anchored to its start value (``anchor_weight``),
+which removes the
 near-free sliding of the parameters along the curve (a near-null direction that otherwise stalls
 the iteration and drifts spans away from the data), and the optional bending energy
 (``smoothing``) keeps spans without data well posed. Gradients with respect to the data use
@@ -102,34 +103,18 @@ def _odf_one(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver,
     M0, R0, _ = closed_lsq_system(D, w, t0, knots, p, lam, n)
     P0, _, _ = solve_linear(M0, R0, None, linear_solver)  # the plain least-squares start
 
-    if isinstance(solver, optx.AbstractFixedPointSolver):
-        def step(y, args):
-            P, t = y
-            t_new, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project,
-                                      anchor=t0 if mu is not None else None, anchor_weight=mu)
-            P_new, _ = _tangent_distance_step(D, w, lam, t_new, P, knots, p, n, alpha,
-                                              linear_solver)
-            return P_new, t_new
+    def step(y, args):
+        P, t = y
+        t_new, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project,
+                                  anchor=t0 if mu is not None else None, anchor_weight=mu)
+        P_new, _ = _tangent_distance_step(D, w, lam, t_new, P, knots, p, n, alpha, linear_solver)
+        return P_new, t_new
 
-        sol = optx.fixed_point(step, solver, (P0, t0), max_steps=max_steps,
-                               adjoint=optx.ImplicitAdjoint(), throw=False)
-        P, t = sol.value
-        t, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project)
-        ok = jnp.all(jnp.isfinite(P))
-    else:
-        t_mean = jnp.mean(t0)
-
-        def residual(t, args):
-            M, R, _ = closed_lsq_system(D, w, t, knots, p, lam, n)
-            P, _, _ = solve_linear(M, R, None, linear_solver)
-            gauge = jnp.sqrt(jnp.sum(w) / w.shape[0]) * (jnp.mean(t) - t_mean)
-            return jnp.concatenate([(M @ P - R).reshape(-1), gauge[None]])
-
-        sol = optx.least_squares(residual, solver, t0, max_steps=max_steps,
-                                 adjoint=optx.ImplicitAdjoint(), throw=False)
-        t = sol.value
-        M, R, _ = closed_lsq_system(D, w, t, knots, p, lam, n)
-        P, ok, _ = solve_linear(M, R, None, linear_solver)
+    sol = optx.fixed_point(step, solver, (P0, t0), max_steps=max_steps,
+                           adjoint=optx.ImplicitAdjoint(), throw=False)
+    P, t = sol.value
+    t, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project)
+    ok = jnp.all(jnp.isfinite(P))
     A = design_matrix(knots, p, t, periodic=True)
     resid = norm_safe(A @ P - D)
     rmax, rms = masked_residual_stats(resid, w)
@@ -170,9 +155,8 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
             :func:`~aortaiga.fitting.closed.closed_lsq_system`), or ``None``.
         weights: optional per-point weights ``B + (m,)``.
         repeated_first: see :mod:`aortaiga.fitting.closed`.
-        solver: ``None`` -> ``optx.FixedPointIteration(rtol=1e-6, atol=1e-6)`` (alternation);
-            any optimistix fixed-point solver (alternation) or least-squares solver / minimiser
-            (variable projection). Chosen by measurement (docs/performance.md).
+        solver: ``None`` -> ``optx.FixedPointIteration(rtol=1e-6, atol=1e-6)``; any optimistix
+            fixed-point solver (others raise ``NotImplementedError``, see module docstring).
         tangential_weight: ``alpha`` in ``(0, 1]`` of the tangent-distance step (alternation
             only): 1 is plain point-distance minimisation (slow, linear convergence), small
             values approach Gauss-Newton on the geometric distance (fast); the fixed points are
@@ -193,6 +177,7 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
     Raises:
         FittingError: bad input (as :func:`~aortaiga.fitting.approximate_closed`), or the
             iteration did not converge within ``max_steps``.
+        NotImplementedError: a solver that is not an optimistix fixed-point solver.
     """
     p = check_degree(degree)
     check_parametrization(parametrization)
@@ -210,6 +195,14 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
     lam = prepare_smoothing(smoothing, what)
     if solver is None:
         solver = optx.FixedPointIteration(rtol=1e-6, atol=1e-6)
+    if not isinstance(solver, optx.AbstractFixedPointSolver):
+        raise NotImplementedError(
+            f"{what}: solver must be an optimistix fixed-point solver (e.g. "
+            "optx.FixedPointIteration(rtol, atol), optionally with damp); Newton-type solvers "
+            "(least squares / root finding) over the parameters are not supported yet: "
+            "differentiating the inner lineax least-squares solve inside them raised lineax "
+            "errors on nearly rank-deficient steps"
+        )
     if not (0.0 < float(tangential_weight) <= 1.0):
         raise FittingError(f"{what}: tangential_weight must lie in (0, 1], got {tangential_weight!r}")
     if not float(anchor_weight) >= 0.0:
