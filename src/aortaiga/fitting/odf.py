@@ -10,8 +10,8 @@ parametrization"; Wang, Pottmann & Liu 2006 call this the point-distance-minimis
 
 The structure is exploited, not a dense joint solve over ``(P, t)``: given the parameters the
 control points are the solution of a small linear least-squares problem, and given the control
-points the parameters are independent one-dimensional foot-point problems. Two formulations,
-posed as one ``optimistix.fixed_point`` problem:
+points the parameters are independent one-dimensional foot-point problems. The fit is posed as
+one ``optimistix.fixed_point`` problem:
 
 * **Alternation** (``solver`` an ``optimistix.AbstractFixedPointSolver``, default
   ``optx.FixedPointIteration``): the fixed point of ``(P, t) -> (P', t')`` where ``t'`` are the
@@ -22,16 +22,16 @@ posed as one ``optimistix.fixed_point`` problem:
   alternation (``alpha = 1``, point-distance minimisation) converges only linearly - measured:
   not converged after 1000 iterations on 40 noisy ellipse points - because the parameters and
   the control points are coupled along the curve; the tangent-distance step removes most of
-  that coupling, and its fixed points are still exactly the stationary points of the geometric
-  objective (at a foot point the error is normal to the curve).
+  that coupling; with ``anchor_weight = 0`` its fixed points are exactly the stationary points
+  of the geometric objective (at a foot point the error is normal to the curve), with the
+  anchor those of the anchored objective below.
 * **Not implemented**: Newton-type solvers (variable projection, Golub & Pereyra 1973, with
   ``optx.LevenbergMarquardt`` over the parameters). Tried: differentiating the inner lineax
   least-squares solve inside the Levenberg-Marquardt Jacobian raised lineax non-finite-input
   errors on nearly rank-deficient trial steps; such solvers raise ``NotImplementedError``.
 
 Regularization: every parameter is softly anchored to its start value (``anchor_weight``),
-which removes the
-near-free sliding of the parameters along the curve (a near-null direction that otherwise stalls
+which removes the near-free sliding of the parameters along the curve (a near-null direction that otherwise stalls
 the iteration and drifts spans away from the data), and the optional bending energy
 (``smoothing``) keeps spans without data well posed. Gradients with respect to the data use
 optimistix's implicit adjoint at the solution.
