@@ -296,18 +296,22 @@ def test_modalities_intensity_order(mr, ct):
 
 
 def test_noise_models():
-    v0, t = make_phantom(noise=0.0, modality="CT")
-    v1, t1 = make_phantom(noise=0.05, modality="CT", seed=5)
-    deep = ndimage.binary_erosion(t.labels == LABELS["body"], iterations=4)
+    small = dict(shape=(40, 80, 100), spacing=(6.0, 4.0, 4.0))  # coarse: noise statistics only
+    v0, t = make_phantom(noise=0.0, modality="CT", **small)
+    v1, t1 = make_phantom(noise=0.05, modality="CT", seed=5, **small)
+    deep = ndimage.binary_erosion(t.labels == LABELS["body"], iterations=2)
     diff = (v1.array - v0.array)[deep]
-    assert np.std(diff) == pytest.approx(t1.noise_sigma, rel=0.03)
+    assert diff.size > 5000
+    assert np.std(diff) == pytest.approx(t1.noise_sigma, rel=0.04)
     assert abs(np.mean(diff)) < 0.05 * t1.noise_sigma
     # MR magnitude noise in air: Rayleigh with mean sigma sqrt(pi/2)
-    vm, tm = make_phantom(noise=0.05, modality="MR", seed=5)
-    air = ndimage.binary_erosion(tm.labels == LABELS["air"], iterations=3)
-    assert np.mean(vm.array[air]) == pytest.approx(tm.noise_sigma * np.sqrt(np.pi / 2), rel=0.03)
+    vm, tm = make_phantom(noise=0.05, modality="MR", seed=5, **small)
+    air = ndimage.binary_erosion(tm.labels == LABELS["air"], iterations=2)
+    assert air.sum() > 5000
+    assert np.mean(vm.array[air]) == pytest.approx(tm.noise_sigma * np.sqrt(np.pi / 2), rel=0.04)
     # reproducible with a seed, different with another
-    assert np.array_equal(make_phantom(noise=0.05, modality="CT", seed=5)[0].array, v1.array)
+    assert np.array_equal(make_phantom(noise=0.05, modality="CT", seed=5, **small)[0].array, v1.array)
+    assert not np.array_equal(make_phantom(noise=0.05, modality="CT", seed=6, **small)[0].array, v1.array)
 
 
 @pytest.mark.parametrize(
@@ -349,10 +353,10 @@ def test_same_anatomy_in_any_orientation(mr, orientation, shape, spacing):
     assert np.all(tr_a.labels[tuple(ia[ok].T)] == LABELS["aorta"])
 
 
-def test_geometry_variation_keeps_invariants():
+def test_geometry_variation_keeps_invariants(mr):
     vol, tr = make_phantom(noise=0.0, radius_scale=0.85, geometry_jitter_mm=3.0, seed=11)
     a = tr.aorta
-    ref = make_phantom(noise=0.0)[1].aorta
+    ref = mr[1].aorta
     assert not np.allclose(a.points[:100], ref.points[:100])
     assert a.diameter_at(0.5 * (tr.path_range[0] + tr.segment_ranges["ascending"][1])) == pytest.approx(30 * 0.85, abs=1.0)
     pt = tr.pulmonary["pulmonary_trunk"]

@@ -880,27 +880,48 @@ def _index_bbox(lo, hi, inv_affine, shape, margin_vox=1):
     return a, b
 
 
+class _LazyPoints:
+    """LPS voxel centres of a box of the grid, computed only for the requested flat indices."""
+
+    def __init__(self, origin, m, edges):
+        self.m = tuple(int(v) for v in m)
+        # per-axis offsets, so a point is three gathers and two additions
+        self.a0 = np.arange(self.m[0])[:, None] * edges[:, 0] + origin
+        self.a1 = np.arange(self.m[1])[:, None] * edges[:, 1]
+        self.a2 = np.arange(self.m[2])[:, None] * edges[:, 2]
+
+    def __len__(self):
+        return int(np.prod(self.m))
+
+    def __getitem__(self, flat):
+        flat = np.asarray(flat)
+        ij, k = np.divmod(flat, self.m[2])
+        i, j = np.divmod(ij, self.m[1])
+        return self.a0[i] + self.a1[j] + self.a2[k]
+
+
 class _Blocks:
     """A grid cut into culling blocks of ``blk`` voxels (for 1-Lipschitz-bounded distances:
     a block whose centre lies farther than ``L r_b`` from a wall, ``r_b`` its half-diagonal,
     is wholly inside or outside, so only blocks that straddle a wall are evaluated per voxel).
 
-    ``grid``: ``(m0, m1, m2, 3)`` LPS voxel centres; ``edges``: voxel edge vectors (columns).
+    ``origin``: LPS of the grid's first voxel centre; ``m``: its shape; ``edges``: voxel edge
+    vectors (columns). Voxel centres are computed on demand (``points[flat_indices]``).
     """
 
-    def __init__(self, grid, blk, edges):
-        self.grid = grid
-        self.points = grid.reshape(-1, 3)
-        m = np.asarray(grid.shape[:3])
+    def __init__(self, origin, m, blk, edges):
+        m = np.asarray(m)
+        self.points = _LazyPoints(np.asarray(origin, dtype=np.float64), m, edges)
         b = np.asarray(blk)
         nb = -(-m // b)
         ib = np.stack(np.meshgrid(*[np.arange(k) for k in nb], indexing="ij"), -1).reshape(-1, 3)
         cidx = ib * b + (b - 1) / 2.0  # full-size block centres (overhanging blocks: safe)
-        self.centres = cidx @ edges.T + grid[0, 0, 0]
+        self.centres = cidx @ edges.T + origin
         corners = np.array([[sx, sy, 1.0] for sx in (-1, 1) for sy in (-1, 1)]) * (b - 1) / 2.0
         self.r_b = float(np.max(_norm(corners @ edges.T)))
         ax = [np.arange(m[k]) // b[k] for k in range(3)]
-        self.bid = ((ax[0][:, None, None] * nb[1] + ax[1][None, :, None]) * nb[2] + ax[2][None, None, :]).reshape(-1)
+        ax = [a.astype(np.int32) for a in ax]
+        self.bid = ((ax[0][:, None, None] * int(nb[1]) + ax[1][None, :, None]) * int(nb[2]) + ax[2][None, None, :]).reshape(-1)
 
     def classify(self, d_centres, lo, hi, lipschitz=1.0):
         """Per voxel: ``-1`` wholly inside (d < lo everywhere in the block), ``+1`` wholly
@@ -941,7 +962,9 @@ def _tube_eval(tube: TubeTruth, blocks: _Blocks, band, margin):
     pts = blocks.points
     d = np.full(len(pts), np.inf)
     reach = float(tube.radius.max() + margin + band + blocks.r_b + 1.0)
-    dc = tube.query(blocks.centres, upper=reach, refine_band=None)[0]
+    # block centres: exact values are needed only near the classification thresholds
+    r = blocks.r_b + 0.5
+    dc = tube.query(blocks.centres, upper=reach, refine_band=(-band - r, margin + band + r))[0]
     cls = blocks.classify(dc, -band, margin + band)
     d[cls < 0] = -np.inf
     sel = np.flatnonzero(cls == 0)
@@ -1006,7 +1029,7 @@ def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noi
     n0 = shape[0]
     sp = np.linalg.norm(edges, axis=0)
     slab = int(max(1, min(n0, 2_000_000 // (shape[1] * shape[2]))))
-    blk = np.maximum(1, np.round(6.0 / sp)).astype(int)  # culling blocks ~6 mm wide
+    blk = np.maximum(1, np.round(3.5 / sp)).astype(int)  # culling blocks ~3.5 mm wide
     blk[0] = min(blk[0], slab)
 
     def lip(obj):  # bound on the Lipschitz constant of the first-order distance estimates
@@ -1039,12 +1062,10 @@ def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noi
             return None
         return (slice(lo0 - k0, hi0 - k0), slice(a[1], b[1]), slice(a[2], b[2])), (lo0, hi0)
 
-    def grid_of(bk):
+    def blocks_of(bk):
         (_, s1, s2), (lo0, hi0) = bk
-        ii = np.arange(lo0, hi0, dtype=np.float64)[:, None, None, None] * edges[:, 0]
-        jj = np.arange(s1.start, s1.stop, dtype=np.float64)[None, :, None, None] * edges[:, 1]
-        kk = np.arange(s2.start, s2.stop, dtype=np.float64)[None, None, :, None] * edges[:, 2]
-        return (ii + affine[:3, 3]) + jj + kk
+        origin = affine[:3, :3] @ np.array([lo0, s1.start, s2.start], float) + affine[:3, 3]
+        return _Blocks(origin, (hi0 - lo0, s1.stop - s1.start, s2.stop - s2.start), blk, edges)
 
     for k0 in range(0, n0, slab):
         k1 = min(k0 + slab, n0)
@@ -1056,7 +1077,7 @@ def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noi
             if bk is None:
                 continue
             sub = bk[0]
-            blocks = _Blocks(grid_of(bk), blk, edges)
+            blocks = blocks_of(bk)
             d = _shape_eval(obj, blocks, band, lip(obj))
             Is = I[sub].reshape(-1)
             ls = lab[sub].reshape(-1)
@@ -1067,7 +1088,7 @@ def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noi
         bk = block(vbox, k0, k1)
         if bk is not None:
             sub = bk[0]
-            blocks = _Blocks(grid_of(bk), blk, edges)
+            blocks = blocks_of(bk)
             ev_ao = _tube_eval(anat.aorta, blocks, band, anat.wall)
             ev_br = [_tube_eval(t, blocks, band, anat.wall) for t in branches]
             ev_pa = [_tube_eval(t, blocks, band, anat.wall) for t in pul]
