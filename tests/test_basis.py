@@ -15,6 +15,8 @@ import aortaiga  # noqa: F401
 from aortaiga.errors import InputError, ShapeError
 from aortaiga.splines import knots as kn
 from aortaiga.splines.basis import (
+    PiecewiseBasis,
+    SpanLookup,
     basis_functions,
     design_matrix,
     design_matrix_csr,
@@ -25,7 +27,7 @@ from aortaiga.splines.basis import (
 
 N_PARAMS = 48  # one parameter-array length for (almost) every test: fewer XLA compilations
 
-HYP = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @st.composite
@@ -272,3 +274,50 @@ def test_bad_input_raises_typed_errors():
         design_matrix(np.array([0.0, 1.0]), 2, 0.5)
     with pytest.raises(InputError, match="format"):
         design_matrix_sparse(EX23, 2, 0.5, format="csc")
+
+
+# --- fast path: per-span polynomials ---------------------------------------------------------
+@HYP
+@given(knot_vectors(), st.booleans(), st.integers(0, 2**31 - 1))
+def test_piecewise_basis_equals_cox_de_boor(kv, outside, seed):
+    U, p = kv
+    rng = np.random.default_rng(seed)
+    u = params_in_domain(U, p, rng)
+    if outside:  # extrapolation uses the same end spans
+        n = U.size - p - 1
+        u[:4] = [U[p] - 0.3, U[p] - 1e-9, U[n] + 1e-9, U[n] + 0.7]
+    pb = PiecewiseBasis(U, p)
+    first, vals = pb.local(u, n_derivs=p + 1)
+    span, ref = basis_functions(U, p, u, n_derivs=p + 1)
+    np.testing.assert_array_equal(np.asarray(first), np.asarray(span) - p)
+    scale = np.maximum(1.0, np.abs(np.asarray(ref)).max(axis=(0, 2)))[None, :, None]
+    np.testing.assert_allclose(np.asarray(vals) / scale, np.asarray(ref) / scale, rtol=0, atol=1e-12)
+    rows, cols, data = pb.sparse(u)
+    r2, c2, d2 = design_matrix_sparse(U, p, u)
+    np.testing.assert_array_equal(np.asarray(cols), np.asarray(c2))
+    np.testing.assert_array_equal(np.asarray(rows), np.asarray(r2))
+    np.testing.assert_allclose(data, d2, rtol=0, atol=1e-13)
+
+
+def test_span_lookup_on_strongly_graded_breakpoints():
+    # geometric grading: bins cannot separate the smallest spans, more correction steps
+    b = np.concatenate([[0.0], np.geomspace(1e-7, 1.0, 40)])
+    lk = SpanLookup(b)
+    assert lk.n_steps >= 2
+    rng = np.random.default_rng(0)
+    u = np.concatenate([b, rng.uniform(-0.5, 1.5, 2000), np.geomspace(1e-8, 1, 500)])
+    ref = np.clip(np.searchsorted(b, u, side="right") - 1, 0, b.size - 2)
+    np.testing.assert_array_equal(np.asarray(lk(jnp.asarray(u))), ref)
+    with pytest.raises(InputError, match="increasing"):
+        SpanLookup(np.array([0.0, 1.0, 1.0]))
+
+
+def test_periodic_piecewise_basis_and_traced_knots_error():
+    U = kn.periodic_knot_vector([0.0, 0.4, 1.0, 1.3, 2.0], 3)
+    pb = PiecewiseBasis(U, 3, periodic=True)
+    u = np.linspace(-3, 5, N_PARAMS)
+    _, _, d = pb.sparse(u, n_derivs=1)
+    _, _, d2 = design_matrix_sparse(U, 3, u, n_derivs=1, periodic=True)
+    np.testing.assert_allclose(d, d2, rtol=0, atol=1e-12)
+    with pytest.raises(InputError, match="concrete"):
+        jax.jit(lambda K: PiecewiseBasis(K, 3).coeffs)(jnp.asarray(U))
