@@ -272,6 +272,7 @@ def test_path_seed_and_labels(mr):
     assert d[0] < -0.9 * a.radius_at(s[0]) and seg[0] == 2
     assert np.allclose(vol.index_to_lps(truth.seed_index), truth.seed_lps)
     assert truth.seed_index[0] < 0.3 * vol.shape[0]
+    assert abs(truth.seed_index[0] - round(truth.seed_index[0])) < 1e-9  # on an axial slice
     k = tuple(np.round(truth.seed_index).astype(int))
     assert truth.labels[k] == LABELS["aorta"]
     # masks consistent with labels and the path
@@ -364,6 +365,19 @@ def test_geometry_variation_keeps_invariants(mr):
     g = a.query(pt.points[out])[0] - pt.radius[out]
     assert g.min() == pytest.approx(tr.pa_gap_mm, abs=1e-3)
     assert tr.path_mask.sum() > 0
+
+
+def test_block_culling_changes_nothing(monkeypatch):
+    """Rendering with culling blocks equals rendering every voxel (the Lipschitz bounds hold)."""
+    import aortaiga.imaging.phantom as ph
+
+    kw = dict(shape=(48, 72, 72), spacing=(5.0, 3.6, 3.6), orientation="oblique", modality="CT", noise=0.0)
+    v1, t1 = ph.make_phantom(**kw)
+    monkeypatch.setattr(ph, "_CULL_MM", 0.0)
+    v0, t0 = ph.make_phantom(**kw)
+    assert np.array_equal(t1.labels, t0.labels)
+    assert np.max(np.abs(v1.array - v0.array)) < 1e-3
+    assert np.max(np.abs(t1.aorta_fraction - t0.aorta_fraction)) < 1e-6
 
 
 def test_bad_input():

@@ -58,6 +58,14 @@ pulmonary blood     950    330
 
 CT has bone brighter than blood; MR has bone darker than soft tissue.
 
+Rendering cost
+--------------
+Each structure is evaluated only inside its bounding box, and there only in the ~3.5 mm
+culling blocks that straddle its wall: the distances are (bounded-)Lipschitz, so a block
+whose centre is farther from the wall than its half-diagonal is wholly inside or outside and
+needs no per-voxel work (rendering every voxel gives the same image; a test checks). The
+volume is rendered in slabs of ~2 M voxels, so memory stays bounded.
+
 Truth
 -----
 :class:`PhantomTruth` holds the aortic centerline (dense polyline every ~0.25 mm with
@@ -113,6 +121,7 @@ LABELS: dict[str, int] = {
 #: Segment codes of :attr:`TubeTruth.segment` for the aorta.
 SEGMENTS: tuple[str, ...] = ("ascending", "arch", "descending")
 
+_CULL_MM = 3.5  # width of the culling blocks (0: evaluate every voxel; same result, slower)
 _STEP_MM = 0.25  # polyline sampling: chord sagitta step^2 * kappa / 8 < 3e-4 mm here
 
 
@@ -576,8 +585,8 @@ class PhantomTruth:
             cross-section clears the heart blood pool to the diaphragm or the field's end,
             whichever comes first (the cross-section stays inside the grid).
         diaphragm_z: z (mm) of the diaphragm at the aortic hiatus.
-        seed_lps: ``(3,)`` a point on the centerline of the descending aorta 20 mm above the
-            path's distal end (on a low axial slice).
+        seed_lps: ``(3,)`` a point on the centerline of the descending aorta ~20 mm above the
+            path's distal end (a low axial slice); on axial grids exactly on a slice plane.
         seed_index: ``(3,)`` the same point as a fractional array index of the volume.
         pa_gap_mm: closest wall-to-wall distance of the pulmonary arteries to the aorta.
         shape, affine: the grid (as the :class:`Volume`).
@@ -1029,7 +1038,7 @@ def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noi
     n0 = shape[0]
     sp = np.linalg.norm(edges, axis=0)
     slab = int(max(1, min(n0, 2_000_000 // (shape[1] * shape[2]))))
-    blk = np.maximum(1, np.round(3.5 / sp)).astype(int)  # culling blocks ~3.5 mm wide
+    blk = np.maximum(1, np.round(_CULL_MM / sp)).astype(int)  # culling blocks ~3.5 mm wide
     blk[0] = min(blk[0], slab)
 
     def lip(obj):  # bound on the Lipschitz constant of the first-order distance estimates
@@ -1236,9 +1245,19 @@ def make_phantom(
     run_end = first + (int(np.argmin(ok[first:])) if not np.all(ok[first:]) else len(ok) - first)
     path = (float(aorta.arclength[first]), float(aorta.arclength[run_end - 1]))
 
-    # Seed: 20 mm of arclength above the path's distal end (descending), snapped to a slice.
+    # Seed: 20 mm of arclength above the path's distal end (descending). On a grid whose
+    # slices are axial, moved along the centerline onto the nearest slice's plane, so that it
+    # is a voxel-exact point of one axial image.
     s_seed = max(path[1] - 20.0, anat.segment_ranges["descending"][0])
     seed_lps = aorta.point_at(s_seed)
+    if abs(directions[2, 0]) > 1 - 1e-9:
+        k = np.round(seed_lps @ inv[0, :3] + inv[0, 3])
+        z_k = float((affine[:3, :3] @ np.array([k, 0.0, 0.0]) + affine[:3, 3])[2])
+        near = (np.abs(aorta.arclength - s_seed) < 10.0) & (aorta.segment == 2)
+        zs, ss = aorta.points[near, 2], aorta.arclength[near]
+        if zs.min() <= z_k <= zs.max():
+            order = np.argsort(zs)
+            seed_lps = aorta.point_at(float(np.interp(z_k, zs[order], ss[order])))
     seed_index = seed_lps @ inv[:3, :3].T + inv[:3, 3]
 
     # True masks at voxel centres.
