@@ -971,9 +971,15 @@ def _tube_eval(tube: TubeTruth, blocks: _Blocks, band, margin):
     pts = blocks.points
     d = np.full(len(pts), np.inf)
     reach = float(tube.radius.max() + margin + band + blocks.r_b + 1.0)
-    # block centres: exact values are needed only near the classification thresholds
+    # block centres: only those in the tube's box, and exact values only near the thresholds
     r = blocks.r_b + 0.5
-    dc = tube.query(blocks.centres, upper=reach, refine_band=(-band - r, margin + band + r))[0]
+    lo, hi = tube.bbox(margin + band + r)
+    c = blocks.centres
+    inb = np.flatnonzero(np.all((c >= lo) & (c <= hi), axis=1))
+    dc = np.full(len(c), np.inf)
+    if len(inb) == 0:
+        return d, inb, np.zeros((0, 3)), np.zeros((0, 3))
+    dc[inb] = tube.query(c[inb], upper=reach, refine_band=(-band - r, margin + band + r))[0]
     cls = blocks.classify(dc, -band, margin + band)
     d[cls < 0] = -np.inf
     sel = np.flatnonzero(cls == 0)
