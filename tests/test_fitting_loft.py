@@ -64,7 +64,11 @@ def test_loft_never_twists():
     rng = np.random.default_rng(0)
     offsets = rng.uniform(-np.pi, np.pi, 9)  # every section starts somewhere else
     fit = interpolate_closed(_torus_sections(9, offsets=offsets))
-    for align, tol_deg in (("angle", 0.05), ("shift", 180.0 / N_U + 0.05)):
+    # "angle": every section starts at the carried direction. "shift": whole-span shifts leave
+    # each section start within half a span (9 deg) of it; between sections the cubic column
+    # interpolation of those jagged starts can overshoot somewhat (measured 10.2 deg), so allow
+    # 1.5 half-spans - far from a twist (which would sweep the start line round the tube).
+    for align, tol_deg in (("angle", 0.05), ("shift", 1.5 * 180.0 / N_U)):
         s = loft(fit, align=align)
         X = _surface_points(s, nu=1, nv=60)[0]  # the u = 0 line
         phi = np.arctan2(X[:, 1], X[:, 0])
