@@ -18,6 +18,13 @@ def _umask() -> int:
     return mask
 
 
+def _check_target(path: Path) -> None:
+    if path.is_dir():
+        from .errors import InputError
+
+        raise InputError(f"the output {str(path)!r} is a folder; give a file name")
+
+
 def _publish(tmp: str, path: Path) -> None:
     """Give the temporary file ordinary permissions (mkstemp makes it 0600), then rename."""
     os.chmod(tmp, 0o666 & ~_umask())
@@ -34,6 +41,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **open_kwargs) -> Ite
     ``mode`` is ``"w"`` (text, UTF-8 unless ``encoding`` is given) or ``"wb"``.
     """
     path = Path(path)
+    _check_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if "b" not in mode:
         open_kwargs.setdefault("encoding", "utf-8")
@@ -74,6 +82,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     the extension (``.stl``, ``.nii.gz``) still work.
     """
     path = Path(path)
+    _check_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix is None:
         suffix = "".join(path.suffixes) or ".tmp"

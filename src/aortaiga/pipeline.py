@@ -812,6 +812,10 @@ def export_file(input, format: str, output):
 
     doc = read_nurbs_document(input)
     options = {}
-    if str(format).strip().lower() in ("iges", "bezier"):
+    fmt = str(format).strip().lower()
+    if fmt in ("iges", "bezier"):
         options["units"] = doc.units
+    if fmt == "bezier":  # carry the frame and meta over, as `aortaiga extract` does
+        options["frame"] = doc.frame
+        options["meta"] = doc.meta
     return Path(export(doc.spline, format, output, **options))

@@ -115,7 +115,7 @@ def validate_knot_vector(
     if np.any(np.diff(u) < 0):
         i = int(np.flatnonzero(np.diff(u) < 0)[0])
         raise KnotVectorError(
-            f"{name} must be non-decreasing, but knot {i + 1} ({u[i + 1]!r}) < knot {i} ({u[i]!r})"
+            f"{name} must be non-decreasing, but knot {i + 1} ({float(u[i + 1])!r}) < knot {i} ({float(u[i])!r})"
         )
     n = u.size - p - 1
     if n_control is not None and n != int(n_control):
@@ -133,12 +133,21 @@ def validate_knot_vector(
     lo, hi = u[p], u[n]
     interior = (values > lo) & (values < hi)
     if np.any(mult[interior] > p):
-        bad = values[interior][mult[interior] > p][0]
+        bad = float(values[interior][mult[interior] > p][0])
         raise KnotVectorError(
             f"{name}: interior knot {bad!r} has multiplicity "
             f"{int(mult[values == bad][0])} > degree {p} (the spline would be discontinuous)"
         )
     if periodic:
+        # The seam is an interior knot of the closed curve: multiplicity p + 1 there would
+        # make it discontinuous (C^-1) although it is declared closed.
+        for seam in (lo, hi):
+            m_seam = int(np.sum(np.abs(u - seam) <= 1e-12 * max(1.0, abs(seam))))
+            if m_seam > p:
+                raise KnotVectorError(
+                    f"periodic {name}: the seam knot {float(seam)!r} has multiplicity {m_seam} > "
+                    f"degree {p} (the closed curve would be discontinuous there)"
+                )
         period = hi - lo
         shift = n - p
         if shift < 1:

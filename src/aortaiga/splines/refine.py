@@ -578,6 +578,11 @@ def refinement_plan(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elev
                           knots, degrees, spline.periodic)
 
 
+_MAX_FUNCTIONS = 5e7  # control points a refinement may create (about 1.6 GB of float64 in 3D + w)
+_MAX_PER_DIRECTION = 2e5  # functions per direction (the per-direction operator is a dense matrix)
+_MAX_DEGREE = 30
+
+
 def refine(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None, order: str = "p") -> NURBS:
     """Exact combined refinement: knot insertion, uniform h-refinement and degree elevation.
 
@@ -617,11 +622,27 @@ def _refine_ops(spline: NURBS, insert, h, elevate, order) -> dict:
     else:
         hs = _normalize_per_direction(h, pdim, 1, "h")
     ops = {}
+    estimate = 1.0
     for k in range(pdim):
         name = f"direction {'uvw'[k]}"
         u = _concrete_knots(spline, k)
         p, per = spline.degrees[k], spline.periodic[k]
         d = _Direction.from_knots(u, p, per, name)
+        n_elem = max(1, len(np.unique(u[p: len(u) - p])) - 1)
+        # Refuse refinements that cannot fit in memory before building any operator.
+        if p + int(elev[k]) > _MAX_DEGREE:
+            raise InputError(
+                f"degree elevation to {p + int(elev[k])} in {name} is beyond the supported maximum "
+                f"degree {_MAX_DEGREE}"
+            )
+        n_dir = (spline.shape[k] + len(np.atleast_1d(ins[k])) + n_elem * max(int(hs[k]) - 1, 0)) * (
+            1 + max(int(elev[k]), 0)) + max(int(elev[k]), 0)
+        estimate *= n_dir
+        if estimate > _MAX_FUNCTIONS or n_dir > _MAX_PER_DIRECTION:
+            raise InputError(
+                f"this refinement would create about {estimate:.3g} control points (more than "
+                f"{_MAX_FUNCTIONS:.0e}); ask for fewer splits or a smaller elevation"
+            )
         x = list(np.atleast_1d(np.asarray(ins[k], dtype=np.float64)).ravel())
         x += list(uniform_split_knots(u, p, int(hs[k]), per))
         t = int(elev[k])

@@ -116,8 +116,17 @@ class NURBS(eqx.Module):
                 if not np.allclose(head, tail, rtol=0, atol=1e-12 * scale):
                     raise ShapeError(
                         f"direction {k} is periodic, so its last {p} control points must repeat "
-                        f"its first {p} (wrap the net, e.g. with aortaiga.splines.wrap_periodic)"
+                        f"its first {p} (append the first {p} rows of the net at its end)"
                     )
+                if _is_concrete(w):
+                    wn = np.asarray(w)
+                    w_head = np.take(wn, np.arange(p), axis=k)
+                    w_tail = np.take(wn, np.arange(wn.shape[k] - p, wn.shape[k]), axis=k)
+                    if not np.allclose(w_head, w_tail, rtol=1e-12, atol=0):
+                        raise WeightError(
+                            f"direction {k} is periodic, so its last {p} weights must repeat its "
+                            f"first {p} (the seam would open otherwise)"
+                        )
         self.knots = tuple(kv)
         self.control_points = cp
         self.weights = w
