@@ -446,37 +446,21 @@ def raise_if_failed(fit: CurveFit, what: str) -> CurveFit:
         if not np.all(ok):
             bad = np.argwhere(~ok.reshape(ok.shape or (1,)))[0].tolist()
             raise FittingError(
-                f"{what}: the solve failed (singular or ill-posed system{' in batch member ' + str(bad) if ok.ndim else ''}); "
-                "check the data for gaps that leave knot spans without points, use fewer "
-                "control points or add smoothing"
+                f"{what}: the solve failed (singular or ill-posed system{' in batch member ' + str(bad) if ok.ndim else ''}): "
+                "the data leave some basis functions without points (a gap in the data, or "
+                "too many control points) or did not converge; use fewer control points, a "
+                "chord-length parametrization, or add smoothing"
             )
     return fit
 
 
-def check_full_rank(fit: CurveFit, weights: jax.Array, what: str) -> None:
-    """Host check that the least-squares design matrix of every section has full column rank
-    (Schoenberg-Whitney: enough parameters in every basis function's support). A direct QR of
-    a rank-deficient matrix may return finite but meaningless control points, so this is checked
-    explicitly whenever no smoothing term makes the problem well posed. Skipped under tracing."""
-    if not is_concrete(fit.knots, fit.parameters, weights):
-        return
-    p = fit.degree
-    n_f = fit.control_points.shape[-2] - (p if fit.periodic else 0)
-    knots = np.asarray(fit.knots).reshape(-1, fit.knots.shape[-1])
-    params = np.asarray(fit.parameters).reshape(-1, fit.parameters.shape[-1])
-    w = np.asarray(weights).reshape(params.shape)
-    A = jax.vmap(lambda u, t: design_matrix(u, p, t, periodic=fit.periodic))(knots, params)
-    A = np.asarray(A) * (w > 0)[..., None]
-    sv = np.linalg.svd(A, compute_uv=False)  # (b, n_f)
-    bad = sv[:, -1] <= 1e-10 * sv[:, 0]
-    if np.any(bad):
-        i = int(np.flatnonzero(bad)[0])
-        raise FittingError(
-            f"{what}{' (section ' + str(i) + ')' if params.shape[0] > 1 else ''}: the data leave "
-            f"some of the {n_f} basis functions without points (a gap in the data, or too many "
-            "control points), so the least-squares problem has no unique solution; use fewer "
-            "control points, a chord-length or centripetal parametrization, or add smoothing"
-        )
+def full_rank(weighted_design: jax.Array) -> jax.Array:
+    """Whether a weighted least-squares design matrix ``(m, n)`` has full column rank
+    (Schoenberg-Whitney: enough parameters in every basis function's support). A QR solve of
+    a rank-deficient matrix can return finite but meaningless control points, so unsmoothed
+    fits check this (singular values, inside the compiled fit) and report failure."""
+    sv = jnp.linalg.svd(weighted_design, compute_uv=False)
+    return sv[-1] > 1e-10 * sv[0]
 
 
 def unflatten_batch(fit: CurveFit, batch: tuple[int, ...]) -> CurveFit:

@@ -35,7 +35,7 @@ from ..splines.knots import uniform_periodic_knot_vector
 from ._common import (
     CurveFit,
     as_points,
-    check_full_rank,
+    full_rank,
     check_degree,
     check_parametrization,
     check_points_host,
@@ -219,6 +219,8 @@ def _approx_one(D, w, mask, smoothing, n, p, parametrization, solver, linear_sol
     t = closed_parameters(D, parametrization, float(n), mask)
     M, R, A = closed_lsq_system(D, w, t, knots, p, smoothing, n)
     P, ok, steps = solve_linear(M, R, solver, linear_solver)
+    if smoothing is None:
+        ok = ok & full_rank(M)
     resid = norm_safe(A @ P - D)
     rmax, rms = masked_residual_stats(resid, w)
     _, dist = project_closed(knots, p, P, D, t, n_project)
@@ -323,6 +325,4 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
         )
     fit = _approx_batch(flat, w, mask, lam, n, p, parametrization_index(parametrization), solver,
                         linear_solver, int(n_project))
-    if lam is None:
-        check_full_rank(fit, w, what)
     return raise_if_failed(unflatten_batch(fit, batch), what)

@@ -19,7 +19,7 @@ from ..splines.basis import design_matrix
 from ._common import (
     CurveFit,
     as_points,
-    check_full_rank,
+    full_rank,
     check_degree,
     check_parametrization,
     check_points_host,
@@ -170,6 +170,8 @@ def _approx_one(D, w, prm, smoothing, n, p, parametrization, fix_ends, solver, l
         P = jnp.concatenate([D[:1], X, D[-1:]], axis=0)
     else:
         P, ok, steps = solve_linear(M, R, solver, linear_solver)
+    if smoothing is None:
+        ok = ok & full_rank(M)
     resid = norm_safe(A @ P - D)
     rmax, rms = masked_residual_stats(resid, w)
     _, dist = project_points(U, p, P, D, t, periodic=False, n_iter=n_project)
@@ -231,6 +233,4 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
     fit = _approx_batch(flat, w, prm, lam, n, p, parametrization_index(parametrization),
                         bool(fix_ends), solver,
                         linear_solver, int(n_project))
-    if lam is None:
-        check_full_rank(fit, w, what)
     return raise_if_failed(unflatten_batch(fit, batch), what)
