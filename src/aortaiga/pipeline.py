@@ -397,8 +397,19 @@ def reconstruct(
         n_points=points_per_section, convex_hull=convex_hull,
         segments=lambda st: label_segments(centerline, st, radius or 10.0),
     )
+    # Interior sections flagged as suspicious (an area or shape jump against their neighbours:
+    # typically a branch ostium or a touching vessel) are left out of the loft; the surface
+    # bridges them smoothly. The two end sections are kept so the path stays covered.
+    flagged = ~np.asarray(sections.ok)
+    flagged[[0, -1]] = False
+    dropped = [float(x) for x in np.asarray(sections.stations_mm)[flagged]]
+    if np.count_nonzero(~flagged) >= degree + 2 and dropped:
+        sections = sections.select(~flagged)
+    else:
+        dropped = []
     done("sections")
-    say(f"{len(sections)} sections of {points_per_section} points")
+    say(f"{len(sections)} sections of {points_per_section} points"
+        + (f" ({len(dropped)} flagged interior sections left out)" if dropped else ""))
 
     stage("loft")
     # Point k of every section lies at the same polar angle of the rotation-minimizing frame, so
@@ -438,6 +449,7 @@ def reconstruct(
             "points_per_section": int(points_per_section),
             "degree": int(degree),
             "convex_hull": bool(convex_hull),
+            "sections_left_out_s_mm": dropped,
             "lumen_level": float(track.lumen_level),
         },
         "sizes": {
@@ -481,6 +493,7 @@ def reconstruct(
         if figures:
             figs = _figures(out, axial, track, centerline, sections, samples)
             report["figures"] = {k: Path(v).name for k, v in figs.items()}
+        done("write")  # the report itself is the last, tiny, file
         timings["total"] = _time.perf_counter() - t_start
         report["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
         atomic_write_text(out.path("report.json"), json.dumps(report, indent=1))
