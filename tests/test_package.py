@@ -59,3 +59,10 @@ def test_spline_validation():
         curve(u, jnp.zeros((5, 3)), 3, weights=[1, 1, 0, 1, 1])
     with pytest.raises(errors.ShapeError, match="repeat"):
         curve(uniform_periodic_knot_vector(4, 3), jnp.arange(21.0).reshape(7, 3), 3, periodic=True)
+
+
+def test_degree_zero_knots_are_valid():
+    u = validate_knot_vector([0, 0.5, 1], 0, n_control=2)
+    assert u.tolist() == [0, 0.5, 1]
+    with pytest.raises(errors.KnotVectorError, match="multiplicity"):
+        validate_knot_vector([0, 0.5, 0.5, 1], 0)

@@ -132,7 +132,8 @@ def validate_knot_vector(
         )
     lo, hi = u[p], u[n]
     interior = (values > lo) & (values < hi)
-    if np.any(mult[interior] > p):
+    # Degree 0 is piecewise constant: simple interior knots are its (discontinuous) breaks.
+    if np.any(mult[interior] > max(p, 1)):
         bad = float(values[interior][mult[interior] > p][0])
         raise KnotVectorError(
             f"{name}: interior knot {bad!r} has multiplicity "
