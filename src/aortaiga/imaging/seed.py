@@ -25,7 +25,6 @@ __all__ = ["find_descending_aorta_seed"]
 
 def _candidates(slice_img: np.ndarray, spacing_rc: np.ndarray, d_range_mm: tuple[float, float]):
     """Bright round homogeneous discs on one axial slice: list of (row, col, d_mm, score)."""
-    px_area = float(spacing_rc[0] * spacing_rc[1])
     sigma = 0.7 / spacing_rc  # ~0.7 mm of smoothing against noise, whatever the spacing
     img = ndimage.gaussian_filter(slice_img.astype(np.float64), sigma)
     body = img > threshold_otsu(img)
@@ -39,8 +38,9 @@ def _candidates(slice_img: np.ndarray, spacing_rc: np.ndarray, d_range_mm: tuple
     lab = label(bright)
     out = []
     r_mm = 0.5 * np.asarray(d_range_mm)
-    a_min, a_max = np.pi * r_mm[0] ** 2 / px_area, np.pi * r_mm[1] ** 2 / px_area
-    for reg in regionprops(lab, intensity_image=img):
+    a_min, a_max = np.pi * r_mm[0] ** 2, np.pi * r_mm[1] ** 2
+    # Shape measures in mm (pixels may be far from square after an axial reformat).
+    for reg in regionprops(lab, intensity_image=img, spacing=tuple(float(v) for v in spacing_rc)):
         if not (a_min <= reg.area <= a_max):
             continue
         vals = img[tuple(reg.coords.T)]
@@ -49,9 +49,10 @@ def _candidates(slice_img: np.ndarray, spacing_rc: np.ndarray, d_range_mm: tuple
         sol = float(reg.solidity)
         if sol < 0.85 or ecc > 0.75:
             continue
-        d_mm = 2.0 * np.sqrt(reg.area * px_area / np.pi)
+        d_mm = 2.0 * np.sqrt(reg.area / np.pi)
         score = sol * (1.0 - ecc) / (1.0 + 5.0 * cv)
-        out.append((reg.centroid[0], reg.centroid[1], d_mm, score))
+        r0, c0 = np.mean(reg.coords, axis=0)  # pixel indices (regionprops' centroid is in mm here)
+        out.append((r0, c0, d_mm, score))
     return out
 
 
