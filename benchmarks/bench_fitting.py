@@ -106,7 +106,7 @@ def main():
 
     for par in ("uniform", "chord"):
         first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par), max(3, R // 10))
-        lsq = approximate_closed(E, 12, parametrization=par)
+        lsq = approximate_closed(E, 12, parametrization=par, n_project=4)
         odf = fit_orthogonal_closed(E, 12, parametrization=par)
         tl, to = true_max(lsq), true_max(odf)
         print(f"fit_orthogonal_closed {par:8s} 100x40: compile+first {first:6.2f} s steady {steady * 1e3:7.1f} ms "

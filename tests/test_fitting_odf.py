@@ -37,7 +37,7 @@ def _true_max_distance(fit, i):
 def test_odf_lowers_geometric_residual_and_distance_to_truth():
     pts = _noisy_ellipses(3, 6)
     for par in ("uniform", "chord"):
-        lsq = approximate_closed(pts, 12, parametrization=par)
+        lsq = approximate_closed(pts, 12, parametrization=par, n_project=4)
         odf = fit_orthogonal_closed(pts, 12, parametrization=par)
         assert np.all(np.asarray(odf.success))
         assert np.all(np.asarray(odf.distance_rms) < np.asarray(lsq.distance_rms))

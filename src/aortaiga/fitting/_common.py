@@ -465,6 +465,8 @@ def full_rank(weighted_design: jax.Array) -> jax.Array:
 
 def unflatten_batch(fit: CurveFit, batch: tuple[int, ...]) -> CurveFit:
     """Give a fit over a flat batch ``(b, ...)`` the batch shape ``batch``."""
+    if len(batch) == 1:  # already the right shape: skip nine eager reshapes
+        return fit
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), fit)
 
 

@@ -265,7 +265,7 @@ def _pad_sections(sections: Sequence, repeated_first, p, what):
 def approximate_closed(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
                        smoothing: float | None = None, weights=None,
                        repeated_first: bool | None = None, solver=None, linear_solver=None,
-                       n_project: int = 8) -> CurveFit:
+                       n_project: int = 0) -> CurveFit:
     """Closed least-squares B-spline with ``n_control`` distinct control points.
 
     The curve has ``n_control`` uniform segments on ``[0, n_control]`` (knots
@@ -288,7 +288,9 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             (the same residual, implicit adjoint, ``throw=False``).
         linear_solver: lineax solver of the direct solve (default ``lineax.QR()``;
             ``lineax.Cholesky()`` solves the normal equations instead).
-        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``.
+        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
+            (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
+            the geometric distances to round-off from this start, at about 3x the fit's cost).
 
     Returns:
         :class:`CurveFit`: residuals at the data parameters and geometric distances.

@@ -192,7 +192,7 @@ def _approx_batch(D, w, prm, smoothing, n, p, parametrization, fix_ends, solver,
 def approximate_open(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
                      parameters=None, smoothing: float | None = None, weights=None,
                      fix_ends: bool = True, solver=None, linear_solver=None,
-                     n_project: int = 8) -> CurveFit:
+                     n_project: int = 0) -> CurveFit:
     """Open (clamped) least-squares B-spline with ``n_control`` control points.
 
     Minimises ``sum_k w_k |C(t_k) - D_k|^2 / sum_k w_k + lambda int_0^1 |C''(u)|^2 du``
@@ -208,7 +208,9 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
             Book A9.7); otherwise they are fitted like the others.
         solver: ``None`` (direct lineax QR) or an optimistix least-squares solver.
         linear_solver: lineax solver of the direct solve.
-        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``.
+        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
+            (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
+            the geometric distances to round-off from this start, at about 3x the fit's cost).
 
     Returns:
         :class:`CurveFit` with knots from eqs. 9.68-9.69 on ``[0, 1]``.
