@@ -10,10 +10,12 @@ from aortaiga.imaging.seed import find_descending_aorta_seed
 
 @pytest.mark.parametrize(
     "modality, orientation, spacing",
-    [("MR", "axial", (2.0, 1.6, 1.6)), ("CT", "coronal", (1.8, 1.4, 2.2))],
+    [("MR", "axial", (2.0, 1.6, 1.6)), ("CT", "coronal", (1.8, 1.4, 2.2)),
+     ("MR", "coronal", (2.5, 1.2, 1.0))],  # thick coronal slices: 2.5 x 1.0 mm axial pixels
 )
 def test_automatic_seed_lies_in_the_descending_aorta(modality, orientation, spacing):
-    shape = (120, 160, 160) if orientation == "axial" else (int(256 / 1.8), int(240 / 1.4), int(256 / 2.2))
+    fov = (240.0, 256.0, 256.0) if orientation == "axial" else (240.0, 250.0, 256.0)
+    shape = tuple(int(f / s) for f, s in zip(fov, spacing))
     vol, truth = make_phantom(shape=shape, spacing=spacing, modality=modality, orientation=orientation, seed=3)
     seed = find_descending_aorta_seed(to_axial(vol))
     d, s, seg = truth.closest(seed[None])
