@@ -5,7 +5,9 @@ scipy.interpolate.make_interp_spline(bc_type="periodic") measured in the same ru
 Also measures the solver choices behind the defaults (direct lineax QR / Cholesky / LU vs
 optimistix Gauss-Newton / Levenberg-Marquardt) and orthogonal-distance fitting.
 
-Run: .venv/bin/python benchmarks/bench_fitting.py [--repeats N]
+Run: OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_fitting.py
+[--repeats N]  (one BLAS thread: on a shared machine scipy's multithreaded BLAS calls otherwise
+vary by two orders of magnitude from run to run).
 Timings are wall-clock medians (CPU; the machine's load matters - ratios are measured in the
 same run and are the figures to quote).
 """
@@ -49,7 +51,7 @@ def timed(fn, repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
-    return first, float(np.median(ts))
+    return first, float(np.median(ts)), float(np.min(ts))
 
 
 def scipy_loop(batch):
@@ -67,27 +69,29 @@ def main():
     print(f"jax {jax.__version__}, devices {jax.devices()}, batch {D.shape}")
 
     runs = []
-    for _ in range(3):
+    for _ in range(5):
         t0 = time.perf_counter()
         scipy_loop(D)
         runs.append(time.perf_counter() - t0)
-    t_scipy = float(np.median(runs))
-    print(f"scipy make_interp_spline(bc_type='periodic') loop over 100 sections: {t_scipy * 1e3:.2f} ms")
+    t_scipy, t_scipy_min = float(np.median(runs)), float(np.min(runs))
+    print(f"scipy make_interp_spline(bc_type='periodic') loop over 100 sections: median "
+          f"{t_scipy * 1e3:.2f} ms, min {t_scipy_min * 1e3:.2f} ms")
 
     rows = []
     for name, fn in [
         ("interpolate_closed uniform (reference)", lambda: interpolate_closed(D, 3, "uniform")),
         ("interpolate_closed chord", lambda: interpolate_closed(D, 3, "chord")),
-        ("approximate_closed n=12 chord (QR)", lambda: approximate_closed(D, 12)),
-        ("approximate_closed n=12 chord (Cholesky)", lambda: approximate_closed(D, 12, linear_solver=lx.Cholesky())),
+        ("approximate_closed n=12 chord (Cholesky, default)", lambda: approximate_closed(D, 12)),
+        ("approximate_closed n=12 chord (QR)", lambda: approximate_closed(D, 12, linear_solver=lx.QR())),
         ("approximate_closed n=12 + smoothing", lambda: approximate_closed(D, 12, smoothing=1e-6)),
         ("approximate_closed n=12 optx GaussNewton", lambda: approximate_closed(D, 12, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10))),
         ("approximate_closed n=12 optx LevenbergMarquardt", lambda: approximate_closed(D, 12, solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))),
     ]:
-        first, steady = timed(fn, R)
+        first, steady, best = timed(fn, R)
         rows.append((name, first, steady))
-        print(f"{name:50s} compile+first {first:7.2f} s   steady {steady * 1e3:8.3f} ms   "
-              f"scipy/ours {t_scipy / steady:6.1f}x")
+        print(f"{name:50s} compile+first {first:7.2f} s   steady median {steady * 1e3:8.3f} ms "
+              f"(min {best * 1e3:7.3f})   scipy/ours median {t_scipy / steady:6.1f}x, "
+              f"min/min {t_scipy_min / best:6.1f}x")
 
     # orthogonal-distance fitting: 100 sections x 40 unevenly spaced noisy ellipse points
     rng = np.random.default_rng(1)
@@ -105,7 +109,7 @@ def main():
         return np.array([tree.query(B @ np.asarray(fit.control_points[i, :12]))[0].max() for i in range(100)])
 
     for par in ("uniform", "chord"):
-        first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par), max(3, R // 10))
+        first, steady, _ = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par), max(3, R // 10))
         lsq = approximate_closed(E, 12, parametrization=par, n_project=4)
         odf = fit_orthogonal_closed(E, 12, parametrization=par)
         tl, to = true_max(lsq), true_max(odf)

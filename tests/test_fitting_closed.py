@@ -205,11 +205,11 @@ def test_smoothing_lowers_bending_energy():
 def test_optimistix_solvers_agree_with_direct_solve():
     pts = _section(np.random.default_rng(4), m=M)
     direct = approximate_closed(pts, 8, smoothing=1e-6)
-    chol = approximate_closed(pts, 8, smoothing=1e-6, linear_solver=lx.Cholesky())
+    qr = approximate_closed(pts, 8, smoothing=1e-6, linear_solver=lx.QR())
     gn = approximate_closed(pts, 8, smoothing=1e-6, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10))
     lm = approximate_closed(pts, 8, smoothing=1e-6,
                             solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
-    for other in (chol, gn, lm):
+    for other in (qr, gn, lm):
         np.testing.assert_allclose(other.control_points, direct.control_points, rtol=0, atol=1e-8)
     assert int(gn.num_steps) >= 1 and int(direct.num_steps) == 0
 

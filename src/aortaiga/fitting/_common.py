@@ -348,7 +348,7 @@ def solve_linear(matrix: jax.Array, rhs: jax.Array, solver=None, linear_solver=N
             minimiser; the problem is then posed as ``optimistix.least_squares`` of the residual
             ``matrix @ X - rhs`` with ``ImplicitAdjoint`` and ``throw=False``.
         linear_solver: the lineax solver of the direct solve (default: ``lx.LU()`` when square,
-            else ``lx.QR()``); ``lx.Cholesky()`` solves the normal equations.
+            else ``lx.Cholesky()`` of the normal equations; ``lx.QR()`` factors the tall matrix).
 
     Returns:
         ``(X (n, dim), success (), num_steps ())``.
@@ -356,7 +356,9 @@ def solve_linear(matrix: jax.Array, rhs: jax.Array, solver=None, linear_solver=N
     r, n = matrix.shape
     if solver is None:
         if linear_solver is None:
-            linear_solver = lx.LU() if r == n else lx.QR()
+            # measured (docs/performance.md): Cholesky of the small, well-conditioned B-spline
+            # normal equations beats QR of the tall matrix; LU for square collocation.
+            linear_solver = lx.LU() if r == n else lx.Cholesky()
         if _is_cholesky(linear_solver):
             op = lx.MatrixLinearOperator(matrix.T @ matrix, lx.positive_semidefinite_tag)
             vec = matrix.T @ rhs

@@ -283,11 +283,12 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             ``None`` (default) leaves it out.
         weights: optional per-point weights ``B + (m,)``, ``>= 0``.
         repeated_first: see the module docstring.
-        solver: ``None`` for the direct lineax solve (QR of the stacked ``(m + q) x n`` matrix;
-            measured fastest, see docs/performance.md), or any optimistix least-squares solver
-            (the same residual, implicit adjoint, ``throw=False``).
-        linear_solver: lineax solver of the direct solve (default ``lineax.QR()``;
-            ``lineax.Cholesky()`` solves the normal equations instead).
+        solver: ``None`` for the direct lineax solve (Cholesky of the normal equations of the
+            stacked ``(m + q) x n`` matrix; measured fastest, see docs/performance.md), or any
+            optimistix least-squares solver (the same residual, implicit adjoint,
+            ``throw=False``).
+        linear_solver: lineax solver of the direct solve (default ``lineax.Cholesky()``;
+            ``lineax.QR()`` factors the stacked matrix instead).
         n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
             (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
             the geometric distances to round-off from this start, at about 3x the fit's cost).

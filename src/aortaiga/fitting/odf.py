@@ -168,7 +168,7 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
             ``mu = 0.3`` in 30-120) and lets the fit bunch parameters and overfit the noise.
         max_steps: optimistix step limit; running out is reported as a failure.
         n_project: Newton foot-point steps per iteration (and for the final distances).
-        linear_solver: lineax solver of the inner linear solve (default QR).
+        linear_solver: lineax solver of the inner linear solve (default Cholesky).
 
     Returns:
         :class:`CurveFit` whose ``parameters`` are (up to the tolerance) the foot points, so

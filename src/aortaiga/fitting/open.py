@@ -206,7 +206,8 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         weights: optional per-point weights ``B + (m,)`` ``>= 0``.
         fix_ends: the curve starts at the first and ends at the last point exactly (The NURBS
             Book A9.7); otherwise they are fitted like the others.
-        solver: ``None`` (direct lineax QR) or an optimistix least-squares solver.
+        solver: ``None`` (direct lineax Cholesky of the normal equations) or an optimistix
+            least-squares solver.
         linear_solver: lineax solver of the direct solve.
         n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
             (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
