@@ -222,3 +222,30 @@ def test_reconstructed_aorta_in_mfem(mr_run, tmp_path):
         energies.append(-0.5 * float(np.dot(b.GetDataArray(), x.GetDataArray())))
     d = np.abs(np.diff(energies))
     assert d[1] < 0.25 * d[0], energies
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--degree", "0"], "--degree"),
+        (["--points-per-section", "3"], "--points-per-section"),
+        (["--sections", "2"], "--sections"),
+        (["--first-slice", "-5"], "--first-slice"),
+        (["--last-slice", "100000"], "--last-slice"),
+    ],
+)
+def test_bad_parameters_fail_fast(tmp_path, capsys, extra, message):
+    vol, _ = make_phantom(shape=(24, 32, 32), spacing=(8.0, 8.0, 8.0), modality="MR", seed=0)
+    write_dicom_series(vol, tmp_path / "dicom", modality="MR")
+    out = tmp_path / "out"
+    assert cli.main(["reconstruct", str(tmp_path / "dicom"), "-o", str(out), "-q", *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_output_path_that_is_a_file(tmp_path):
+    target = tmp_path / "taken"
+    target.write_text("x")
+    assert cli.main(["reconstruct", str(tmp_path), "-o", str(target), "-q"]) == 2
+    assert target.read_text() == "x"

@@ -119,12 +119,17 @@ def _add_reconstruct(sub) -> None:
                       help="a point inside the descending aorta, LPS mm")
     seed.add_argument("--seed-voxel", type=int, nargs=3, metavar=("I", "J", "K"),
                       help="a voxel inside the descending aorta (column, row, slice)")
-    p.add_argument("--first-slice", type=int, default=None)
-    p.add_argument("--last-slice", type=int, default=None)
+    p.add_argument("--first-slice", type=int, default=None,
+                   help="first axial slice to track (index in the axial stack, inferior first)")
+    p.add_argument("--last-slice", type=int, default=None, help="last axial slice to track")
     p.add_argument("--sections", type=int, default=None, help="number of perpendicular sections")
     p.add_argument("--points-per-section", type=int, default=20)
     p.add_argument("--degree", type=int, default=3)
     p.add_argument("--series", default=None, help="SeriesInstanceUID when the folder holds several")
+    p.add_argument("--convex-hull", action="store_true",
+                   help="apply the reference's convex hull to every section (wrong for a non-convex lumen)")
+    p.add_argument("--start-angle", type=float, default=0.0, metavar="DEG",
+                   help="polar angle of section point 0 in the rotation-minimizing frame")
     p.add_argument("-q", "--quiet", action="store_true")
 
 
@@ -142,6 +147,8 @@ def _run_reconstruct(args) -> int:
         points_per_section=args.points_per_section,
         degree=args.degree,
         series=args.series,
+        convex_hull=args.convex_hull,
+        start_angle_deg=args.start_angle,
         progress=_progress(args),
     )
     print(result.summary())
@@ -201,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     except NotImplementedError as exc:
         print(f"aortaiga {args.command}: not implemented yet: {exc}", file=sys.stderr)
         return 3
-    except FileNotFoundError as exc:
+    except OSError as exc:  # missing, unreadable or unwritable files and folders
         print(f"aortaiga {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

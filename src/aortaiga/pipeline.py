@@ -158,6 +158,15 @@ class ReconstructionResult:
                 f"  vs phantom truth: surface median {t['surface_median_mm']:.3f} mm, p95 {t['surface_p95_mm']:.3f} mm, "
                 f"centerline mean {t['centerline_mean_mm']:.3f} mm"
             )
+        surf = q.get("surface", {})
+        if surf:
+            lines.append(
+                f"  surface regular: {surf.get('regular')} (min |Su x Sv| / median {surf.get('min_jacobian_relative', 0):.3f}, "
+                f"normals {surf.get('normals_orientation')})"
+            )
+        left_out = self.report.get("parameters", {}).get("sections_left_out_s_mm") or []
+        if left_out:
+            lines.append(f"  {len(left_out)} flagged sections left out of the loft (see report.json)")
         lines.append(f"  total {self.report['timings_s']['total']:.1f} s")
         for name in sorted(self.files):
             lines.append(f"  {name}")
@@ -203,6 +212,19 @@ def _seed_from_args(volume, axial, seed_lps, seed_voxel):
             )
         return volume.index_to_lps(index), "given (voxel)"
     return find_descending_aorta_seed(axial), "automatic"
+
+
+def _finite(obj):
+    """JSON has no NaN/inf: write them as null."""
+    import math
+
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def _write_csv(path, header: list[str], rows) -> None:
@@ -285,6 +307,7 @@ def reconstruct(
     degree: int = 3,
     series: str | None = None,
     convex_hull: bool = False,
+    start_angle_deg: float = 0.0,
     figures: bool = True,
     progress: _Callable[[str], None] | None = None,
     truth=None,
@@ -309,6 +332,8 @@ def reconstruct(
         series: SeriesInstanceUID when the folder holds several series.
         convex_hull: apply the reference's convex hull to each section (wrong for non-convex
             lumens; off by default).
+        start_angle_deg: polar angle of section point 0 in the rotation-minimizing frame (the
+            points are at ``start + k * 360 / points_per_section`` degrees).
         figures: write ``report.html`` and its PNG figures.
         progress: callback receiving one-line progress messages.
         truth: optional :class:`aortaiga.imaging.phantom.PhantomTruth`; adds a ``truth``
@@ -324,7 +349,7 @@ def reconstruct(
 
     from . import __version__
     from ._atomic import StagedOutputs, atomic_write_text
-    from .errors import PipelineError
+    from .errors import InputError
     from .fitting import interpolate_closed, loft
     from .geometry import fit_centerline, label_segments, sample_sections
     from .iga.files import write_bezier, write_nurbs
@@ -346,17 +371,26 @@ def reconstruct(
         timings[name] = _time.perf_counter() - timings[name]
 
     if degree < 1 or degree > 5:
-        raise PipelineError(f"--degree must be between 1 and 5, got {degree}")
+        raise InputError(f"--degree must be between 1 and 5, got {degree}")
     if points_per_section < max(8, degree + 2):
-        raise PipelineError(f"--points-per-section must be at least {max(8, degree + 2)}, got {points_per_section}")
+        raise InputError(f"--points-per-section must be at least {max(8, degree + 2)}, got {points_per_section}")
     if n_sections is not None and n_sections < degree + 2:
-        raise PipelineError(f"--sections must be at least {degree + 2}, got {n_sections}")
+        raise InputError(f"--sections must be at least {degree + 2}, got {n_sections}")
+    if Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise InputError(f"the output {str(out_dir)!r} exists and is not a folder")
 
     stage("load")
     volume = load_volume(dicom_dir, series=series) if Path(dicom_dir).is_dir() else load_volume(dicom_dir)
     axial = to_axial(volume)
     done("load")
     say(f"volume {volume.shape} (axial stack {axial.shape}), spacing {np.round(axial.spacing, 3).tolist()} mm, {volume.modality or 'unknown modality'}")
+
+    n_ax = axial.shape[0]
+    for name, value in (("--first-slice", first_slice), ("--last-slice", last_slice)):
+        if value is not None and not 0 <= value < n_ax:
+            raise InputError(
+                f"{name} {value} is outside the axial stack's slices 0..{n_ax - 1} (inferior first)"
+            )
 
     stage("seed")
     seed, seed_how = _seed_from_args(volume, axial, seed_lps, seed_voxel)
@@ -392,9 +426,17 @@ def reconstruct(
     if n_sections is None:
         spacing = max(2.0, 0.5 * (radius or 10.0))
         n_sections = int(max(degree + 2, np.ceil(centerline.length_mm / spacing) + 1))
+    # The mask ends where tracking stopped, cut by a slice or a plane that is not perpendicular
+    # to the centerline's end: inset the end stations by the radius times the tilt of the end
+    # tangents (plus two voxels) so the end sections are whole.
+    ends = centerline.tangents(np.array([0.0, centerline.length_mm]))
+    tilt = np.arccos(np.clip(np.abs(ends[:, 2]), 0.0, 1.0)).max()
+    margin = min(0.25 * centerline.length_mm,
+                 (radius or 10.0) * float(np.tan(min(tilt, np.radians(60.0)))) + 2.0 * float(axial.spacing.max()))
+    stations = centerline.stations(count=n_sections, margin_mm=margin)
     sections = sample_sections(
-        centerline, axial, level=track.lumen_level, mask=mask_ax, n_sections=n_sections,
-        n_points=points_per_section, convex_hull=convex_hull,
+        centerline, axial, level=track.lumen_level, mask=mask_ax, stations=stations,
+        n_points=points_per_section, convex_hull=convex_hull, start_angle_deg=start_angle_deg,
         segments=lambda st: label_segments(centerline, st, radius or 10.0),
     )
     # Interior sections flagged as suspicious (an area or shape jump against their neighbours:
@@ -423,7 +465,8 @@ def reconstruct(
     stage("quality")
     samples = _sample_surface(surface)
     frames = np.asarray(sections.frames)
-    curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2])
+    curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2],
+                                   max_distance=np.asarray(sections.d_max_mm) + 2.0 * float(axial.spacing.max()))
     quality = _quality(samples, curves, valid, centerline, sections, vertices, faces, volume, axial, track)
     done("quality")
 
@@ -449,6 +492,8 @@ def reconstruct(
             "points_per_section": int(points_per_section),
             "degree": int(degree),
             "convex_hull": bool(convex_hull),
+            "start_angle_deg": float(start_angle_deg),
+            "end_station_margin_mm": float(margin),
             "sections_left_out_s_mm": dropped,
             "lumen_level": float(track.lumen_level),
         },
@@ -471,7 +516,9 @@ def reconstruct(
         "warnings": [str(w) for w in sections.warnings],
     }
     if truth is not None:
+        stage("truth_metrics")
         report["truth"] = _truth_metrics(truth, samples, curves, valid, centerline, sections)
+        done("truth_metrics")
 
     out_dir = Path(out_dir)
     with StagedOutputs(out_dir) as out:
@@ -496,7 +543,7 @@ def reconstruct(
         done("write")  # the report itself is the last, tiny, file
         timings["total"] = _time.perf_counter() - t_start
         report["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
-        atomic_write_text(out.path("report.json"), json.dumps(report, indent=1))
+        atomic_write_text(out.path("report.json"), json.dumps(_finite(report), indent=1, allow_nan=False))
         if figures:
             from .report import write_html_report
 
@@ -508,13 +555,15 @@ def reconstruct(
                                 tracking=track, centerline=centerline, sections=sections)
 
 
-def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 8):
+def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 8, max_distance=None):
     """Curves where the lofted surface meets the section planes.
 
     For every plane ``i`` (centre ``centres[i]``, unit normal ``normals[i]``, LPS mm) and each
     of ``n_u`` equally spaced u, solves ``(S(u, v) - c_i) . n_i = 0`` for ``v`` by Newton's
     method started from the closest v of a coarse table. Returns points ``(S, n_u, 3)`` and a
-    boolean ``(S, n_u)`` that is False where Newton left the domain or did not converge.
+    boolean ``(S, n_u)`` that is False where Newton left the domain, did not converge, or (with
+    ``max_distance``, shape ``(S,)`` mm) landed farther than that from the plane's centre, i.e. on
+    another limb of the vessel that the same plane also cuts.
     """
     import numpy as np
 
@@ -531,7 +580,8 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     f = np.einsum("uvk,sk->suv", table, n) - np.einsum("sk,sk->s", c, n)[:, None, None]
     dist = np.linalg.norm(table[None] - c[:, None, None, :], axis=-1)
     # pick, per (plane, u), the sign change closest to the plane centre
-    cross = np.signbit(f[..., :-1]) != np.signbit(f[..., 1:])
+    # A plane through a boundary ring of the surface has f == 0 there: that counts as a crossing.
+    cross = f[..., :-1] * f[..., 1:] <= 0
     score = np.where(cross, dist[..., :-1], np.inf)
     j = np.argmin(score, axis=-1)
     ok = np.isfinite(np.take_along_axis(score, j[..., None], -1)[..., 0])
@@ -550,7 +600,11 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     inside = (v >= v0 - 1e-9) & (v <= v1 + 1e-9)
     pts = np.asarray(surface(Ug, np.clip(v, v0, v1)))
     resid = np.abs(np.einsum("suk,sk->su", pts - c[:, None, :], n))
-    return pts, ok & inside & (resid < 1e-6)
+    good = ok & inside & (resid < 1e-6)
+    if max_distance is not None:
+        far = np.linalg.norm(pts - c[:, None, :], axis=-1) > np.asarray(max_distance, dtype=np.float64)[:, None]
+        good &= ~far
+    return pts, good
 
 
 def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, half_mm, band_mm=None):
@@ -598,15 +652,17 @@ def _confusion_summary(counts, segments) -> dict:
     seg = np.asarray(segments)
 
     def stats(sel):
+        # The reference's accuracy counts no true negatives (the region is the union of the two
+        # areas), so it equals the Jaccard index: TP / (TP + FP + FN); see aortaiga.metrics.
         tp, fp, fn, tn = c[sel].T
         sens = tp / np.maximum(tp + fn, 1)
         prec = tp / np.maximum(tp + fp, 1)
-        acc = (tp + tn) / np.maximum(tp + fp + fn + tn, 1)
+        acc = tp / np.maximum(tp + fp + fn, 1)
         T = c[sel].sum(axis=0)
         return {
             "sensitivity": float(T[0] / max(T[0] + T[2], 1)),
             "precision": float(T[0] / max(T[0] + T[1], 1)),
-            "accuracy": float((T[0] + T[3]) / max(T.sum(), 1)),
+            "accuracy": float(T[0] / max(T[0] + T[1] + T[2], 1)),
             "sensitivity_min": float(sens.min()) if sens.size else None,
             "precision_min": float(prec.min()) if prec.size else None,
             "accuracy_min": float(acc.min()) if acc.size else None,
@@ -652,10 +708,11 @@ def _quality(samples, curves, valid, centerline, sections, vertices, faces, volu
         idx = p @ inv[:3, :3].T + inv[:3, 3]
         return ndimage.map_coordinates(mask_ax.astype(np.float32), idx.T, order=0, mode="constant") > 0.5
 
-    pixel = float(axial.spacing.min()) / 4.0
     counts = []
     for i in range(len(sections)):
         half = 0.75 * float(sections.d_max_mm[i]) + 2 * float(axial.spacing.max())
+        # ~1/4 voxel, but at most 200 x 200 samples per section
+        pixel = max(float(axial.spacing.min()) / 4.0, 2 * half / 200.0)
         counts.append(_section_overlap(curves[i], valid[i], sections.centres[i], frames[i, :, 0],
                                        frames[i, :, 1], in_mask, pixel, half))
     q["sections_vs_segmentation"] = _confusion_summary(counts, sections.segments)
@@ -775,7 +832,7 @@ def _figures(out, axial, track, centerline, sections, samples) -> dict:
         k = int(np.clip(np.median([r.slice_index for r in track.records]), 0, axial.shape[0] - 1))
         figs["Enhancement histograms (one axial slice)"] = enhancement_figure(
             np.asarray(axial.array[k]), out.path("enhancement.png"))
-    except (ImportError, AttributeError, TypeError):
+    except ImportError:
         pass
     return figs
 
