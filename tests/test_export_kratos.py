@@ -80,7 +80,7 @@ def _field(face, disp, u, v):
 
 
 def test_scordelis_lo_roof(tmp_path):
-    roof = refine(construct.scordelis_lo_roof(), elevate=[1, 2], h=[12, 12])  # cubic, 12 x 12
+    roof = refine(construct.scordelis_lo_roof(), elevate=[1, 2], h=[12, 12], order="k")  # cubic C2, 12 x 12
     assert roof.degrees == (3, 3)
     export(roof, "kratos", tmp_path / "roof.cad.json", thickness=0.25, young_modulus=4.32e8,
            poisson_ratio=0.0, surface_load=(0.0, 0.0, -90.0),

@@ -235,7 +235,7 @@ def _lofted_tube(seed: int = 3) -> NURBS:
     refined, then every unique control point moved and every weight scaled at random."""
     rng = np.random.default_rng(seed)
     s = construct.torus_sector(30.0, 8.0, np.deg2rad(150), periodic=True, n_arcs=4)
-    s = refine(s, elevate=[1, 1], h=[1, 2])
+    s = refine(s, elevate=[1, 1], h=[1, 2], order="k")
     cp = np.array(s.control_points)
     w = np.array(s.weights)
     m = cp.shape[0] - s.degrees[0]
