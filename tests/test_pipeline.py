@@ -249,3 +249,18 @@ def test_output_path_that_is_a_file(tmp_path):
     target.write_text("x")
     assert cli.main(["reconstruct", str(tmp_path), "-o", str(target), "-q"]) == 2
     assert target.read_text() == "x"
+
+
+def test_demo_command(tmp_path, capsys):
+    """The README's first Quick-start command: phantom as DICOM, reconstruction, truth figures."""
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "-o", str(out), "-q"]) == 0
+    printed = capsys.readouterr().out
+    assert str(out) in printed
+    names = {p.name for p in out.iterdir()}
+    assert OUTPUTS | {"phantom-dicom"} <= names
+    assert not [n for n in names if n.startswith(".")]  # no staging folders left behind
+    assert len(list((out / "phantom-dicom").glob("*.dcm"))) > 50
+    truth = json.loads((out / "report.json").read_text())["truth"]
+    assert truth["surface_median_mm"] <= 0.15 and truth["surface_p95_mm"] <= 0.6
+    assert truth["path_coverage"] >= 0.97

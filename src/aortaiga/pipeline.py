@@ -841,51 +841,34 @@ def demo(out_dir="demo-out", *, progress: _Callable[[str], None] | None = None, 
          orientation: str = "axial", seed: int = 0) -> ReconstructionResult:
     """Write the synthetic thoracic phantom as a DICOM series into ``OUT/phantom-dicom`` and
     reconstruct it into ``OUT`` with no seed given; the report gains a ``truth`` section with
-    the errors against the phantom's analytic lumen."""
+    the errors against the phantom's analytic lumen.
+
+    The series is written into a hidden folder first and renamed to ``phantom-dicom`` only when
+    the reconstruction succeeded, so a failed demo leaves nothing behind either.
+    """
+    import shutil
+    import tempfile
     from pathlib import Path
 
     from .imaging.phantom import write_phantom_series
 
     say = progress or _quiet
     out_dir = Path(out_dir)
-    dicom_dir = out_dir / "phantom-dicom"
-    if dicom_dir.exists():
-        import shutil
+    if out_dir.exists() and not out_dir.is_dir():
+        from .errors import InputError
 
-        shutil.rmtree(dicom_dir)
-    say(f"writing the synthetic phantom ({modality}, {orientation}) as DICOM to {dicom_dir}")
-    _, truth = write_phantom_series(dicom_dir, modality=modality, orientation=orientation, seed=seed)
-    return reconstruct(dicom_dir, out_dir, progress=progress, truth=truth)
-
-
-# === export: solver formats (aortaiga.iga.export) ==========================================
-def export_file(input, format: str, output):
-    """Read an ``aortaiga.nurbs`` surface and write it in a solver's format.
-
-    Args:
-        input: ``aortaiga.nurbs`` v1 file (a surface in 3-D).
-        format: ``mfem | iga | bezier | gismo | kratos | vtu | iges | stl`` (see
-            :mod:`aortaiga.iga.export`).
-        output: the file to write (atomically; nothing is written on error).
-
-    Returns:
-        The output path.
-
-    Raises:
-        FileFormatError: the input is not a valid ``aortaiga.nurbs`` file.
-        ExportError: unknown format, or the spline cannot be written in it.
-    """
-    from pathlib import Path
-
-    from .iga.export import export
-    from .iga.files import read_nurbs_document
-
-    doc = read_nurbs_document(input)
-    options = {}
-    fmt = str(format).strip().lower()
-    if fmt in ("iges", "bezier"):
-        options["units"] = doc.units
-    if fmt == "bezier":  # carry the frame and meta over, as `aortaiga extract` does
-        options["frame"] = doc.frame
-        options["meta"] = doc.meta
-    return Path(export(doc.spline, format, output, **options))
+        raise InputError(f"the output {str(out_dir)!r} exists and is not a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".phantom-dicom-", dir=out_dir))
+    try:
+        say(f"writing the synthetic phantom ({modality}, {orientation}) as a DICOM series")
+        _, truth = write_phantom_series(staging, modality=modality, orientation=orientation, seed=seed)
+        result = reconstruct(staging, out_dir, progress=progress, truth=truth)
+        final = out_dir / "phantom-dicom"
+        if final.exists():
+            shutil.rmtree(final)
+        staging.rename(final)
+        result.files["phantom-dicom/"] = final
+        return result
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
