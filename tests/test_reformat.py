@@ -99,7 +99,9 @@ def test_oblique_resampling_is_exact_for_linear_images_and_covers_the_volume(ang
     out_idx = np.stack(np.meshgrid(*[np.arange(n) for n in ax.shape], indexing="ij"), axis=-1).reshape(-1, 3)
     lps = ax.index_to_lps(out_idx)
     inside = np.all((vol.lps_to_index(lps) >= 0) & (vol.lps_to_index(lps) <= np.array(shape) - 1), axis=1)
-    assert inside.sum() > 0.1 * inside.size
+    # A thin box rotated inside its axis-aligned bounding box can fill as little as ~10% of it
+    # (hypothesis found 10.0% exactly); what matters is that the exactness check is not vacuous.
+    assert inside.sum() >= max(50, 0.03 * inside.size)
     np.testing.assert_allclose(ax.array.reshape(-1)[inside], lps[inside] @ c + d, atol=1e-8)
     # coverage: every source voxel centre lies inside the new grid's box
     corners = vol.index_to_lps(np.array(list(itertools.product(*[(0, n - 1) for n in shape]))))
