@@ -872,3 +872,36 @@ def demo(out_dir="demo-out", *, progress: _Callable[[str], None] | None = None, 
         return result
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+# === export: solver formats (aortaiga.iga.export) ==========================================
+def export_file(input, format: str, output):
+    """Read an ``aortaiga.nurbs`` surface and write it in a solver's format.
+
+    Args:
+        input: ``aortaiga.nurbs`` v1 file (a surface in 3-D).
+        format: ``mfem | iga | bezier | gismo | kratos | vtu | iges | stl`` (see
+            :mod:`aortaiga.iga.export`).
+        output: the file to write (atomically; nothing is written on error).
+
+    Returns:
+        The output path.
+
+    Raises:
+        FileFormatError: the input is not a valid ``aortaiga.nurbs`` file.
+        ExportError: unknown format, or the spline cannot be written in it.
+    """
+    from pathlib import Path
+
+    from .iga.export import export
+    from .iga.files import read_nurbs_document
+
+    doc = read_nurbs_document(input)
+    options = {}
+    fmt = str(format).strip().lower()
+    if fmt in ("iges", "bezier"):
+        options["units"] = doc.units
+    if fmt == "bezier":  # carry the frame and meta over, as `aortaiga extract` does
+        options["frame"] = doc.frame
+        options["meta"] = doc.meta
+    return Path(export(doc.spline, format, output, **options))
