@@ -151,47 +151,18 @@ def test_acceptance_against_truth(tmp_path, modality, orientation, shape, spacin
     assert t["sections_vs_truth"]["all"]["precision"] >= 0.97
 
 
-def _gauss_area(surface, n_gauss: int = 10) -> float:
-    """Area of a NURBS surface by Gauss-Legendre on every knot span (our evaluation)."""
-    from aortaiga.splines import derivatives
-
-    g, gw = np.polynomial.legendre.leggauss(n_gauss)
-    nodes, weights = [], []
-    for k in range(2):
-        U = np.asarray(surface.knots[k])
-        p, n = surface.degrees[k], surface.shape[k]
-        br = np.unique(U[p : n + 1])
-        a, b = br[:-1, None], br[1:, None]
-        nodes.append(((a + b) / 2 + (b - a) / 2 * g).ravel())
-        weights.append(((b - a) / 2 * gw).ravel())
-    UU, VV = np.meshgrid(nodes[0], nodes[1], indexing="ij")
-    d = np.asarray(derivatives(surface, UU, VV, order=1))
-    J = np.linalg.norm(np.cross(d[..., 1, 0, :], d[..., 0, 1, :]), axis=-1)
-    return float(np.sum(J * np.outer(weights[0], weights[1])))
-
-
 def test_reconstructed_aorta_in_mfem(mr_run, tmp_path):
     """Issue 6: MFEM loads our export of the reconstructed phantom aorta unchanged; the area it
     integrates equals ours, and a Laplace-Beltrami (+ mass) solve converges under refinement."""
     mfem = pytest.importorskip("mfem.ser")
+    from mfem_support import gauss_area, mfem_area, solve_laplace_beltrami
+
     _, out, vol, truth = mr_run
     mesh_file = tmp_path / "aorta.mesh"
     assert cli.main(["export", str(out / "surface.json"), "--to", "mfem", "-o", str(mesh_file)]) == 0
     mesh = mfem.Mesh(str(mesh_file), 1, 1)
-    ours = _gauss_area(read_nurbs(out / "surface.json"))
-
-    def mfem_area(m, order=20):
-        a = 0.0
-        for e in range(m.GetNE()):
-            T = m.GetElementTransformation(e)
-            ir = mfem.IntRules.Get(m.GetElementBaseGeometry(e), order)
-            for i in range(ir.GetNPoints()):
-                ip = ir.IntPoint(i)
-                T.SetIntPoint(ip)
-                a += ip.weight * T.Weight()
-        return a
-
-    assert abs(mfem_area(mesh) / ours - 1) < 1e-8
+    ours = gauss_area(read_nurbs(out / "surface.json"), 10)  # scipy-evaluated, independent
+    assert abs(mfem_area(mesh, 20) / ours - 1) < 1e-8
     assert set(mesh.bdr_attributes.ToList()) >= {1, 2}  # inlet (ascending end), outlet
 
     # -Lap_G u + u = f with f = z / 20 (z in mm): no closed form; the discrete energy must
@@ -204,21 +175,7 @@ def test_reconstructed_aorta_in_mfem(mr_run, tmp_path):
     for level in range(3):
         if level:
             mesh.UniformRefinement()
-        fes = mfem.FiniteElementSpace(mesh, mfem.NURBSFECollection(3))
-        b = mfem.LinearForm(fes)
-        b.AddDomainIntegrator(mfem.DomainLFIntegrator(F()))
-        b.Assemble()
-        x = mfem.GridFunction(fes)
-        x.Assign(0.0)
-        a = mfem.BilinearForm(fes)
-        a.AddDomainIntegrator(mfem.DiffusionIntegrator(mfem.ConstantCoefficient(1.0)))
-        a.AddDomainIntegrator(mfem.MassIntegrator(mfem.ConstantCoefficient(1.0)))
-        a.Assemble()
-        A, B, X = mfem.OperatorPtr(), mfem.Vector(), mfem.Vector()
-        a.FormLinearSystem(mfem.intArray(), x, b, A, X, B)
-        AA = mfem.OperatorHandle2SparseMatrix(A)
-        mfem.PCG(AA, mfem.GSSmoother(AA), B, X, -1, 5000, 1e-28, 0.0)
-        a.RecoverFEMSolution(X, b, x)
+        x, _, b = solve_laplace_beltrami(mesh, 3, F(), dirichlet=False, mass=1.0)
         energies.append(-0.5 * float(np.dot(b.GetDataArray(), x.GetDataArray())))
     d = np.abs(np.diff(energies))
     assert d[1] < 0.5 * d[0], energies  # measured: the differences shrink ~3.7x (pre-asymptotic)
