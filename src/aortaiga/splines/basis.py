@@ -167,6 +167,11 @@ def find_span(knots, degree: int, u) -> jax.Array:
     return _find_span_jit(U, p, _as_params(u), n)
 
 
+def _xp(u):
+    """NumPy for host arrays, jax.numpy otherwise (tracers included)."""
+    return np if isinstance(u, np.ndarray) else jnp
+
+
 def _ndu_table(U: jax.Array, p: int, u: jax.Array, span: jax.Array):
     """P&T A2.2's table for flat ``u``/``span`` of shape ``(M,)``.
 
@@ -178,7 +183,8 @@ def _ndu_table(U: jax.Array, p: int, u: jax.Array, span: jax.Array):
     window = [U[span + k] for k in range(-p + 1, p + 1)]  # window[k + p - 1] = U[span + k]
     left = [None] + [u - window[1 - j + p - 1] for j in range(1, p + 1)]  # u - U[span+1-j]
     right = [None] + [window[j + p - 1] - u for j in range(1, p + 1)]  # U[span+j] - u
-    one = jnp.ones_like(u)
+    # Plain arithmetic only, so NumPy arrays in give NumPy out (aortaiga.splines.host).
+    one = _xp(u).ones_like(u)
     ndu = [[None] * (p + 1) for _ in range(p + 1)]
     ndu[0][0] = one
     for j in range(1, p + 1):
@@ -196,7 +202,7 @@ def _ndu_table(U: jax.Array, p: int, u: jax.Array, span: jax.Array):
 def _basis_flat(U: jax.Array, p: int, u: jax.Array, span: jax.Array, nd: int) -> list[list[jax.Array]]:
     """``ders[k][j]``: k-th derivative of ``N_{span-p+j}`` at ``u`` (flat arrays, P&T A2.3)."""
     ndu = _ndu_table(U, p, u, span)
-    zero = jnp.zeros_like(u)
+    zero = _xp(u).zeros_like(u)
     ders = [[None] * (p + 1) for _ in range(nd + 1)]
     for j in range(p + 1):
         ders[0][j] = ndu[j][p]
