@@ -273,7 +273,8 @@ def _rational_from_homogeneous(a: jax.Array, orders: tuple[int, ...]) -> jax.Arr
             rest = tuple(ai - bi for ai, bi in zip(alpha, beta))
             acc = acc - coef * w[(slice(None),) + beta][:, None] * x[rest]
         x[alpha] = acc / w0
-    out = jnp.stack([x[al] for al in itertools.product(*ranges)], axis=1)
+    xp = np if isinstance(a, np.ndarray) else jnp  # NumPy in, NumPy out (aortaiga.splines.host)
+    out = xp.stack([x[al] for al in itertools.product(*ranges)], axis=1)
     return out.reshape((a.shape[0],) + tuple(o + 1 for o in orders) + (A.shape[-1],))
 
 
