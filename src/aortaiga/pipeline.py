@@ -258,7 +258,9 @@ class _SurfaceSamples:
 def _sample_surface(surface, n_u: int = 96, per_element_v: int = 8) -> _SurfaceSamples:
     import numpy as np
 
-    from .splines.evaluate import derivatives
+    # Host evaluation: the grid size depends on the run, and a JAX evaluation would compile
+    # for each new shape on every cold start.
+    from .splines.host import derivatives_host as derivatives
 
     (u0, u1), (v0, v1) = surface.domain
     n_el = max(1, len(np.unique(np.asarray(surface.knots[1]))) - 1)
@@ -467,7 +469,7 @@ def reconstruct(
     frames = np.asarray(sections.frames)
     curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2],
                                    max_distance=np.asarray(sections.d_max_mm) + 2.0 * float(axial.spacing.max()))
-    quality = _quality(samples, curves, valid, centerline, sections, vertices, faces, volume, axial, track)
+    quality = _quality(samples, curves, valid, centerline, sections, vertices, faces, axial, mask_ax)
     done("quality")
 
     report = {
@@ -567,13 +569,13 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     """
     import numpy as np
 
-    from .splines.evaluate import derivatives
+    from .splines.host import derivatives_host, evaluate_host
 
     (u0, u1), (v0, v1) = surface.domain
     uu = np.linspace(u0, u1, n_u, endpoint=False)
     vt = np.linspace(v0, v1, 241)
     U, V = np.meshgrid(uu, vt, indexing="ij")
-    table = np.asarray(surface(U, V))  # (n_u, 241, 3)
+    table = evaluate_host(surface, U, V)  # (n_u, 241, 3)
     c = np.asarray(centres, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64)
     # signed plane distance of every table point, per plane: (S, n_u, 241)
@@ -591,14 +593,14 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     v = vt[j] + (vt[j + 1] - vt[j]) * np.clip(fa / denom, 0, 1)
     Ug = np.broadcast_to(uu[None, :], v.shape)
     for _ in range(iterations):
-        d = np.asarray(derivatives(surface, Ug, np.clip(v, v0, v1), order=1))
+        d = derivatives_host(surface, Ug, np.clip(v, v0, v1), order=1)
         S, Sv = d[..., 0, 0, :], d[..., 0, 1, :]
         g = np.einsum("suk,sk->su", S - c[:, None, :], n)
         gp = np.einsum("suk,sk->su", Sv, n)
         step = np.where(np.abs(gp) > 1e-12, g / np.where(gp == 0, 1, gp), 0.0)
         v = v - step
     inside = (v >= v0 - 1e-9) & (v <= v1 + 1e-9)
-    pts = np.asarray(surface(Ug, np.clip(v, v0, v1)))
+    pts = evaluate_host(surface, Ug, np.clip(v, v0, v1))
     resid = np.abs(np.einsum("suk,sk->su", pts - c[:, None, :], n))
     good = ok & inside & (resid < 1e-6)
     if max_distance is not None:
@@ -687,7 +689,7 @@ def _distance_stats(d) -> dict:
             "max": float(d.max()), "n": int(d.size)}
 
 
-def _quality(samples, curves, valid, centerline, sections, vertices, faces, volume, axial, track) -> dict:
+def _quality(samples, curves, valid, centerline, sections, vertices, faces, axial, mask_ax) -> dict:
     """The report's quality figures (see :func:`reconstruct`)."""
     import numpy as np
     from scipy import ndimage
@@ -702,11 +704,11 @@ def _quality(samples, curves, valid, centerline, sections, vertices, faces, volu
     # of the finest voxel spacing.
     frames = np.asarray(sections.frames)
     inv = np.linalg.inv(axial.affine)
-    mask_ax = _mask_on_axial(track.mask, volume, axial)
+    mask_f = mask_ax.astype(np.float32)  # once: the volume has ~10^7 voxels
 
     def in_mask(p):
         idx = p @ inv[:3, :3].T + inv[:3, 3]
-        return ndimage.map_coordinates(mask_ax.astype(np.float32), idx.T, order=0, mode="constant") > 0.5
+        return ndimage.map_coordinates(mask_f, idx.T, order=0, mode="constant") > 0.5
 
     counts = []
     for i in range(len(sections)):

@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 from scipy import interpolate as _si
+from scipy.spatial import cKDTree
 
 from ..errors import FittingError, GeometryError
 from .frames import double_reflection_frames
@@ -203,11 +204,8 @@ class Centerline:
         n = max(64, int(self.length_mm / 0.5))
         ug = np.linspace(lo, hi, n)
         cg = self._bspline(ug)
-        u = np.empty(x.shape[0])
-        for start in range(0, x.shape[0], 2048):
-            chunk = x[start:start + 2048]
-            d2 = np.sum((chunk[:, None, :] - cg[None, :, :]) ** 2, axis=-1)
-            u[start:start + 2048] = ug[np.argmin(d2, axis=1)]
+        # Nearest table point by k-d tree (the same argmin as a dense search, O(K log n)).
+        u = ug[cKDTree(cg).query(x)[1]]
         for _ in range(8):
             c = self._bspline(u) - x
             d1 = self._bspline(u, nu=1)
