@@ -32,6 +32,7 @@ import numpy as np
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.knots import uniform_periodic_knot_vector
+from ._bucket import bucket_size, pad_batch, take_batch
 from ._common import (
     CurveFit,
     as_points,
@@ -181,9 +182,14 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
     if knot_placement not in KNOT_PLACEMENTS:
         raise FittingError(f"knot_placement must be one of {KNOT_PLACEMENTS}, got {knot_placement!r}")
     flat, batch = _prepare_closed(points, p, repeated_first, "interpolate_closed", p + 1)
-    fit = _interp_batch(flat, p, parametrization_index(parametrization),
-                        jnp.asarray(KNOT_PLACEMENTS.index(knot_placement), dtype=jnp.int32),
+    placement = np.asarray(KNOT_PLACEMENTS.index(knot_placement), dtype=np.int32)
+    b = flat.shape[0]
+    if is_concrete(flat):  # bucketed batch size: see aortaiga.fitting._bucket
+        flat = jnp.asarray(pad_batch(flat, bucket_size(b, minimum=1)))
+    fit = _interp_batch(flat, p, parametrization_index(parametrization), placement,
                         solver, linear_solver)
+    if fit.control_points.shape[0] != b:
+        fit = take_batch(fit, b)
     return raise_if_failed(unflatten_batch(fit, batch), "interpolate_closed")
 
 
@@ -313,12 +319,12 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
         batch = (flat.shape[0],)
         if weights is not None:
             raise FittingError(f"{what}: weights are not supported with ragged sections")
-        w = mask.astype(jnp.float64)
-        counts = np.asarray(jnp.sum(mask, axis=1))
+        w = np.asarray(mask, dtype=np.float64)
+        counts = np.sum(np.asarray(mask), axis=1)
     else:
         flat, batch = _prepare_closed(points, p, repeated_first, what, p + 1)
-        mask = jnp.ones(flat.shape[:2], dtype=bool)
-        w = prepare_weights(weights, flat, batch, what)
+        mask = np.ones(flat.shape[:2], dtype=bool)
+        w = np.ones(flat.shape[:2]) if weights is None else prepare_weights(weights, flat, batch, what)
         counts = np.full(flat.shape[0], flat.shape[1])
     lam = prepare_smoothing(smoothing, what)
     if lam is None and np.any(counts < n):
@@ -326,6 +332,12 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             f"{what}: {int(counts.min())} points cannot determine {n} control points; use "
             "n_control <= number of points, or add smoothing"
         )
+    b = flat.shape[0]
+    if is_concrete(flat) and is_concrete(w):  # bucketed batch size: see aortaiga.fitting._bucket
+        size = bucket_size(b, minimum=1)
+        flat, w, mask = (jnp.asarray(pad_batch(x, size)) for x in (flat, w, mask))
     fit = _approx_batch(flat, w, mask, lam, n, p, parametrization_index(parametrization), solver,
                         linear_solver, int(n_project))
+    if fit.control_points.shape[0] != b:
+        fit = take_batch(fit, b)
     return raise_if_failed(unflatten_batch(fit, batch), what)

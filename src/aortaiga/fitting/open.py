@@ -16,8 +16,10 @@ import numpy as np
 
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
+from ._bucket import bucket_size, pad_batch
 from ._common import (
     CurveFit,
+    _chords,
     as_points,
     full_rank,
     check_degree,
@@ -45,37 +47,58 @@ __all__ = [
 ]
 
 
-def averaging_knots(params: jax.Array, degree: int) -> jax.Array:
+def averaging_knots(params: jax.Array, degree: int, count=None) -> jax.Array:
     """Clamped knots for interpolation at ``params`` (The NURBS Book eq. 9.8).
 
     ``params``: ``(..., m)`` increasing from 0 to 1 -> knots ``(..., m + p + 1)`` with interior
     knots ``u_{j+p} = (1/p) sum_{i=j}^{j+p-1} t_i``, ``j = 1 .. m - p - 1``.
+
+    ``count`` (optional, may be traced): only the first ``count`` parameters are data, the
+    rest padding (``= 1``); the knots are then those of the ``count`` data followed by
+    ``m - count`` extra knots at 1, so the padded basis functions vanish on ``[0, 1]``.
     """
     p = int(degree)
     m = params.shape[-1]
     j = np.arange(1, m - p)
     idx = j[:, None] + np.arange(p)[None, :]
     inner = jnp.mean(params[..., idx], axis=-1)
+    if count is not None:
+        inner = jnp.where(j <= count - p - 1, inner, 1.0)
     lead = params.shape[:-1]
     zeros = jnp.zeros(lead + (p + 1,), params.dtype)
     return jnp.concatenate([zeros, inner, zeros + 1.0], axis=-1)
 
 
-def approximation_knots(params: jax.Array, n_control: int, degree: int) -> jax.Array:
+def approximation_knots(params: jax.Array, n_control: int, degree: int, count=None,
+                        n_valid=None) -> jax.Array:
     """Clamped knots for least squares with ``n_control`` control points (The NURBS Book eqs.
     9.68-9.69): with ``d = m / (n - p)``, ``u_{p+j} = (1 - a) t_{i-1} + a t_i``,
     ``i = floor(j d)``, ``a = j d - i``, ``j = 1 .. n - p - 1``; every knot span then contains
     at least one parameter (Schoenberg-Whitney), so the normal equations are positive definite.
 
     ``params``: ``(..., m)`` on ``[0, 1]`` -> knots ``(..., n + p + 1)``.
+
+    ``count``, ``n_valid`` (optional, may be traced, for padded shapes): only the first
+    ``count`` parameters are data and only the first ``n_valid <= n`` functions are wanted;
+    the knots are those of that fit followed by ``n - n_valid`` extra knots at 1.
     """
     p, n = int(degree), int(n_control)
     m = params.shape[-1]
-    d = m / (n - p)
     j = np.arange(1, n - p)
-    i = np.floor(j * d).astype(int)
-    a = j * d - i
-    inner = (1.0 - a) * params[..., i - 1] + a * params[..., i]
+    if count is None and n_valid is None:
+        d = m / (n - p)
+        i = np.floor(j * d).astype(int)
+        a = j * d - i
+        inner = (1.0 - a) * params[..., i - 1] + a * params[..., i]
+    else:
+        mm = m if count is None else count
+        nn = n if n_valid is None else n_valid
+        d = jnp.asarray(mm, jnp.float64) / (jnp.asarray(nn, jnp.float64) - p)  # not int32 / int32
+        i = jnp.floor(j * d).astype(jnp.int32)
+        a = j * d - i
+        i = jnp.clip(i, 1, m - 1)
+        inner = (1.0 - a) * jnp.take(params, i - 1, axis=-1) + a * jnp.take(params, i, axis=-1)
+        inner = jnp.where(j <= nn - p - 1, inner, 1.0)
     zeros = jnp.zeros(params.shape[:-1] + (p + 1,), params.dtype)
     return jnp.concatenate([zeros, inner, zeros + 1.0], axis=-1)
 
@@ -103,25 +126,68 @@ def _prepare_open(points, parameters, what, min_points):
     return flat, prm, batch
 
 
-def _params(D, prm, parametrization):
-    return open_parameters(D, parametrization) if prm is None else prm
+def _params(D, prm, parametrization, count=None):
+    """Given parameters, or those of the first ``count`` points (the rest padding, ``t = 1``)."""
+    if prm is not None:
+        return prm
+    if count is None:
+        return open_parameters(D, parametrization)
+    valid = jnp.arange(D.shape[0]) < count
+    d = _chords(D, parametrization, closed=False, mask=valid)
+    cum = jnp.concatenate([jnp.zeros((1,), d.dtype), jnp.cumsum(d)])
+    return cum / cum[-1]
 
 
-def _interp_one(D, prm, p, parametrization, solver, linear_solver):
-    t = _params(D, prm, parametrization)
-    U = averaging_knots(t, p)
-    A = design_matrix(U, p, t)  # (m, m), banded
-    P, ok, steps = solve_linear(A, D, solver, linear_solver)
-    resid = norm_safe(A @ P - D)
-    rmax, rms = masked_residual_stats(resid, None)
+def _interp_one(D, prm, count, p, parametrization, solver, linear_solver):
+    # ``count``: the first ``count`` of the ``M`` points are data, the rest padding (bucketed
+    # shapes, aortaiga.fitting._bucket). The padded unknowns get identity rows (value 0) and
+    # their basis functions vanish on [0, 1], so the data's solution is exactly the unpadded one.
+    M = D.shape[0]
+    valid = jnp.arange(M) < (M if count is None else count)
+    t = _params(D, prm, parametrization, count)
+    U = averaging_knots(t, p, count)
+    A = design_matrix(U, p, t)  # (M, M), banded
+    A = jnp.where(valid[:, None], A, jnp.eye(M, dtype=A.dtype))
+    rhs = jnp.where(valid[:, None], D, 0.0)
+    P, ok, steps = solve_linear(A, rhs, solver, linear_solver)
+    resid = norm_safe(A @ P - rhs)
+    rmax, rms = masked_residual_stats(resid, valid.astype(D.dtype))
     return CurveFit(P, U, t, rmax, rms, rmax, rms, ok, steps, p, False)
 
 
 @eqx.filter_jit
-def _interp_batch(D, prm, p, parametrization, solver, linear_solver):
+def _interp_batch(D, prm, count, p, parametrization, solver, linear_solver):
     if prm is None:
-        return jax.vmap(lambda d: _interp_one(d, None, p, parametrization, solver, linear_solver))(D)
-    return jax.vmap(lambda d, t: _interp_one(d, t, p, parametrization, solver, linear_solver))(D, prm)
+        return jax.vmap(lambda d: _interp_one(d, None, count, p, parametrization, solver,
+                                              linear_solver))(D)
+    return jax.vmap(lambda d, t: _interp_one(d, t, count, p, parametrization, solver,
+                                             linear_solver))(D, prm)
+
+
+def _pad_points(flat, prm, w, size: int):
+    """Concrete ``(b, m, dim)`` points (and ``(b, m)`` parameters / weights) padded on the host
+    to ``size`` points: copies of the last point, parameter 1, weight 0."""
+    m = flat.shape[1]
+    D = np.asarray(flat)
+    D = np.concatenate([D, np.broadcast_to(D[:, -1:], (D.shape[0], size - m, D.shape[2]))], axis=1)
+    if prm is not None:
+        prm = np.concatenate([np.asarray(prm), np.ones((D.shape[0], size - m))], axis=1)
+    if w is not None:
+        w = np.concatenate([np.asarray(w), np.zeros((D.shape[0], size - m))], axis=1)
+    return D, prm, w
+
+
+def _unpad(fit: CurveFit, b: int, m: int, n: int, p: int) -> CurveFit:
+    """The first ``b`` members, ``m`` points and ``n`` control points of a padded fit (on the
+    host: an eager slice of a device array would compile once per shape)."""
+    h = lambda x: np.asarray(x)  # noqa: E731
+    return CurveFit(
+        jnp.asarray(h(fit.control_points)[:b, :n]), jnp.asarray(h(fit.knots)[:b, : n + p + 1]),
+        jnp.asarray(h(fit.parameters)[:b, :m]),
+        *(jnp.asarray(h(x)[:b]) for x in (fit.residual_max, fit.residual_rms, fit.distance_max,
+                                          fit.distance_rms, fit.success, fit.num_steps)),
+        fit.degree, False,
+    )
 
 
 def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
@@ -144,15 +210,32 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
     p = check_degree(degree)
     check_parametrization(parametrization)
     flat, prm, batch = _prepare_open(points, parameters, "interpolate_open", p + 1)
-    fit = _interp_batch(flat, prm, p, parametrization_index(parametrization), solver,
-                        linear_solver)
+    b, m = flat.shape[:2]
+    if is_concrete(flat) and (prm is None or is_concrete(prm)):
+        # bucketed batch and point counts (aortaiga.fitting._bucket): exact, see _interp_one
+        size = bucket_size(m)
+        D, prm_p, _ = _pad_points(flat, prm, None, size)
+        B = bucket_size(b, minimum=1)
+        D = jnp.asarray(pad_batch(D, B))
+        prm_p = None if prm_p is None else jnp.asarray(pad_batch(prm_p, B))
+        fit = _interp_batch(D, prm_p, np.asarray(m, dtype=np.int32), p,
+                            parametrization_index(parametrization), solver, linear_solver)
+        fit = _unpad(fit, b, m, m, p)
+    else:
+        fit = _interp_batch(flat, prm, None, p, parametrization_index(parametrization), solver,
+                            linear_solver)
     return raise_if_failed(unflatten_batch(fit, batch), "interpolate_open")
 
 
-def _approx_one(D, w, prm, smoothing, n, p, parametrization, fix_ends, solver, linear_solver,
-                n_project):
-    t = _params(D, prm, parametrization)
-    U = approximation_knots(t, n, p)
+def _approx_one(D, w, prm, count, n_valid, smoothing, n, p, parametrization, fix_ends, solver,
+                linear_solver, n_project):
+    # Padded shapes (aortaiga.fitting._bucket): the first ``count`` points are data (the rest
+    # have weight 0) and the first ``n_valid`` of the ``n`` unknowns are wanted; the others'
+    # basis functions vanish on [0, 1] and identity rows fix them at 0, so the data's solution
+    # is exactly the unpadded one. ``count``/``n_valid`` None: no padding.
+    t = _params(D, prm, parametrization, count)
+    padded = count is not None or n_valid is not None
+    U = approximation_knots(t, n, p, count, n_valid) if padded else approximation_knots(t, n, p)
     A = design_matrix(U, p, t)  # (m, n)
     sw = jnp.sqrt(w / jnp.sum(w))[:, None]
     rows, rhs = [sw * A], [sw * D]
@@ -163,12 +246,27 @@ def _approx_one(D, w, prm, smoothing, n, p, parametrization, fix_ends, solver, l
         rhs.append(jnp.zeros((q.shape[0], D.shape[-1]), D.dtype))
     M = jnp.concatenate(rows, axis=0)
     R = jnp.concatenate(rhs, axis=0)
-    if fix_ends:
+    if not padded and fix_ends:
         # P_0 = D_0 and P_{n-1} = D_{m-1} (The NURBS Book A9.7); solve for the interior ones.
         R = R - M[:, :1] * D[:1] - M[:, -1:] * D[-1:]
         X, ok, steps = solve_linear(M[:, 1:-1], R, solver, linear_solver)
         P = jnp.concatenate([D[:1], X, D[-1:]], axis=0)
+    elif not padded:
+        P, ok, steps = solve_linear(M, R, solver, linear_solver)
     else:
+        k = jnp.arange(n)
+        last = n - 1 if n_valid is None else n_valid - 1
+        fixed = k > last
+        value = jnp.zeros((n, D.shape[-1]), D.dtype)
+        if fix_ends:  # the same A9.7 ends, as fixed unknowns
+            d_last = D[-1] if count is None else jnp.take(D, count - 1, axis=0)
+            fixed = fixed | (k == 0) | (k == last)
+            value = jnp.where((k == 0)[:, None], D[0], jnp.where((k == last)[:, None], d_last, value))
+        R = R - M @ (value * fixed[:, None])
+        M = jnp.where(fixed[None, :], 0.0, M)
+        eye = jnp.where(fixed[:, None] & (k[:, None] == k[None, :]), 1.0, 0.0)
+        M = jnp.concatenate([M, eye], axis=0)
+        R = jnp.concatenate([R, value * fixed[:, None]], axis=0)
         P, ok, steps = solve_linear(M, R, solver, linear_solver)
     if smoothing is None:
         ok = ok & full_rank(M)
@@ -181,9 +279,10 @@ def _approx_one(D, w, prm, smoothing, n, p, parametrization, fix_ends, solver, l
 
 
 @eqx.filter_jit
-def _approx_batch(D, w, prm, smoothing, n, p, parametrization, fix_ends, solver, linear_solver,
-                  n_project):
-    args = (smoothing, n, p, parametrization, fix_ends, solver, linear_solver, n_project)
+def _approx_batch(D, w, prm, count, n_valid, smoothing, n, p, parametrization, fix_ends, solver,
+                  linear_solver, n_project):
+    args = (count, n_valid, smoothing, n, p, parametrization, fix_ends, solver, linear_solver,
+            n_project)
     if prm is None:
         return jax.vmap(lambda d, ww: _approx_one(d, ww, None, *args))(D, w)
     return jax.vmap(lambda d, ww, t: _approx_one(d, ww, t, *args))(D, w, prm)
@@ -231,9 +330,25 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
             f"{what}: {flat.shape[1]} points cannot determine {n} control points; use "
             "n_control <= number of points (or interpolate_open)"
         )
-    w = prepare_weights(weights, flat, batch, what)
+    w = np.ones(flat.shape[:2]) if weights is None else prepare_weights(weights, flat, batch, what)
     lam = prepare_smoothing(smoothing, what)
-    fit = _approx_batch(flat, w, prm, lam, n, p, parametrization_index(parametrization),
-                        bool(fix_ends), solver,
-                        linear_solver, int(n_project))
+    b, m = flat.shape[:2]
+    if is_concrete(flat) and is_concrete(w) and (prm is None or is_concrete(prm)):
+        # Bucketed batch, point and control-point counts (aortaiga.fitting._bucket), exact (see
+        # _approx_one). The foot-point projection's step bound depends on the knot count, so
+        # with n_project > 0 the control-point count is kept exact.
+        N = bucket_size(n) if int(n_project) == 0 else n
+        D, prm_p, w_p = _pad_points(flat, prm, w, bucket_size(m))
+        B = bucket_size(b, minimum=1)
+        D, w_p = jnp.asarray(pad_batch(D, B)), jnp.asarray(pad_batch(w_p, B))
+        prm_p = None if prm_p is None else jnp.asarray(pad_batch(prm_p, B))
+        fit = _approx_batch(D, w_p, prm_p, np.asarray(m, dtype=np.int32),
+                            np.asarray(n, dtype=np.int32), lam, N, p,
+                            parametrization_index(parametrization), bool(fix_ends), solver,
+                            linear_solver, int(n_project))
+        fit = _unpad(fit, b, m, n, p)
+    else:
+        fit = _approx_batch(flat, w, prm, None, None, lam, n, p,
+                            parametrization_index(parametrization), bool(fix_ends), solver,
+                            linear_solver, int(n_project))
     return raise_if_failed(unflatten_batch(fit, batch), what)

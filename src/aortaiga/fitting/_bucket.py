@@ -1,0 +1,46 @@
+"""Shape buckets: pad run-dependent sizes so one compiled fit serves many inputs.
+
+JAX compiles a jitted fit once per array shape (0.5-3 s each on a CPU). The persistent
+compilation cache (:func:`aortaiga.enable_compilation_cache`) only helps when the next input
+has a shape that was compiled before, and in a reconstruction the batch size (number of
+sections) and the number of points along the vessel change with every scan. Eager (concrete)
+calls therefore pad these sizes up to the next bucket, ``8 * {1, 1.5, 2, 3, 4, 6, 8, ...}``
+(at most 50% padding), and mask the padding out exactly: padded batch members are copies of
+the last one and are dropped, padded points carry weight 0 and padded unknowns are fixed by
+identity rows (see :mod:`aortaiga.fitting.open`). Traced calls (under ``jax.jit``/``grad``)
+keep their exact shapes: there the caller's compilation is the one that matters.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["bucket_size", "pad_batch", "take_batch"]
+
+
+def bucket_size(n: int, minimum: int = 8) -> int:
+    """The smallest bucket ``>= n``: ``minimum`` (even) times 1, 1.5, 2, 3, 4, 6, 8, 12, ..."""
+    n, size = int(n), int(minimum)
+    while size < n:
+        if size * 3 // 2 >= n:
+            return size * 3 // 2
+        size *= 2
+    return size
+
+
+def pad_batch(x, size: int) -> np.ndarray:
+    """Concrete ``x`` ``(b, ...)`` padded on the host to ``(size, ...)`` with copies of its
+    last member."""
+    x = np.asarray(x)
+    if size == x.shape[0]:
+        return x
+    reps = np.broadcast_to(x[-1:], (size - x.shape[0],) + x.shape[1:])
+    return np.concatenate([x, reps], axis=0)
+
+
+def take_batch(tree, b: int):
+    """The first ``b`` members of every array leaf, sliced on the host (an eager slice of a
+    device array would itself compile once per shape)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[:b]), tree)
