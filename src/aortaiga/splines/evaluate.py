@@ -118,9 +118,7 @@ class PiecewisePolynomial(eqx.Module):
         # The barrier materializes (span, t) once: otherwise XLA re-runs the span lookup for
         # every output coordinate it fuses the gather into.
         s, t = jax.lax.optimization_barrier(self.basis._locate(u))
-        p = self.degree
-        rows = self.coeffs[s].reshape(u.shape[0], p + 1, -1)
-        return horner(rows, t, nd)  # (M, nd + 1, F)
+        return _span_polynomials(self.coeffs, s, t, self.degree, nd)  # (M, nd + 1, F)
 
     def __call__(self, u) -> jax.Array:
         """Points, shape ``u.shape + (dim,)``."""
@@ -132,6 +130,117 @@ class PiecewisePolynomial(eqx.Module):
         nd = _check_order(order)
         u = _as_params(u)
         return _pp_derivatives(self, u.reshape(-1), nd).reshape(u.shape + (nd + 1, self.dim))
+
+
+# --- the span polynomials and their derivative rule ----------------------------------------
+# Why a custom JVP: the points are linear in the coefficient table, ``y_m = sum_k
+# coeffs[s_m, k] t_m^k``, and plain autodiff transposes that gather into one XLA scatter-add
+# of an (M, (p + 1) F) array of update rows ``t_m^k ybar_m``. On XLA:CPU that array is either
+# materialized (10^6 x 12 doubles, ~40 ms of stores on the development box) or fused into the
+# scatter loop, which then evaluates it element by element (~50 ms more); either way the
+# gradient cost 5-9x the evaluation. The rule below gives JAX the same linear tangent map
+# written as a loop over chunks of ``_CHUNK`` parameters; JAX transposes that loop into one
+# that forms the update rows of a chunk in cache and scatter-adds them at once (~1 ms per
+# 10^5 rows). Because it is a JVP (not a VJP), jax.jvp/jacfwd keep working, and
+# jax.grad/jacrev/linear_transpose get the transposed loop; every rule is differentiable
+# again (Hessians with respect to the parameters). Measured in docs/performance.md
+# ("Spline evaluation").
+_CHUNK = 1024  # target parameters per chunk: update rows of a chunk (<= 128 KiB) stay in L2
+_GATHER_ROWS = jax.lax.GatherDimensionNumbers(
+    offset_dims=(1,), collapsed_slice_dims=(0,), start_index_map=(0,))
+
+
+def _chunking(m: int) -> tuple[int, int]:
+    """``(chunk, n_chunks)`` for ``m`` parameters (static); ``chunk * n_chunks <= m``.
+
+    A divisor of ``m`` near ``_CHUNK`` if there is one (the chunked arrays are then reshapes,
+    not copies); otherwise ``_CHUNK`` with an unchunked tail of ``m mod _CHUNK`` rows.
+    """
+    if m < 4 * _CHUNK:
+        return m, 0  # small problems: the direct scatter is cheap (and one fewer loop)
+    for d in range(0, _CHUNK // 2):
+        for c in (_CHUNK - d, _CHUNK + d):
+            if m % c == 0:
+                return c, m // c
+    return _CHUNK, m // _CHUNK
+
+
+def _power_weights(t: jax.Array, p: int, nd: int) -> jax.Array:
+    """``W[m, d, k] = k! / (k - d)! t_m^(k - d)`` (0 for ``k < d``): shape ``(M, nd + 1, p + 1)``,
+    so that ``d^d/dt^d sum_k c_k t^k = sum_k W[., d, k] c_k``. ``t`` has shape ``(M, 1)``."""
+    pows = [jnp.ones_like(t)]
+    for _ in range(p):
+        pows.append(pows[-1] * t)
+    zero = jnp.zeros_like(t)
+    rows = []
+    for d in range(nd + 1):
+        cols = [zero if k < d else float(math.perm(k, d)) * pows[k - d] for k in range(p + 1)]
+        rows.append(jnp.concatenate(cols, axis=1))
+    return jnp.stack(rows, axis=1)
+
+
+@functools.partial(jax.checkpoint, static_argnums=(3, 4))
+def _chunk_tangent(dcoeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
+    """The tangent map on one chunk: ``(C, (nd + 1) F)`` from a coefficient tangent.
+
+    ``s``, ``t`` of shape ``(C, 1)``. Written as broadcast products and a sum (no slices of the
+    gathered rows) so that its transpose is one fused ``W^T ybar`` product per chunk followed
+    by the scatter-add; ``jax.checkpoint`` recomputes ``W`` from ``t`` in the transposed loop
+    instead of storing it (it would be an (M, nd + 1, p + 1) array)."""
+    c = s.shape[0]
+    rows = jax.lax.gather(dcoeffs, s, _GATHER_ROWS, (1, dcoeffs.shape[1]),
+                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    rows = rows.reshape(c, 1, p + 1, -1)  # (C, 1, p + 1, F)
+    w = _power_weights(t, p, nd)[:, :, :, None]  # (C, nd + 1, p + 1, 1)
+    return jnp.sum(w * rows, axis=2).reshape(c, -1)
+
+
+def _span_tangent(dcoeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
+    """``sum_k W[m, d, k] dcoeffs[s_m, k]``, shape ``(M, nd + 1, F)``, as a loop over chunks."""
+    m = s.shape[0]
+    f = dcoeffs.shape[1] // (p + 1)
+    chunk, n_chunks = _chunking(m)
+    main = chunk * n_chunks
+    parts = []
+    if n_chunks:
+        def body(carry, xs):
+            return carry, _chunk_tangent(dcoeffs, xs[0], xs[1], p, nd)
+
+        xs = (s[:main].reshape(n_chunks, chunk, 1), t[:main].reshape(n_chunks, chunk, 1))
+        _, ys = jax.lax.scan(body, None, xs)
+        parts.append(ys.reshape(main, nd + 1, f))
+    if main < m:
+        parts.append(_chunk_tangent(dcoeffs, s[main:, None], t[main:, None], p, nd)
+                     .reshape(m - main, nd + 1, f))
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _span_polynomials(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
+    """``d^d/dt^d sum_k coeffs[s_m, k] t_m^k`` for ``d = 0 .. nd``: shape ``(M, nd + 1, F)``.
+
+    ``coeffs`` of shape ``(ns, (p + 1) F)`` (row layout ``k F + f``), ``s`` int32 spans and
+    ``t`` local offsets, both ``(M,)``. Horner's rule; see the rule below for derivatives."""
+    return horner(coeffs[s].reshape(s.shape[0], p + 1, -1), t, nd)
+
+
+@functools.partial(_span_polynomials.defjvp, symbolic_zeros=True)
+def _span_polynomials_jvp(p, nd, primals, tangents):
+    coeffs, s, t = primals
+    dcoeffs, _, dt = tangents  # the span index is piecewise constant: no tangent
+    zero = jax.custom_derivatives.SymbolicZero
+    tangent = None
+    if type(dt) is zero:
+        out = _span_polynomials(coeffs, s, t, p, nd)
+    else:  # d/dt of the d-th derivative is the (d + 1)-th
+        full = horner(coeffs[s].reshape(s.shape[0], p + 1, -1), t, nd + 1)
+        out, tangent = full[:, : nd + 1], full[:, 1:] * dt[:, None, None]
+    if type(dcoeffs) is not zero:
+        dc = _span_tangent(dcoeffs, s, t, p, nd)
+        tangent = dc if tangent is None else tangent + dc
+    if tangent is None:
+        tangent = jnp.zeros_like(out)
+    return out, tangent
 
 
 # One compiled function per (structure, parameter shape) instead of an XLA compilation per
