@@ -409,8 +409,9 @@ def reconstruct(
 
     # Track on the series as given: the tracker reformats to axial itself and returns the mask
     # on the series' own grid, which is what segmentation.nii.gz must overlay.
-    track = track_aorta(volume, seed_lps=seed, first_slice=first_slice, last_slice=last_slice, progress=on_plane)
-    mask_ax = _mask_on_axial(track.mask, volume, axial)
+    track = track_aorta(volume, seed_lps=seed, first_slice=first_slice, last_slice=last_slice,
+                        progress=on_plane, axial=axial)
+    mask_ax = track.mask_axial
     done("tracking")
     say(f"tracked {len(track.records)} planes, arch slice {track.arch_slice}")
 
@@ -741,21 +742,6 @@ def _quality(samples, curves, valid, centerline, sections, vertices, faces, axia
             }
     q["diameters"] = diam
     return q
-
-
-def _mask_on_axial(mask, volume, axial):
-    """A mask on the grid of ``volume`` carried onto the axial stack ``axial`` (an exact
-    transpose/flip for axis-aligned series, nearest-neighbour resampling for oblique ones)."""
-    import numpy as np
-
-    from .imaging.reformat import to_axial
-
-    m = to_axial(volume.with_array(np.asarray(mask, dtype=np.float32)), order=0)
-    if m.shape != axial.shape:
-        from .errors import PipelineError
-
-        raise PipelineError("internal: the mask's axial reformat does not match the image's")
-    return np.asarray(m.array) > 0.5
 
 
 def _truth_metrics(truth, samples, curves, valid, centerline, sections) -> dict:

@@ -107,6 +107,7 @@ class TrackingResult:
         volume: the axial volume the tracking ran on.
         stop_reasons: ``(proximal, distal)``: why each end stopped (``"field end"``,
             ``"chamber"``, ``"lost"``, ``"split"``, ``"size jump"``, ``"steps"``).
+        mask_axial: the same mask on the grid of ``volume`` (the axial stack).
     """
 
     mask: np.ndarray
@@ -119,6 +120,7 @@ class TrackingResult:
     lumen_level: float
     volume: Volume
     stop_reasons: tuple
+    mask_axial: Optional[np.ndarray] = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -785,6 +787,7 @@ def track_aorta(
     progress: Callable[[int, np.ndarray], None] | None = None,
     max_radius_mm: float = 25.0,
     smoothing_mm: float | None = None,
+    axial: Volume | None = None,
 ) -> TrackingResult:
     """Track the aorta from one seed in the descending aorta (see module docstring).
 
@@ -801,6 +804,8 @@ def track_aorta(
         smoothing_mm: Gaussian smoothing (mm) of each resampled plane (and of the tube's box
             for the mask); default half the smallest voxel spacing (partial-volume weighting
             and the watershed do the rest against noise).
+        axial: optional ``to_axial(volume)`` the caller already has (saves reformatting the
+            volume a second time); it must be the axial stack of ``volume``.
 
     Returns:
         :class:`TrackingResult`.
@@ -829,7 +834,13 @@ def track_aorta(
             f"the seed {np.round(seed, 1).tolist()} (LPS mm) lies outside the volume; give a point inside "
             "the descending aorta"
         )
-    ax = _axial(volume)
+    if axial is None:
+        ax = _axial(volume)
+    elif not isinstance(axial, Volume) or not _is_axial(axial) or \
+            not np.allclose(np.sort(axial.shape), np.sort(volume.shape)):
+        raise InputError("track_aorta: axial= must be the axial stack of the volume (to_axial(volume))")
+    else:
+        ax = axial
     arr = np.asarray(ax.array, dtype=np.float32)
     sp = ax.spacing
     if smoothing_mm is None:
@@ -924,6 +935,7 @@ def track_aorta(
         lumen_level=float(np.median(levels)),
         volume=ax,
         stop_reasons=(up_reason, down_reason),
+        mask_axial=mask_ax,
     )
 
 
