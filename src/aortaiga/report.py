@@ -38,7 +38,9 @@ def _pyplot():
 
 def _save(fig, path: Path) -> Path:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    # No bbox_inches="tight": every figure is laid out by tight_layout already, and a tight
+    # bounding box renders the whole figure a second time.
+    fig.savefig(buf, format="png", dpi=110)
     _pyplot().close(fig)
     return atomic_write_bytes(path, buf.getvalue())
 
