@@ -2,9 +2,13 @@
 
 Case (issue 2): a cubic 3-D B-spline curve with 50 control points on a non-uniform open knot
 vector, evaluated at 10^6 random parameters; the 10^6 x 50 basis in sparse form; the gradient
-of a scalar loss with respect to the control points. Compile time (first call of a new jitted
-function, including tracing) is reported separately from the steady state (best of ``--repeat``
-calls, scipy and aortaiga timed alternately so that machine load hits both alike).
+of a scalar loss ``sum(C(u) * g)`` with respect to the control points (and, for a rational
+curve, the weights), as a ratio to the evaluation timed in the same run. Compile time (first
+call of a new jitted function, including tracing) is reported separately from the steady
+state (best of ``--repeat`` calls, all callables timed alternately so that machine load hits
+them alike). Extra rows: the gradient by plain autodiff of the coefficient gather (what the
+fast path did before its custom JVP rule) and evaluation/gradient at the same parameters
+sorted (every chunk then hits one or two spans).
 
 Run:  python benchmarks/bench_splines_eval.py [--n-params 1000000] [--repeat 9]
 Prints a table; writes nothing.
@@ -13,6 +17,7 @@ Prints a table; writes nothing.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import jax
@@ -27,6 +32,7 @@ from aortaiga.splines import (
     curve_evaluator,
     design_matrix_sparse,
     evaluate,
+    horner,
     open_knot_vector,
     piecewise_polynomial,
 )
@@ -110,8 +116,36 @@ def main() -> None:
 
     grad_jit = jax.jit(jax.grad(loss))
     comp["grad_fast"] = first_call(grad_jit, jnp.asarray(P), u, g)
-    gref = BSpline.design_matrix(u_np, U, p).T @ np.asarray(g)
-    err_g = float(np.max(np.abs(np.asarray(grad_jit(jnp.asarray(P), u, g)) - gref)))
+    B = BSpline.design_matrix(u_np, U, p)
+    gref = B.T @ np.asarray(g)
+    err_g = float(np.max(np.abs(np.asarray(grad_jit(jnp.asarray(P), u, g)) - gref)) / np.abs(gref).max())
+
+    def loss_plain(Pc, x, gg):  # plain autodiff of gather + Horner: one fused 10^6-row scatter
+        pp = piecewise_polynomial(pb, Pc)
+        s, t = jax.lax.optimization_barrier(pb._locate(x))
+        rows = pp.coeffs[s].reshape(x.shape[0], p + 1, -1)
+        return jnp.sum(horner(rows, t)[:, 0] * gg)
+
+    grad_plain = jax.jit(jax.grad(loss_plain))
+    comp["grad_plain"] = first_call(grad_plain, jnp.asarray(P), u, g)
+
+    # rational curve: gradient with respect to control points and weights
+    w = jnp.asarray(rng.uniform(0.5, 2.0, n))
+    ev_rat = jax.jit(lambda Pc, wc, x: piecewise_polynomial(pb, Pc, wc)(x))
+    comp["eval_rat"] = first_call(ev_rat, jnp.asarray(P), w, u)
+    grad_rat = jax.jit(jax.grad(lambda Pc, wc, x, gg: jnp.sum(ev_rat(Pc, wc, x) * gg), argnums=(0, 1)))
+    comp["grad_rat"] = first_call(grad_rat, jnp.asarray(P), w, u, g)
+    Wm = B @ np.asarray(w)
+    Rm = B.multiply(np.asarray(w)[None, :]).multiply(1.0 / Wm[:, None]).tocsr()
+    err_gr = float(np.max(np.abs(np.asarray(grad_rat(jnp.asarray(P), w, u, g)[0]) - Rm.T @ np.asarray(g)))
+                   / np.abs(Rm.T @ np.asarray(g)).max())
+
+    # the same parameters, sorted
+    u_sorted = jnp.sort(u)
+    ev_sorted = jax.jit(lambda Pc, x: piecewise_polynomial(pb, Pc)(x))
+    comp["eval_sorted"] = first_call(ev_sorted, jnp.asarray(P), u_sorted)
+    grad_sorted = jax.jit(jax.grad(loss))
+    comp["grad_sorted"] = first_call(grad_sorted, jnp.asarray(P), u_sorted, g)
 
     fns = {
         "scipy_call": (ref, (u_np,)),
@@ -121,6 +155,11 @@ def main() -> None:
         "basis_fast": (sp_fast, (pb, u)),
         "basis_a22": (sp_a22, (jnp.asarray(U), u)),
         "grad_fast": (grad_jit, (jnp.asarray(P), u, g)),
+        "grad_plain": (grad_plain, (jnp.asarray(P), u, g)),
+        "eval_rat": (ev_rat, (jnp.asarray(P), w, u)),
+        "grad_rat": (grad_rat, (jnp.asarray(P), w, u, g)),
+        "eval_sorted": (ev_sorted, (jnp.asarray(P), u_sorted)),
+        "grad_sorted": (grad_sorted, (jnp.asarray(P), u_sorted, g)),
     }
     try:
         import splinepy
@@ -140,8 +179,10 @@ def main() -> None:
         ratio = best[key] / best[ref_key]
         print(f"{name:<44s} {cs} {best[key] * 1e3:10.1f} {ratio:8.2f}  {note}")
 
+    load = os.getloadavg()
     print(f"cubic 3-D curve, {n} control points (non-uniform knots), {m:,} parameters; "
-          f"jax {jax.__version__}, {jax.devices()[0].platform}, best of {args.repeat}")
+          f"jax {jax.__version__}, {jax.devices()[0].platform}, best of {args.repeat}; "
+          f"load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
     print(f"{'':<44s} {'compile':>8s} {'steady':>10s} {'ratio':>8s}")
     print(f"{'':<44s} {'[s]':>8s} {'[ms]':>10s} {'':>8s}")
     line("scipy BSpline.__call__", "scipy_call", "scipy_call", "(reference)")
@@ -160,7 +201,13 @@ def main() -> None:
     if "splinepy_basis" in best:
         line("splinepy basis_and_support", "splinepy_basis", "scipy_design_matrix")
     line("aortaiga grad wrt control points (fast)", "grad_fast", "eval_fast",
-         f"ratio to fast evaluation; max |err| vs B^T g {err_g:.1e}")
+         f"ratio to fast evaluation; max rel. err vs B^T g {err_g:.1e}")
+    line("  same by plain autodiff of the gather", "grad_plain", "eval_fast", "ratio to fast evaluation")
+    line("aortaiga rational curve, evaluation", "eval_rat", "eval_fast", "ratio to fast evaluation")
+    line("aortaiga rational, grad wrt points+weights", "grad_rat", "eval_rat",
+         f"ratio to rational evaluation; max rel. err vs R^T g {err_gr:.1e}")
+    line("aortaiga sorted parameters, evaluation", "eval_sorted", "eval_fast", "ratio to fast evaluation")
+    line("aortaiga sorted parameters, grad", "grad_sorted", "eval_sorted", "ratio to sorted evaluation")
 
 
 if __name__ == "__main__":
