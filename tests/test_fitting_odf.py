@@ -4,7 +4,6 @@ than least squares when the parametrization is poor."""
 from __future__ import annotations
 
 import numpy as np
-import optimistix as optx
 import pytest
 from scipy.spatial import cKDTree
 
@@ -48,12 +47,6 @@ def test_odf_lowers_geometric_residual_and_distance_to_truth():
             t_odf = [_true_max_distance(odf, i) for i in range(6)]
             assert np.all(np.array(t_odf) < np.array(t_lsq))
             assert np.median(np.array(t_lsq) / np.array(t_odf)) > 2.0
-
-
-def test_newton_type_solvers_are_not_implemented():
-    pts = _noisy_ellipses(5, 1)[0]
-    with pytest.raises(NotImplementedError, match="fixed-point"):
-        fit_orthogonal_closed(pts, 12, solver=optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8))
 
 
 def test_odf_bad_input():

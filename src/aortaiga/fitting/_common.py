@@ -287,7 +287,7 @@ def span_quadrature(breakpoints: jax.Array, n_gauss: int) -> tuple[jax.Array, ja
 
 
 def project_points(knots, degree: int, control_points, points, t0, periodic: bool,
-                   n_iter: int = 8, anchor=None, anchor_weight=0.0):
+                   n_iter: int = 8, anchor=None, anchor_weight=0.0, anchor_scale=None):
     """Foot-point projection of points onto a curve: Newton on ``C'(t).(C(t) - D) = 0``.
 
     Args:
@@ -302,6 +302,10 @@ def project_points(knots, degree: int, control_points, points, t0, periodic: boo
         anchor, anchor_weight: optional reference parameters ``(m,)`` and weight ``mu``: then
             ``|C(t) - D|^2 + mu s^2 (t - anchor)^2`` is minimised instead, ``s`` the mean speed
             ``|C'|`` of the curve (so ``mu`` is dimensionless).
+        anchor_scale: optional fixed value of ``s^2`` (mm^2 per parameter unit^2); by default
+            ``s^2`` is the mean ``|C'(t)|^2`` of the current iterate, which makes the anchored
+            objective depend on the curve's speed (a fixed value makes it one fixed function
+            of the curve and the parameters, see :mod:`aortaiga.fitting.odf`).
 
     Returns:
         ``(t, distance)``, shapes ``(m,)``: foot parameters (closed: not wrapped) and
@@ -321,7 +325,7 @@ def project_points(knots, degree: int, control_points, points, t0, periodic: boo
         gn = jnp.sum(c1 * c1, axis=-1)
         h = jnp.maximum(gn + jnp.sum(c2 * r, axis=-1), 0.5 * gn)
         if anchor is not None:
-            mu = anchor_weight * jnp.mean(gn)
+            mu = anchor_weight * (jnp.mean(gn) if anchor_scale is None else anchor_scale)
             g = g + mu * (t - anchor)
             h = h + mu
         t = t + jnp.clip(-g / h, -max_step, max_step)

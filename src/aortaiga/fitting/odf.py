@@ -8,32 +8,67 @@ moves every data parameter ``t_k`` so that ``C(t_k)`` is the foot point of ``D_k
 minimises the sum of squared *geometric* distances (Hoschek 1988 "intrinsic
 parametrization"; Wang, Pottmann & Liu 2006 call this the point-distance-minimisation step).
 
-The structure is exploited, not a dense joint solve over ``(P, t)``: given the parameters the
-control points are the solution of a small linear least-squares problem, and given the control
-points the parameters are independent one-dimensional foot-point problems. The fit is posed as
-one ``optimistix.fixed_point`` problem:
+**The objective.** With the start parameters ``t0_k`` (those of the least-squares start fit),
+normalised weights ``w_k / W`` (``W = sum_k w_k``), the anchor weight ``mu`` and the fixed speed
+scale ``s^2`` (the mean ``|C_0'(t0_k)|^2`` of the start fit ``C_0``, mm^2), every solver
+minimises the *anchored geometric objective*
 
-* **Alternation** (``solver`` an ``optimistix.AbstractFixedPointSolver``, default
-  ``optx.FixedPointIteration``): the fixed point of ``(P, t) -> (P', t')`` where ``t'`` are the
-  foot points of the data on the current curve (a few safeguarded Newton steps per point,
-  independent of each other) and ``P'`` solves one *linear* least-squares problem: the
-  tangent-distance step (Blake & Isard; Wang, Pottmann & Liu 2006) that penalises the normal
-  part of each error fully and the tangential part with a small weight ``alpha``. Plain
-  alternation (``alpha = 1``, point-distance minimisation) converges only linearly - measured:
-  not converged after 1000 iterations on 40 noisy ellipse points - because the parameters and
-  the control points are coupled along the curve; the tangent-distance step removes most of
-  that coupling; with ``anchor_weight = 0`` its fixed points are exactly the stationary points
-  of the geometric objective (at a foot point the error is normal to the curve), with the
-  anchor those of the anchored objective below.
-* **Not implemented**: Newton-type solvers (variable projection, Golub & Pereyra 1973, with
-  ``optx.LevenbergMarquardt`` over the parameters). Tried: differentiating the inner lineax
-  least-squares solve inside the Levenberg-Marquardt Jacobian raised lineax non-finite-input
-  errors on nearly rank-deficient trial steps; such solvers raise ``NotImplementedError``.
+    F(P, t) = sum_k (w_k / W) (|C(t_k; P) - D_k|^2 + mu s^2 (t_k - t0_k)^2) + lambda E(P)
 
-Regularization: every parameter is softly anchored to its start value (``anchor_weight``),
-which removes the near-free sliding of the parameters along the curve (a near-null direction that otherwise stalls
-the iteration and drifts spans away from the data), and the optional bending energy
-(``smoothing``) keeps spans without data well posed. Gradients with respect to the data use
+over the ``n`` distinct control points ``P`` (``n x dim``) and the parameters ``t`` (``m``),
+``E`` the bending energy of :func:`~aortaiga.fitting.closed.closed_lsq_system`. The anchor
+removes the near-free sliding of the parameters along the curve (a near-null direction that
+otherwise stalls every iteration and lets spans drift away from the data); the optional
+bending energy keeps spans without data well posed.
+
+The structure is exploited, not a dense joint solve over ``(P, t)`` (which, measured, did not
+converge and drifted from the true curve): given ``P`` the parameters are independent
+one-dimensional problems, and given ``t`` the control points solve a small linear problem.
+The fit is one optimistix problem whose kind follows the ``solver`` passed:
+
+* **Fixed point** (``optx.AbstractFixedPointSolver``; default ``optx.FixedPointIteration``):
+  alternation ``(P, t) -> (P', t')``. ``t'`` are the anchored foot points on the current curve
+  (a few safeguarded Newton steps per point, warm-started at ``t``); ``P'`` solves one
+  *linear* least-squares problem, the tangent-distance step (Blake & Isard 1998; Wang,
+  Pottmann & Liu 2006) that penalises the normal part of each error fully and the tangential
+  part with a small weight ``alpha``, plus a constant term ``(1 - alpha) T_k (T_k . e_k)``
+  that restores the tangential gradient the anchor leaves at the foot point: the step is then
+  ``P' = P - H_alpha^{-1} grad_P F`` with ``H_alpha = sum_k (w_k / W) A_k^T G_k^2 A_k +
+  lambda H_E`` (``G_k^2 = I - (1 - alpha) T_k T_k^T``), a preconditioned gradient step, so the
+  fixed points are exactly the stationary points of ``F`` for every ``alpha``. Plain
+  alternation (``alpha = 1``) converges only linearly and slowly - measured: not converged after
+  1000 iterations on 40 noisy ellipse points - because parameters and control points are
+  coupled along the curve; small ``alpha`` removes most of that coupling.
+* **Least squares** (``optx.AbstractLeastSquaresSolver``: ``GaussNewton``,
+  ``LevenbergMarquardt``, ``Dogleg``, ...), **minimisation** (``optx.AbstractMinimiser``:
+  ``BFGS``, ``NonlinearCG``, ...) and **root finding** (``optx.AbstractRootFinder``:
+  ``Newton``, ``Chord``): the parameters are eliminated instead. The unknowns are only the
+  control points (``n dim`` of them); ``t*(P)`` is the anchored foot point of each datum, found
+  by ``n_foot`` safeguarded Newton steps from ``t0`` (:func:`~aortaiga.fitting.project_points`),
+  and the reduced objective is ``phi(P) = F(P, t*(P))``. Least-squares solvers get the
+  residual vector ``r(P) = (sqrt(w_k / W) (C(t*_k; P) - D_k), sqrt(mu s^2 w_k / W)
+  (t*_k - t0_k), sqrt(lambda) E-rows . P)`` with ``|r|^2 = phi``; minimisers get ``phi``;
+  root finders solve ``grad phi(P) = 0`` (the first-order optimality condition of the same
+  objective, with the exact reduced Hessian as Jacobian; a root finder can also stop at a
+  saddle, which from the least-squares start has not been observed). The derivative of
+  ``t*`` follows from the implicit function theorem on the 1-D stationarity condition
+  ``g = C'(t) . (C(t) - D) + mu s^2 (t - t0) = 0``: ``dt* = -(dg/dP dP + dg/dD dD +
+  dg/dt0 dt0) / (dg/dt)``, supplied as a ``jax.custom_jvp`` (so it also serves the
+  second derivatives the implicit adjoint needs). For the *gradient* of ``phi`` the envelope
+  theorem makes ``dt*/dP`` irrelevant (``dF/dt = 0`` at ``t*``), so a stop-gradient would do
+  for minimisers; Gauss-Newton's *Jacobian* needs it: without it ``J^T J`` is the
+  point-distance (PDM) Hessian and the iteration degrades to the slow alternation, with it
+  ``J^T J`` approximates the reduced Hessian (variable projection in the sense of Golub &
+  Pereyra 1973 / Kaufman 1975, here eliminating the *nonlinear* unknowns). The same
+  derivative is therefore used everywhere. (An earlier variable projection the other way
+  round - eliminating ``P`` by a lineax least-squares solve inside a Levenberg-Marquardt over
+  ``t`` - failed: differentiating the inner solve raised lineax non-finite-input errors on
+  nearly rank-deficient trial steps. Here there is no inner linear solve.)
+
+Scalar-only solvers (``optx.Bisection``, ``optx.GoldenSearch``) and objects that are not
+optimistix solvers raise :class:`~aortaiga.errors.FittingError`. All solves use
+``throw=False`` and a host check of the result (so compiled fits carry no host callback and
+stay in JAX's persistent compilation cache). Gradients with respect to the data use
 optimistix's implicit adjoint at the solution.
 """
 
@@ -66,53 +101,180 @@ from .closed import _prepare_closed, closed_lsq_system
 
 __all__ = ["fit_orthogonal_closed"]
 
+# optimistix solvers that only handle one scalar unknown
+_SCALAR_ONLY = (optx.Bisection, optx.GoldenSearch)
 
-def _tangent_distance_step(D, w, lam, t, P, knots, p, n, alpha, linear_solver):
-    """One tangent-distance Gauss-Newton step for the control points (Blake & Isard 1998;
-    Wang, Pottmann & Liu 2006, "TDM"): with foot parameters ``t`` of the current curve and its
-    unit tangents ``T_k``, minimise ``sum_k w_k |G_k (C(t_k) - D_k)|^2 + lambda E`` with
-    ``G_k^T G_k = I - (1 - alpha) T_k T_k^T`` (normal error in full, tangential error with weight
-    ``alpha``). The step is a linear least-squares problem in ``vec(P)`` (``n dim`` unknowns)."""
+
+def _solver_kind(solver, what: str) -> str:
+    """Which optimistix problem a solver solves: ``"fixed_point"``, ``"least_squares"``,
+    ``"minimise"`` or ``"root_find"``; a ``FittingError`` for anything else."""
+    if isinstance(solver, _SCALAR_ONLY):
+        raise FittingError(
+            f"{what}: {type(solver).__name__} solves problems with one scalar unknown; this fit "
+            "has n_control * dim unknowns (the control points): pass a fixed-point, "
+            "least-squares, minimisation or multi-dimensional root-finding solver such as "
+            "optx.FixedPointIteration, optx.GaussNewton, optx.BFGS or optx.Newton"
+        )
+    if isinstance(solver, optx.AbstractFixedPointSolver):
+        return "fixed_point"
+    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+        return "least_squares"
+    if isinstance(solver, optx.AbstractMinimiser):
+        return "minimise"
+    if isinstance(solver, optx.AbstractRootFinder):
+        return "root_find"
+    raise FittingError(
+        f"{what}: solver must be an optimistix solver (fixed point, least squares, minimiser "
+        f"or root finder), got {type(solver).__name__}"
+    )
+
+
+def _sqrt_safe(x):
+    """``sqrt(x)`` for ``x >= 0`` with a finite derivative at 0 (``mu = 0``)."""
+    return jnp.where(x > 0, jnp.sqrt(jnp.where(x > 0, x, 1.0)), 0.0)
+
+
+def _anchored_foot(p: int, n_iter: int):
+    """``t*(knots, P, D, t0, mu, s2)``: anchored foot parameters ``(m,)`` of the points
+    ``D (m, dim)`` on the closed curve with distinct control points ``P (n, dim)``, i.e. the
+    local minimiser of ``|C(t) - D_k|^2 + mu s2 (t - t0_k)^2`` reached by ``n_iter``
+    safeguarded Newton steps from ``t0`` (:func:`project_points`), differentiable by the
+    implicit function theorem. (Every array is an argument, none is closed over: a
+    ``custom_jvp`` closing over a traced value breaks ``jax.grad`` of a jitted caller.)"""
+
+    def stationarity(t, knots, P, D, t0, mu, s2):  # half the t-derivative of the objective
+        B = design_matrix(knots, p, t, n_derivs=1, periodic=True)
+        return jnp.sum((B[1] @ P) * (B[0] @ P - D), axis=-1) + mu * s2 * (t - t0)
+
+    @jax.custom_jvp
+    def foot(knots, P, D, t0, mu, s2):
+        t, _ = project_points(knots, p, P, D, t0, periodic=True, n_iter=n_iter, anchor=t0,
+                              anchor_weight=mu, anchor_scale=s2)
+        return t
+
+    @foot.defjvp
+    def foot_jvp(primals, tangents):
+        knots, P, D, t0, mu, s2 = primals
+        t = foot(*primals)  # through foot again, so second derivatives also use the IFT
+        _, dg = jax.jvp(lambda *a: stationarity(t, *a), primals, tangents)
+        B = design_matrix(knots, p, t, n_derivs=2, periodic=True)
+        c1, c2 = B[1] @ P, B[2] @ P
+        gn = jnp.sum(c1 * c1, axis=-1)
+        # dg/dt, with the same lower bound as the Newton steps (exact wherever the foot point
+        # is a proper minimum with curvature * distance < 1/2, i.e. always near the curve)
+        h = jnp.maximum(gn + jnp.sum(c2 * (B[0] @ P - D), axis=-1), 0.5 * gn) + mu * s2
+        return t, -dg / h
+
+    return foot
+
+
+def _tangent_distance_step(D, sw, S_rows, t, P, knots, p, n, alpha, c, linear_solver):
+    """One tangent-distance step for the control points (Blake & Isard 1998; Wang, Pottmann &
+    Liu 2006, "TDM"), corrected for the anchor: with the foot parameters ``t`` on the current
+    curve ``P``, unit tangents ``T_k`` and errors ``e_k = C(t_k) - D_k``, minimise
+    ``sum_k (sw_k)^2 |G_k (C(t_k; P') - D_k) + c_k T_k|^2 + |S_rows P'|^2`` with
+    ``G_k = I - (1 - sqrt(alpha)) T_k T_k^T`` (so ``G_k^2`` weights the tangential error by
+    ``alpha``) and ``c_k = (1 - alpha) (T_k . e_k) / sqrt(alpha)``: the normal equations then
+    read ``H_alpha (P' - P) = -grad_P F(P, t)`` (module docstring). The step is a linear
+    least-squares problem in ``vec(P')`` (``n dim`` unknowns)."""
     dim = D.shape[-1]
     B = design_matrix(knots, p, t, n_derivs=1, periodic=True)  # (2, m, n)
     A, A1 = B[0], B[1]
     tan = A1 @ P
+    speed2 = jnp.sum(tan**2, axis=-1)
     tan = tan / jnp.maximum(norm_safe(tan), 1e-300)[:, None]
+    # the tangential curvature of the reduced objective: a tangential move of C by delta
+    # moves the anchored foot point and costs c / (|C'|^2 + c) delta^2 (the tangential error
+    # and the anchor act as springs in series); a smaller weight would overshoot
+    alpha = jnp.maximum(alpha, c / (speed2 + c))[:, None, None]
+    e_tan = jnp.sum(tan * (A @ P - D), axis=-1)  # (m,): zero at an unanchored foot point
     eye = jnp.eye(dim)
     G = eye - (1.0 - jnp.sqrt(alpha)) * tan[:, :, None] * tan[:, None, :]  # (m, dim, dim)
-    sw = jnp.sqrt(w / jnp.sum(w))
     # rows (k, a), columns (j, b): sw_k G_k[a, b] A[k, j]
     rows = (sw[:, None, None, None] * G[:, :, None, :] * A[:, None, :, None]).reshape(
         D.shape[0] * dim, n * dim)
-    rhs = (sw[:, None] * jnp.einsum("kab,kb->ka", G, D)).reshape(-1)
+    shift = ((1.0 - alpha[:, 0, 0]) / jnp.sqrt(alpha[:, 0, 0]) * e_tan)[:, None] * tan
+    rhs = (sw[:, None] * (jnp.einsum("kab,kb->ka", G, D) - shift)).reshape(-1)
     mats, vecs = [rows], [rhs]
-    if lam is not None:
-        M_s, _, _ = closed_lsq_system(D, w, t, knots, p, lam, n)
-        B2 = M_s[D.shape[0]:]  # the smoothing rows (q, n)
-        mats.append(jnp.kron(B2, eye))
-        vecs.append(jnp.zeros(B2.shape[0] * dim, D.dtype))
+    if S_rows is not None:
+        mats.append(jnp.kron(S_rows, eye))
+        vecs.append(jnp.zeros(S_rows.shape[0] * dim, D.dtype))
     M = jnp.concatenate(mats, axis=0)
     R = jnp.concatenate(vecs, axis=0)[:, None]
     x, ok, _ = solve_linear(M, R, None, linear_solver)
     return x[:, 0].reshape(n, dim), ok
 
 
-def _odf_one(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver, max_steps, n_project):
+def _reduced_problem(p: int, n_foot: int):
+    """The eliminated problem in the control points ``P (n, dim)`` alone: returns
+    ``(residual, objective, gradient, foot)``, functions of ``(P, args)`` with
+    ``args = (knots, D, sw, t0, mu, s2, S_rows)`` (``S_rows`` the smoothing rows or
+    ``None``); ``foot(P, args)`` is ``t*(P)``."""
+    anchored = _anchored_foot(p, n_foot)
+
+    def foot(P, args):
+        knots, D, _, t0, mu, s2, _ = args
+        return anchored(knots, P, D, t0, mu, s2)
+
+    def residual(P, args):
+        knots, D, sw, t0, mu, s2, S_rows = args
+        t = foot(P, args)
+        e = design_matrix(knots, p, t, periodic=True) @ P - D
+        out = (sw[:, None] * e, sw * _sqrt_safe(mu * s2) * (t - t0))
+        return out if S_rows is None else out + (S_rows @ P,)
+
+    def objective(P, args):
+        return sum(jnp.sum(r**2) for r in residual(P, args))
+
+    def gradient(P, args):
+        # grad phi = partial_P F at t = t*(P) (envelope theorem); its Jacobian, through the
+        # IFT derivative of t*, is the exact Hessian of phi (s2 held fixed).
+        knots, D, sw, t0, mu, s2, S_rows = args
+        t = foot(P, args)
+        A = design_matrix(knots, p, t, periodic=True)
+        g = 2.0 * A.T @ (sw[:, None] ** 2 * (A @ P - D))
+        return g if S_rows is None else g + 2.0 * S_rows.T @ (S_rows @ P)
+
+    return residual, objective, gradient, foot
+
+
+def _odf_one(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver, max_steps,
+             n_project, n_foot):
     knots = jnp.asarray(uniform_periodic_knot_vector(n, p))
+    m = D.shape[0]
     t0 = closed_parameters(D, parametrization, float(n))
     M0, R0, _ = closed_lsq_system(D, w, t0, knots, p, lam, n)
     P0, _, _ = solve_linear(M0, R0, None, linear_solver)  # the plain least-squares start
+    S_rows = None if lam is None else M0[m:]  # the bending-energy rows (independent of t)
+    sw = jnp.sqrt(w / jnp.sum(w))
+    # the speed scale of the anchor, fixed at the start fit so that F is one fixed function
+    s2 = jnp.mean(jnp.sum((design_matrix(knots, p, t0, n_derivs=1, periodic=True)[1] @ P0) ** 2,
+                          axis=-1))
+    kind = _solver_kind(solver, "fit_orthogonal_closed")
+    common = dict(max_steps=max_steps, adjoint=optx.ImplicitAdjoint(), throw=False)
+    if kind == "fixed_point":
+        def step(y, args):
+            P, t = y
+            t_new, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project,
+                                      anchor=t0, anchor_weight=mu, anchor_scale=s2)
+            P_new, _ = _tangent_distance_step(D, sw, S_rows, t_new, P, knots, p, n, alpha,
+                                              mu * s2, linear_solver)
+            return P_new, t_new
 
-    def step(y, args):
-        P, t = y
-        t_new, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project,
-                                  anchor=t0 if mu is not None else None, anchor_weight=mu)
-        P_new, _ = _tangent_distance_step(D, w, lam, t_new, P, knots, p, n, alpha, linear_solver)
-        return P_new, t_new
-
-    sol = optx.fixed_point(step, solver, (P0, t0), max_steps=max_steps,
-                           adjoint=optx.ImplicitAdjoint(), throw=False)
-    P, t = sol.value
+        sol = optx.fixed_point(step, solver, (P0, t0), **common)
+        P, t = sol.value
+    else:
+        residual, objective, gradient, foot = _reduced_problem(p, n_foot)
+        args = (knots, D, sw, t0, mu, s2, S_rows)
+        if kind == "least_squares":
+            sol = optx.least_squares(residual, solver, P0, args, **common)
+        elif kind == "minimise":
+            sol = optx.minimise(objective, solver, P0, args, **common)
+        else:
+            sol = optx.root_find(gradient, solver, P0, args, **common)
+        P = sol.value
+        t = foot(P, args)
+    # report unanchored foot points: the parameters are the geometric projections
     t, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project)
     ok = jnp.all(jnp.isfinite(P))
     A = design_matrix(knots, p, t, periodic=True)
@@ -129,20 +291,21 @@ def _odf_one(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver,
 
 @eqx.filter_jit
 def _odf_batch(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver, max_steps,
-               n_project):
+               n_project, n_foot):
     f = lambda d, ww: _odf_one(d, ww, lam, alpha, mu, n, p, parametrization, solver, linear_solver,
-                               max_steps, n_project)
+                               max_steps, n_project, n_foot)
     return jax.vmap(f)(D, w)
 
 
 def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
                           parametrization: str = "chord", *, smoothing: float | None = None,
                           weights=None, repeated_first: bool | None = None, solver=None,
-                          tangential_weight: float = 0.1, anchor_weight: float = 0.3,
+                          tangential_weight: float = 0.01, anchor_weight: float = 0.03,
                           max_steps: int = 256,
                           n_project: int = 4,
-                          linear_solver=None) -> CurveFit:
-    """Closed B-spline minimising the geometric distance to the points (see module docstring).
+                          linear_solver=None, n_foot: int = 16) -> CurveFit:
+    """Closed B-spline minimising the anchored geometric distance to the points (see the
+    module docstring for the objective and how each solver kind solves it).
 
     Starts from :func:`~aortaiga.fitting.approximate_closed` with the same arguments (its
     parameters) and corrects the parameters.
@@ -155,29 +318,44 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
             :func:`~aortaiga.fitting.closed.closed_lsq_system`), or ``None``.
         weights: optional per-point weights ``B + (m,)``.
         repeated_first: see :mod:`aortaiga.fitting.closed`.
-        solver: ``None`` -> ``optx.FixedPointIteration(rtol=1e-6, atol=1e-6)``; any optimistix
-            fixed-point solver (others raise ``NotImplementedError``, see module docstring).
-        tangential_weight: ``alpha`` in ``(0, 1]`` of the tangent-distance step (alternation
-            only): 1 is plain point-distance minimisation (slow, linear convergence), small
-            values approach Gauss-Newton on the geometric distance (fast); the fixed points are
-            the same for every ``alpha``.
-        anchor_weight: ``mu >= 0``: each foot-point problem also pays ``mu s^2 (t - t0)^2``
-            for leaving its start parameter ``t0`` (``s`` the mean speed ``|C'|``). This pins
-            the parametrization, whose free sliding along the curve otherwise stalls the
-            iteration (measured: 40 noisy points, ``mu = 0`` not converged in 256 steps,
-            ``mu = 0.3`` in 30-120) and lets the fit bunch parameters and overfit the noise.
+        solver: ``None`` -> ``optx.FixedPointIteration(rtol=1e-6, atol=1e-6)`` (the
+            alternation); or any optimistix fixed-point solver (alternation), least-squares
+            solver (e.g. ``optx.GaussNewton``, ``optx.LevenbergMarquardt``, ``optx.Dogleg``),
+            minimiser (``optx.BFGS``, ``optx.NonlinearCG``) or root finder (``optx.Newton``,
+            ``optx.Chord``) over the control points alone. Tolerances are the solver's (on the
+            control points in mm, or on ``(P, t)`` for the alternation).
+        tangential_weight: lower bound ``alpha_min`` in ``(0, 1]`` of the tangential weight of
+            the tangent-distance step (alternation only). Each point's weight is
+            ``max(alpha_min, mu s^2 / (|C'(t_k)|^2 + mu s^2))``, the tangential curvature of
+            the reduced objective (a smaller one overshoots and diverges); 1 is plain
+            point-distance minimisation (slow, linear convergence). The fixed points are the
+            same for every value.
+        anchor_weight: ``mu >= 0``: each point also pays ``mu s^2 (t - t0)^2`` for leaving
+            its start parameter ``t0`` (``s^2`` the mean ``|C'|^2`` of the start fit). This
+            pins the parametrization, whose free sliding along the curve otherwise lets the
+            fit drift and bunch parameters (measured, 100 sections x 40 unevenly spaced noisy
+            ellipse points, chord start: max distance to the true ellipse 0.16 mm at
+            ``mu = 0.3``, 0.19 mm at 0.03, 1.2 mm at 0 on six of them); larger values keep the
+            fit nearer the start parametrization (uniform start: 0.65 mm at 0.3, 0.34 mm at the
+            default 0.03, least squares 1.03 mm; see docs/performance.md).
         max_steps: optimistix step limit; running out is reported as a failure.
-        n_project: Newton foot-point steps per iteration (and for the final distances).
-        linear_solver: lineax solver of the inner linear solve (default Cholesky).
+        n_project: Newton foot-point steps per alternation iteration (warm-started) and for
+            the final distances.
+        linear_solver: lineax solver of the start fit and the alternation's linear steps
+            (default Cholesky).
+        n_foot: Newton steps of the anchored foot-point problem from ``t0`` for the
+            eliminated solvers (least squares, minimisers, root finders); each step moves at
+            most half a knot span.
 
     Returns:
         :class:`CurveFit` whose ``parameters`` are (up to the tolerance) the foot points, so
         ``residual_*`` are geometric distances; ``num_steps`` the optimistix steps taken.
 
     Raises:
-        FittingError: bad input (as :func:`~aortaiga.fitting.approximate_closed`), or the
-            iteration did not converge within ``max_steps``.
-        NotImplementedError: a solver that is not an optimistix fixed-point solver.
+        FittingError: bad input (as :func:`~aortaiga.fitting.approximate_closed`), a solver
+            that is not an optimistix solver or handles only one scalar unknown (e.g.
+            ``optx.Bisection``), a solver that fails on this problem, or a solve that did not
+            converge within ``max_steps``.
     """
     p = check_degree(degree)
     check_parametrization(parametrization)
@@ -195,20 +373,27 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
     lam = prepare_smoothing(smoothing, what)
     if solver is None:
         solver = optx.FixedPointIteration(rtol=1e-6, atol=1e-6)
-    if not isinstance(solver, optx.AbstractFixedPointSolver):
-        raise NotImplementedError(
-            f"{what}: solver must be an optimistix fixed-point solver (e.g. "
-            "optx.FixedPointIteration(rtol, atol), optionally with damp); Newton-type solvers "
-            "(least squares / root finding) over the parameters are not supported yet: "
-            "differentiating the inner lineax least-squares solve inside them raised lineax "
-            "errors on nearly rank-deficient steps"
-        )
+    _solver_kind(solver, what)
     if not (0.0 < float(tangential_weight) <= 1.0):
         raise FittingError(f"{what}: tangential_weight must lie in (0, 1], got {tangential_weight!r}")
     if not float(anchor_weight) >= 0.0:
         raise FittingError(f"{what}: anchor_weight must be >= 0, got {anchor_weight!r}")
+    if int(n_foot) < 1 or int(n_project) < 0:
+        raise FittingError(f"{what}: n_foot must be >= 1 and n_project >= 0")
     alpha = jnp.asarray(tangential_weight, dtype=jnp.float64)
     mu = jnp.asarray(anchor_weight, dtype=jnp.float64)
-    fit = _odf_batch(flat, w, lam, alpha, mu, n, p, parametrization_index(parametrization), solver, linear_solver,
-                     int(max_steps), int(n_project))
+    try:
+        fit = _odf_batch(flat, w, lam, alpha, mu, n, p, parametrization_index(parametrization),
+                         solver, linear_solver, int(max_steps), int(n_project), int(n_foot))
+    except (TypeError, ValueError, NotImplementedError) as exc:
+        if isinstance(exc, FittingError):
+            raise
+        # a solver optimistix accepts in general but that cannot run this problem (e.g. one
+        # needing options or structure this residual does not provide): name it, no traceback
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise FittingError(
+            f"{what}: solver {type(solver).__name__} failed on this problem "
+            f"({type(exc).__name__}: {first}); use e.g. optx.FixedPointIteration, "
+            "optx.GaussNewton, optx.LevenbergMarquardt, optx.BFGS or optx.Newton"
+        ) from None
     return raise_if_failed(unflatten_batch(fit, batch), what)

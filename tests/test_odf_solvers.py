@@ -1,0 +1,120 @@
+"""Orthogonal-distance fitting with every optimistix solver family: each lowers the distance to
+the true curve against plain least squares, all reach the same minimiser of the anchored
+geometric objective as the alternation, gradients through the implicit adjoint match finite
+differences, and solvers that cannot pose this problem raise a typed error."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+import pytest
+
+import aortaiga  # noqa: F401
+from aortaiga.errors import FittingError
+from aortaiga.fitting import approximate_closed, fit_orthogonal_closed
+
+from test_fitting_odf import _noisy_ellipses, _true_max_distance
+
+# Solver tolerance (relative and absolute, on control points of O(15 mm)).
+TOL = 1e-8
+# A stronger anchor than the default (0.03): there the exact reduced Hessian is positive
+# definite at the least-squares start, which Newton's method on grad = 0 (no globalisation)
+# needs; at 0.03 it is indefinite there on these sections (measured min/max eigenvalue
+# -1.6e-3 / 0.15) and Newton diverges on 4 of 6 (reported as FittingError, tested below).
+MU = 0.3
+# Agreement bound between solvers, mm. The eliminated solvers stop when a step changes P by
+# less than ~TOL * 15 mm; the reference alternation is converged to 1e-11 (linear rate, so its
+# error is a few times its last step). Measured on these sections: largest difference 3e-7 mm
+# (Newton, BFGS, Gauss-Newton, Levenberg-Marquardt, Dogleg) and 2e-5 mm for the default
+# alternation (tolerance 1e-6); 1e-4 mm is a thousandth of the noise (0.1 mm).
+AGREE_MM = 1e-4
+
+FAMILIES = {
+    "least squares: GaussNewton": optx.GaussNewton(rtol=TOL, atol=TOL),
+    "least squares: LevenbergMarquardt": optx.LevenbergMarquardt(rtol=TOL, atol=TOL),
+    "least squares: Dogleg": optx.Dogleg(rtol=TOL, atol=TOL),
+    "minimiser: BFGS": optx.BFGS(rtol=TOL, atol=TOL),
+    "root finder: Newton": optx.Newton(rtol=TOL, atol=TOL),
+    "fixed point: FixedPointIteration (default)": None,
+}
+
+
+@pytest.fixture(scope="module")
+def sections():
+    pts = _noisy_ellipses(3, 6)  # 6 x 40 unevenly spaced points, 0.1 mm noise
+    lsq = approximate_closed(pts, 12, parametrization="uniform")
+    ref = fit_orthogonal_closed(pts, 12, parametrization="uniform", max_steps=4000, anchor_weight=MU,
+                                solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11))
+    return pts, lsq, ref
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_solver_family_beats_least_squares_and_agrees_with_alternation(sections, name):
+    pts, lsq, ref = sections
+    fit = fit_orthogonal_closed(pts, 12, parametrization="uniform", solver=FAMILIES[name],
+                                max_steps=1000, anchor_weight=MU)
+    assert np.all(np.asarray(fit.success))
+    t_lsq = np.array([_true_max_distance(lsq, i) for i in range(6)])
+    t_fit = np.array([_true_max_distance(fit, i) for i in range(6)])
+    # every section ends closer to the TRUE ellipse than least squares (uniform parameters
+    # of unevenly spaced points: least squares pulls the curve tangentially)
+    assert np.all(t_fit < t_lsq), (name, t_fit, t_lsq)
+    assert np.median(t_lsq / t_fit) > 1.3  # 2.4 at the default anchor (test_fitting_odf)
+    # and it is the same minimiser as the alternation's fixed point
+    dp = np.abs(np.asarray(fit.control_points) - np.asarray(ref.control_points)).max()
+    assert dp < AGREE_MM, (name, dp)
+    np.testing.assert_allclose(fit.distance_rms, ref.distance_rms, rtol=1e-5)
+
+
+def test_alternation_fixed_point_does_not_depend_on_tangential_weight(sections):
+    pts, _, ref = sections
+    slow = fit_orthogonal_closed(pts, 12, parametrization="uniform", tangential_weight=0.5,
+                                 max_steps=4000, anchor_weight=MU,
+                                 solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11))
+    assert np.abs(np.asarray(slow.control_points) - np.asarray(ref.control_points)).max() < 1e-7
+    # the floor only slows it down: the step weight never goes below the reduced curvature
+    assert np.all(np.asarray(slow.num_steps) >= np.asarray(ref.num_steps))
+
+
+def test_gradient_through_implicit_adjoint_matches_finite_differences():
+    # Gauss-Newton: the implicit adjoint differentiates its optimality condition J^T r = 0,
+    # i.e. second derivatives through the implicit-function derivative of the foot points
+    # (measured the same for optx.Newton on grad = 0; one solver keeps the test fast)
+    solver = optx.GaussNewton(rtol=1e-12, atol=1e-12)
+    D0 = jnp.asarray(_noisy_ellipses(11, 1)[0])
+    G = jnp.asarray(np.random.default_rng(2).normal(size=(15, 2)))
+
+    def loss(D):
+        fit = fit_orthogonal_closed(D, 12, parametrization="chord", solver=solver,
+                                    max_steps=200)
+        return jnp.sum(fit.control_points * G)
+
+    g = jax.jit(jax.grad(loss))(D0)
+    assert np.all(np.isfinite(np.asarray(g)))
+    rng = np.random.default_rng(4)
+    eps = 1e-4  # mm; solves converged to ~1e-12, so the difference quotient has ~1e-8 noise
+    for _ in range(3):
+        v = jnp.asarray(rng.normal(size=D0.shape))
+        fd = (loss(D0 + eps * v) - loss(D0 - eps * v)) / (2 * eps)
+        np.testing.assert_allclose(float(jnp.vdot(g, v)), float(fd), rtol=1e-5, atol=1e-8)
+
+
+def test_solvers_that_cannot_pose_this_problem_raise_fitting_error():
+    pts = _noisy_ellipses(5, 1)[0]
+    with pytest.raises(FittingError, match="one scalar unknown"):
+        fit_orthogonal_closed(pts, 12, solver=optx.Bisection(rtol=1e-8, atol=1e-8))
+    with pytest.raises(FittingError, match="one scalar unknown"):
+        fit_orthogonal_closed(pts, 12, solver=optx.GoldenSearch(rtol=1e-8, atol=1e-8))
+    with pytest.raises(FittingError, match="must be an optimistix solver"):
+        fit_orthogonal_closed(pts, 12, solver=lx.LU())
+    with pytest.raises(FittingError, match="must be an optimistix solver"):
+        fit_orthogonal_closed(pts, 12, solver="GaussNewton")
+    # Newton's method on grad = 0 from a start where the reduced Hessian is indefinite
+    # (uniform parameters of uneven points, default anchor) diverges: reported, not returned
+    bad_start = _noisy_ellipses(3, 1)[0]
+    with pytest.raises(FittingError, match="did not converge"):
+        fit_orthogonal_closed(bad_start, 12, parametrization="uniform",
+                              solver=optx.Newton(rtol=TOL, atol=TOL), max_steps=1000)
