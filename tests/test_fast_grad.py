@@ -212,3 +212,29 @@ def test_chunking_covers_every_parameter(m):
         assert chunk == m
     elif any(m % c == 0 for c in range(513, 1536)):
         assert main == m  # a divisor near the target: pure reshapes, no tail
+
+
+def test_rational_parameter_gradient_matches_scipy_quotient_rule():
+    rng = np.random.default_rng(13)
+    p, n = 2, 10
+    U = random_open_knots(rng, n, p)
+    P = rng.normal(size=(n, 3)) * 20.0
+    w = rng.uniform(0.4, 2.5, n)
+    u = rng.uniform(0.0, 1.0, M_ROUND)
+    g = rng.normal(size=(M_ROUND, 3))
+    pb = curve_evaluator(curve(U, P, p, weights=w)).basis
+    H = BSpline(U, np.concatenate([P * w[:, None], w[:, None]], 1), p)
+    h0, h1 = H(u), H(u, nu=1)
+    x = h0[:, :3] / h0[:, 3:]
+    x1 = (h1[:, :3] - h1[:, 3:] * x) / h0[:, 3:]
+    f = lambda u_: jnp.sum(piecewise_polynomial(pb, P, w)(u_) * g)  # noqa: E731
+    got = jax.jit(jax.grad(f))(u)
+    ref = np.sum(x1 * g, -1)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+    # jvp in the parameters and in the net at once (both tangents through the rule)
+    dP = rng.normal(size=(n, 3))
+    _, jv = jax.jit(lambda a, b: jax.jvp(lambda P_, u_: piecewise_polynomial(pb, P_, w)(u_),
+                                         (P, u), (a, b)))(dP, np.ones(M_ROUND))
+    B = basis_matrix(U, p, u)
+    ref = x1 + (B * w[None, :] / (B @ w)[:, None]) @ dP
+    np.testing.assert_allclose(jv, ref, rtol=0, atol=1e-11 * np.abs(ref).max())

@@ -195,24 +195,25 @@ def _chunk_tangent(dcoeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: i
     return jnp.sum(w * rows, axis=2).reshape(c, -1)
 
 
-def _span_tangent(dcoeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
-    """``sum_k W[m, d, k] dcoeffs[s_m, k]``, shape ``(M, nd + 1, F)``, as a loop over chunks."""
+def _by_chunks(chunk_fn, s: jax.Array, t: jax.Array) -> jax.Array:
+    """``chunk_fn(s_c, t_c)`` (``(C, 1)`` each, result ``(C, W)``) over all chunks: ``(M, W)``."""
     m = s.shape[0]
-    f = dcoeffs.shape[1] // (p + 1)
     chunk, n_chunks = _chunking(m)
     main = chunk * n_chunks
     parts = []
     if n_chunks:
-        def body(carry, xs):
-            return carry, _chunk_tangent(dcoeffs, xs[0], xs[1], p, nd)
-
         xs = (s[:main].reshape(n_chunks, chunk, 1), t[:main].reshape(n_chunks, chunk, 1))
-        _, ys = jax.lax.scan(body, None, xs)
-        parts.append(ys.reshape(main, nd + 1, f))
+        _, ys = jax.lax.scan(lambda carry, x: (carry, chunk_fn(*x)), None, xs)
+        parts.append(ys.reshape(main, -1))
     if main < m:
-        parts.append(_chunk_tangent(dcoeffs, s[main:, None], t[main:, None], p, nd)
-                     .reshape(m - main, nd + 1, f))
+        parts.append(chunk_fn(s[main:, None], t[main:, None]))
     return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+
+
+def _span_tangent(dcoeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
+    """``sum_k W[m, d, k] dcoeffs[s_m, k]``, shape ``(M, nd + 1, F)``, as a loop over chunks."""
+    out = _by_chunks(lambda sc, tc: _chunk_tangent(dcoeffs, sc, tc, p, nd), s, t)
+    return out.reshape(s.shape[0], nd + 1, -1)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
@@ -243,12 +244,67 @@ def _span_polynomials_jvp(p, nd, primals, tangents):
     return out, tangent
 
 
+def _rational_points_impl(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int) -> jax.Array:
+    """Points ``A / w`` of a rational curve, shape ``(M, dim)`` (arguments as
+    :func:`_span_polynomials`, ``F = dim + 1``). The weight polynomial is gathered from its own
+    table: with one gather of all ``(p + 1) F`` coefficients XLA materializes the gathered rows
+    for its two consumers (``A`` and ``w``), which made rational points ~4x slower."""
+    ns = coeffs.shape[0]
+    c = coeffs.reshape(ns, p + 1, -1)
+    w = horner(c[:, :, -1:][s], t)[:, 0, 0]
+    a = horner(c[:, :, :-1][s], t)[:, 0]
+    return a / w[:, None]
+
+
+@functools.partial(jax.checkpoint, static_argnums=(4,))
+def _chunk_rational_tangent(coeffs, dcoeffs, s, t, p: int) -> jax.Array:
+    """Quotient-rule tangent ``(dA - x dw) / w`` of the points of one chunk, ``(C, dim)``.
+    Checkpointed so that the transposed loop recomputes ``x, w`` of the chunk from the
+    coefficient table instead of storing them for all points."""
+    rows = jax.lax.gather(coeffs, s, _GATHER_ROWS, (1, coeffs.shape[1]),
+                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    # Horner for the primal (A, w): it is not transposed, and a product-sum here becomes an
+    # XLA:CPU library reduction per chunk (measured 3x slower for the whole loop)
+    a = horner(rows.reshape(s.shape[0], p + 1, -1), t[:, 0])[:, 0]
+    da = _chunk_tangent(dcoeffs, s, t, p, 0)
+    w = a[:, -1:]
+    return (da[:, :-1] - (a[:, :-1] / w) * da[:, -1:]) / w
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _rational_points(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int) -> jax.Array:
+    """:func:`_rational_points_impl` with the chunked tangent rule of :func:`_span_polynomials`
+    (the quotient rule applied chunk by chunk, so the gradient with respect to points and
+    weights is again one scatter-add per chunk)."""
+    return _rational_points_impl(coeffs, s, t, p)
+
+
+@functools.partial(_rational_points.defjvp, symbolic_zeros=True)
+def _rational_points_jvp(p, primals, tangents):
+    coeffs, s, t = primals
+    dcoeffs, _, dt = tangents
+    zero = jax.custom_derivatives.SymbolicZero
+    tangent = None
+    if type(dt) is zero:
+        out = _rational_points_impl(coeffs, s, t, p)
+    else:
+        out, tangent = jax.jvp(lambda tt: _rational_points_impl(coeffs, s, tt, p), (t,), (dt,))
+    if type(dcoeffs) is not zero:
+        dc = _by_chunks(lambda sc, tc: _chunk_rational_tangent(coeffs, dcoeffs, sc, tc, p), s, t)
+        tangent = dc if tangent is None else tangent + dc
+    if tangent is None:
+        tangent = jnp.zeros_like(out)
+    return out, tangent
+
+
 # One compiled function per (structure, parameter shape) instead of an XLA compilation per
 # primitive in eager mode; under an outer jit these simply inline.
 @jax.jit
 def _pp_points(pp: PiecewisePolynomial, u: jax.Array) -> jax.Array:
-    a = pp._homogeneous(u, 0)[:, 0]
-    return a[:, :-1] / a[:, -1:] if pp.rational else a
+    if pp.rational:
+        s, t = jax.lax.optimization_barrier(pp.basis._locate(u))
+        return _rational_points(pp.coeffs, s, t, pp.degree)
+    return pp._homogeneous(u, 0)[:, 0]
 
 
 @functools.partial(jax.jit, static_argnames=("nd",))
