@@ -281,19 +281,73 @@ def _columns(span: jax.Array, p: int, n, periodic: bool) -> jax.Array:
     return cols
 
 
+def _safe_ratio(num, den):
+    """``num / den`` where ``den > 0``, else 0 (the 0/0 := 0 convention of Cox-de Boor), with
+    finite gradients."""
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
 @functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
 def _design_matrix_dense(U, n, u, p: int, nd: int, periodic: bool):
-    """Width of the padded knot vector's ``n``; the caller slices the true columns."""
-    n_pad = U.shape[0] - p - 1
-    n_cols = n_pad - p if periodic else n_pad
-    span, vals = _basis_functions(U, n, u.reshape(-1), p, nd, periodic)
-    m = span.shape[0]
-    cols = _columns(span, p, n, periodic)  # (M, p+1)
-    rows = jnp.broadcast_to(jnp.arange(m)[:, None], cols.shape)
-    out = jnp.zeros((nd + 1, m, n_cols), dtype=jnp.float64)
-    # scatter-add: in a periodic direction with n - p < p + 1 one column can receive two terms.
-    out = out.at[:, rows, cols].add(jnp.moveaxis(vals, 1, 0))
-    return out.reshape((nd + 1,) + u.shape + (n_cols,))
+    """Width of the padded knot vector's ``n``; the caller slices the true columns.
+
+    A dense output is built by the Cox-de Boor recursion on the whole knot table at once
+    (P&T eq. 2.5, derivatives by eq. 2.9 applied recursively) rather than from A2.2's ``p + 1``
+    local functions and a scatter: the work is within a small factor ``p (k + 1)`` of the
+    output's size anyway, and XLA compiles these plain elementwise levels several times faster
+    than a span search, ``2p`` knot gathers and a scatter (measured 1.6-2.3 s -> ~0.3 s per
+    fit, which every cold start of the command-line tool pays). The degree-0 level is the
+    one-hot of the clipped span (:func:`find_span`), so the right end of the domain, repeated
+    knots and padded knot vectors behave exactly as in :func:`basis_functions`.
+    """
+    K = U.shape[0]
+    n_pad = K - p - 1
+    uf = u.reshape(-1)
+    if periodic:
+        uf = U[p] + jnp.mod(uf - U[p], U[n] - U[p])
+    x = uf[:, None]
+    # span by comparison with every knot (the tables here are small), clipped like _find_span
+    first = jnp.sum(U <= U[p]) - 1
+    last = jnp.sum(U < U[n]) - 1
+    span = jnp.clip(jnp.sum(U[None, :] <= x, axis=1) - 1, first, last)
+    levels = [(jnp.arange(K - 1)[None, :] == span[:, None]).astype(jnp.float64)]  # N_{i,0}
+    dens = []
+    for k in range(1, p + 1):
+        left = U[k:K - 1] - U[0:K - 1 - k]  # U[i+k] - U[i]
+        right = U[k + 1:K] - U[1:K - k]  # U[i+k+1] - U[i+1]
+        prev = levels[-1]
+        a = _safe_ratio(x - U[None, 0:K - 1 - k], left[None, :])
+        b = _safe_ratio(U[None, k + 1:K] - x, right[None, :])
+        levels.append(a * prev[:, :-1] + b * prev[:, 1:])
+        dens.append((left, right))
+    # ders[d][k]: d-th derivative of the degree-k functions (eq. 2.9, recursively)
+    out = [levels[p]]
+    ders = {(0, k): levels[k] for k in range(p + 1)}
+    for d in range(1, nd + 1):
+        for k in range(p + 1):
+            if k < d:
+                ders[(d, k)] = jnp.zeros_like(levels[k])
+                continue
+            left, right = dens[k - 1]
+            lower = ders[(d - 1, k - 1)]
+            ders[(d, k)] = k * (_safe_ratio(lower[:, :-1], left[None, :])
+                                - _safe_ratio(lower[:, 1:], right[None, :]))
+        out.append(ders[(d, p)])
+    full = jnp.stack(out, axis=0)  # (nd+1, M, n_pad)
+    if periodic:
+        # fold the wrapped functions j in [n - p, n) onto j mod (n - p) (several times over
+        # when n - p < p)
+        n_cols = n_pad - p
+        c = jnp.arange(n_cols)
+        period = n - p
+        acc = jnp.where(c < period, full[..., :n_cols], 0.0)
+        for w in range(1, p + 1):
+            j = c + w * period
+            take = jnp.take(full, jnp.clip(j, 0, n_pad - 1), axis=-1)
+            acc = acc + jnp.where((c < period) & (j < n), take, 0.0)
+        full = acc
+    return full.reshape((nd + 1,) + u.shape + (full.shape[-1],))
 
 
 def _n_functions(U, p, periodic):
