@@ -467,6 +467,8 @@ def reconstruct(
 
     stage("quality")
     samples = _sample_surface(surface)
+    # The figures need nothing the quality stage computes: draw them on the second core meanwhile.
+    figure_job = _FigureJob(axial, track, centerline, sections, samples) if figures else None
     frames = np.asarray(sections.frames)
     curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2],
                                    max_distance=np.asarray(sections.d_max_mm) + 2.0 * float(axial.spacing.max()))
@@ -540,9 +542,10 @@ def reconstruct(
                    ([f"{r[c]:.4f}" if isinstance(r[c], float) else r[c] for c in cols] for r in rows))
         write_mesh(out.path("lumen.stl"), vertices, faces)
         write_nifti(volume.with_array(track.mask.astype(np.uint8)), out.path("segmentation.nii.gz"))
-        if figures:
-            figs = _figures(out, axial, track, centerline, sections, samples)
+        if figure_job is not None:
+            figs = figure_job.publish(out)
             report["figures"] = {k: Path(v).name for k, v in figs.items()}
+            timings["figures_concurrent"] = figure_job.seconds
         done("write")  # the report itself is the last, tiny, file
         timings["total"] = _time.perf_counter() - t_start
         report["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
@@ -793,6 +796,68 @@ def _truth_metrics(truth, samples, curves, valid, centerline, sections) -> dict:
                                        lambda p: truth.signed_distance(p) < 0, 0.2, half, band_mm=1.0))
     out["sections_vs_truth"] = _confusion_summary(counts, np.asarray(sections.segments)[sel]) if counts else {}
     return out
+
+
+class _FigureJob:
+    """Draws the report's figures (:func:`_figures`) in a background thread into a private
+    temporary folder; :meth:`publish` waits, re-raises any error and copies the PNGs into the
+    staged outputs. matplotlib (pyplot included) is used by this one thread only while it runs;
+    NumPy, scipy and the PNG encoder release the GIL, so on two cores it overlaps with the
+    quality stage. The folder is removed when the job is published or garbage-collected (a
+    failed run), after the thread has finished."""
+
+    def __init__(self, *args):
+        import tempfile
+        import threading
+        import weakref
+        from pathlib import Path
+
+        self._dir = Path(tempfile.mkdtemp(prefix="aortaiga-figures-"))
+        self._result: dict | None = None
+        self._error: BaseException | None = None
+        self.seconds = 0.0
+        self._thread = threading.Thread(target=self._run, args=args, name="aortaiga-figures", daemon=True)
+        self._thread.start()
+        self._cleanup = weakref.finalize(self, _FigureJob._remove, self._thread, self._dir)
+
+    @staticmethod
+    def _remove(thread, folder) -> None:
+        import shutil
+
+        thread.join()
+        shutil.rmtree(folder, ignore_errors=True)
+
+    def _run(self, *args) -> None:
+        t0 = _time.perf_counter()
+        folder = self._dir
+
+        class _Folder:  # the part of StagedOutputs that _figures uses
+            @staticmethod
+            def path(name):
+                return folder / name
+
+        try:
+            self._result = _figures(_Folder, *args)
+        except BaseException as exc:  # re-raised in the caller's thread by publish()
+            self._error = exc
+        self.seconds = _time.perf_counter() - t0
+
+    def publish(self, out) -> dict:
+        import shutil
+        from pathlib import Path
+
+        self._thread.join()
+        try:
+            if self._error is not None:
+                raise self._error
+            figs = {}
+            for title, path in (self._result or {}).items():
+                dst = out.path(Path(path).name)
+                shutil.copyfile(path, dst)
+                figs[title] = dst
+            return figs
+        finally:
+            self._cleanup()
 
 
 def _figures(out, axial, track, centerline, sections, samples) -> dict:
