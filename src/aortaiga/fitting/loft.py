@@ -12,7 +12,9 @@ Steps (:func:`loft`):
    already be compatible; each net is cyclically shifted by the whole number of spans that best
    puts its start nearest to the carried reference direction (exact, no resampling; residual
    misalignment at most half a span, and it does not accumulate). ``align="none"``: compatible sections are used as given.
-2. **Checks** (on the host): all sections wound the same way about the vessel direction
+2. **Checks** (on the host for concrete sections; under JAX tracing with ``equinox.error_if``
+   or, with ``traced_checks=False``, not at all - see :func:`loft`): all sections wound the
+   same way about the vessel direction
    (otherwise ``FittingError``: the surface would fold), and consecutive sections do not cross:
    every sample of section ``i + 1`` lies strictly ahead of the plane of section ``i`` and every
    sample of section ``i`` strictly behind the plane of section ``i + 1`` (a sufficient
@@ -21,6 +23,12 @@ Steps (:func:`loft`):
    interpolated (or, with ``n_control_v``, approximated) by an open clamped B-spline of degree
    ``degree_v``; all columns share one parametrization (chord lengths averaged over the
    columns, The NURBS Book section 9.2.5) and one knot vector.
+
+**Differentiability.** Concrete sections run the NumPy code path (bit-for-bit the results
+of the host-only implementation); traced sections (``jax.grad``/``jax.jit``) run the same
+code with ``jax.numpy``, vmapped over the sections, with the discrete decisions on
+stop-gradient values, so gradients of a loss of the surface reach the section control points
+and, through :func:`~aortaiga.fitting.interpolate_closed`, the data points.
 
 The result is a :class:`aortaiga.splines.NURBS` surface, periodic in ``u`` (first index) and
 open in ``v``: control net ``(n_u + p_u, n_v, 3)`` in mm. It passes through every (aligned)
@@ -31,13 +39,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.spline import NURBS
-from ._common import CurveFit
+from ._common import CurveFit, is_concrete
 from .closed import interpolate_closed
 from .open import approximate_open, interpolate_open
 
@@ -46,8 +56,9 @@ __all__ = ["loft", "ALIGNMENTS"]
 ALIGNMENTS = ("angle", "shift", "none")
 
 
-def _sections(curves) -> list[tuple[np.ndarray, np.ndarray, int]]:
-    """``(knots, distinct control points, degree)`` of every closed section."""
+def _sections(curves) -> list[tuple[jax.Array | np.ndarray, jax.Array | np.ndarray, int]]:
+    """``(knots, distinct control points, degree)`` of every closed section: NumPy arrays for
+    concrete inputs, JAX arrays (tracers) under ``jit``/``grad``."""
     if isinstance(curves, CurveFit):
         if not curves.periodic or len(curves.batch_shape) != 1:
             raise ShapeError("loft needs a batch of closed fits with one batch axis (sections)")
@@ -63,95 +74,150 @@ def _sections(curves) -> list[tuple[np.ndarray, np.ndarray, int]]:
         if c.dim != 3:
             raise ShapeError(f"loft: section {i} has {c.dim} coordinates; sections must be 3-D")
         p = c.degrees[0]
-        cp = np.asarray(c.control_points)
-        out.append((np.asarray(c.knots[0]), cp[: cp.shape[0] - p], p))
+        knots, cp = c.knots[0], c.control_points
+        if is_concrete(knots, cp):
+            knots, cp = np.asarray(knots), np.asarray(cp)
+        out.append((knots, cp[: cp.shape[0] - p], p))
     if len(out) < 2:
         raise FittingError(f"loft needs at least 2 sections, got {len(out)}")
     return out
 
 
-def _eval(knots, p, P, t):
-    return np.asarray(design_matrix(knots, p, t, periodic=True) @ P)
+def _eval(knots, p, P, t, xp=np):
+    c = design_matrix(knots, p, t, periodic=True) @ P
+    return np.asarray(c) if xp is np else c
 
 
-def _samples(sec, k_per_span: int = 8) -> np.ndarray:
+def _samples(sec, xp=np, k_per_span: int = 8):
     knots, P, p = sec
     n = P.shape[0]
-    lo, hi = float(knots[p]), float(knots[n + p])
-    t = np.linspace(lo, hi, k_per_span * n, endpoint=False)
-    return _eval(knots, p, P, t)
+    t = xp.linspace(knots[p], knots[n + p], k_per_span * n, endpoint=False)
+    return _eval(knots, p, P, t, xp)
 
 
-def _newell_normal(pts: np.ndarray) -> np.ndarray:
+def _newell_normal(pts, xp=np):
     """Area vector of a closed polygon (Newell's method); its direction is the winding normal."""
-    nxt = np.roll(pts, -1, axis=0)
-    return 0.5 * np.sum(np.cross(pts, nxt), axis=0)
+    nxt = xp.roll(pts, -1, axis=0)
+    return 0.5 * xp.sum(xp.cross(pts, nxt), axis=0)
 
 
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _rotation_between(a, b, xp=np):
     """The rotation taking unit vector ``a`` to unit vector ``b`` about ``a x b`` (Rodrigues)."""
-    v = np.cross(a, b)
-    c = float(np.dot(a, b))
-    s2 = float(np.dot(v, v))
-    if s2 < 1e-30:
-        return np.eye(3)
-    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + vx + vx @ vx * ((1 - c) / s2)
+    v = xp.cross(a, b)
+    c = xp.dot(a, b)
+    s2 = xp.dot(v, v)
+    z = xp.zeros((), dtype=v.dtype)
+    vx = xp.stack([xp.stack([z, -v[2], v[1]]), xp.stack([v[2], z, -v[0]]),
+                   xp.stack([-v[1], v[0], z])])
+    rot = xp.eye(3) + vx + vx @ vx * ((1 - c) / xp.where(s2 < 1e-30, 1.0, s2))
+    return xp.where(s2 < 1e-30, xp.eye(3), rot)
 
 
-def _angle_resample(sec, centre, normal, e1, n_u: int, what: str) -> np.ndarray:
-    """``n_u`` points of the section at polar angles ``2 pi k / n_u`` about ``centre`` in the
-    frame ``(e1, normal x e1)``."""
+def _stop(x, xp):
+    return x if xp is np else jax.lax.stop_gradient(x)
+
+
+def _angle_resample(sec, centre, normal, e1, n_u: int, what: str, xp=np):
+    """``n_u`` points ``(n_u, 3)`` of the section at polar angles ``2 pi k / n_u`` about
+    ``centre`` in the frame ``(e1, normal x e1)``, and whether its polar angle is monotone
+    (star-shaped section; checked here on the host, returned for tracing).
+
+    The parameters ``t_k`` are piecewise-constant decisions plus the solution of
+    ``angle(C(t_k)) = target_k``: under tracing the start guess and all Newton steps but the
+    last use stop-gradient values, and the last Newton step is differentiated, which gives the
+    implicit-function derivative ``dt_k = -d(angle) / (d angle / dt)`` at convergence."""
     knots, P, p = sec
     n = P.shape[0]
-    lo, hi = float(knots[p]), float(knots[n + p])
-    e2 = np.cross(normal, e1)
+    lo, hi = knots[p], knots[n + p]
+    e2 = xp.cross(normal, e1)
     K = 32 * max(n, n_u)
-    t = np.linspace(lo, hi, K + 1)
-    C = _eval(knots, p, P, t) - centre
-    ang = np.unwrap(np.arctan2(C @ e2, C @ e1))
-    if not np.all(np.diff(ang) > 0):
-        raise FittingError(
-            f"{what}: the section is not star-shaped about its centroid (its polar angle is not "
-            "monotone), so points cannot be aligned by angle; use align='shift' with compatible "
-            "sections"
-        )
+    t = xp.linspace(lo, hi, K + 1)
+    sg = lambda x: _stop(x, xp)
+    C = _eval(knots, p, sg(P), t, xp) - sg(centre)
+    ang = xp.unwrap(xp.arctan2(C @ sg(e2), C @ sg(e1)))
+    monotone = xp.all(xp.diff(ang) > 0)
+    if xp is np and not monotone:
+        raise FittingError(_not_star_shaped(what))
     # the sampled angle starts at ang[0]; target angles 0, 2pi/n_u, ... measured from e1
-    targets = ang[0] + np.mod(-ang[0], 2 * np.pi) + 2 * np.pi * np.arange(n_u) / n_u
-    targets = np.where(targets >= ang[0] + 2 * np.pi, targets - 2 * np.pi, targets)
-    tk = np.interp(targets, ang, t)
-    for _ in range(4):  # Newton refinement of angle(C(t)) = target
+    targets = ang[0] + xp.mod(-ang[0], 2 * np.pi) + 2 * np.pi * xp.arange(n_u) / n_u
+    targets = xp.where(targets >= ang[0] + 2 * np.pi, targets - 2 * np.pi, targets)
+    tk = xp.interp(targets, ang, sg(t))
+    for it in range(4):  # Newton refinement of angle(C(t)) = target
+        last = it == 3
+        Pi, ci, a1, a2 = (P, centre, e1, e2) if last else (sg(P), sg(centre), sg(e1), sg(e2))
         B = design_matrix(knots, p, tk, n_derivs=1, periodic=True)
-        c = np.asarray(B[0] @ P) - centre
-        d = np.asarray(B[1] @ P)
-        x, y = c @ e1, c @ e2
-        dx, dy = d @ e1, d @ e2
-        cur = np.arctan2(y, x)
-        err = np.angle(np.exp(1j * (cur - targets)))
+        c = B[0] @ Pi
+        d = B[1] @ Pi
+        if xp is np:
+            c, d = np.asarray(c), np.asarray(d)
+        c = c - ci
+        x, y = c @ a1, c @ a2
+        dx, dy = d @ a1, d @ a2
+        cur = xp.arctan2(y, x)
+        err = xp.angle(xp.exp(1j * (cur - targets)))
         tk = tk - err / ((x * dy - y * dx) / (x * x + y * y))
-    return _eval(knots, p, P, tk)
+    return _eval(knots, p, P, tk, xp), monotone
 
 
-def _v_parameters(nets: np.ndarray, parametrization: str) -> np.ndarray:
+def _not_star_shaped(what: str) -> str:
+    return (f"{what}: the section is not star-shaped about its centroid (its polar angle is "
+            "not monotone), so points cannot be aligned by angle; use align='shift' with "
+            "compatible sections")
+
+
+def _map_sections(fn, secs, xp, *per_section):
+    """``fn((knots, P, p), *args_i)`` for every section ``i``: a Python loop on the host (the
+    eager path) returning a list; under tracing, when the sections share their shapes, one
+    ``jax.vmap`` returning stacked outputs (one copy of ``fn`` in the compiled program instead
+    of ``S``: measured 47 s -> a few seconds of XLA compilation for 4 sections)."""
+    shapes = {(tuple(s[0].shape), tuple(s[1].shape), s[2]) for s in secs}
+    if xp is np or len(shapes) > 1:
+        out = [fn(sec, *(a[i] for a in per_section)) for i, sec in enumerate(secs)]
+        return out if xp is np else jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
+    p = secs[0][2]
+    knots = jnp.stack([jnp.asarray(s[0]) for s in secs])
+    nets = jnp.stack([jnp.asarray(s[1]) for s in secs])
+    args = [jnp.stack([jnp.asarray(x) for x in a]) for a in per_section]
+    return jax.vmap(lambda k, P, *a: fn((k, P, p), *a))(knots, nets, *args)
+
+
+def _v_parameters(nets, parametrization: str, xp=np):
     """Column parameters averaged over the ``n_u`` columns (The NURBS Book section 9.2.5,
     A9.3): ``nets (S, n_u, 3) -> (S,)`` on ``[0, 1]``."""
     S = nets.shape[0]
     if parametrization == "uniform":
-        return np.linspace(0.0, 1.0, S)
-    d = np.linalg.norm(np.diff(nets, axis=0), axis=-1)  # (S - 1, n_u)
+        return xp.linspace(0.0, 1.0, S)
+    d = xp.linalg.norm(xp.diff(nets, axis=0), axis=-1)  # (S - 1, n_u)
     if parametrization == "centripetal":
-        d = np.sqrt(d)
+        d = xp.sqrt(d)
     total = d.sum(axis=0)
-    cols = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(d, axis=0)], axis=0) / total
+    cols = xp.concatenate([xp.zeros((1, d.shape[1])), xp.cumsum(d, axis=0)], axis=0) / total
     v = cols.mean(axis=1)
-    v[0], v[-1] = 0.0, 1.0
-    return v
+    return xp.concatenate([xp.zeros(1), v[1:-1], xp.ones(1)])
+
+
+def _fail(checks, xp, pred, message: str) -> None:
+    """Raise ``FittingError(message)`` now (concrete values) or record the check for
+    ``equinox.error_if`` (traced values; ``checks`` is ``None`` when they are switched off)."""
+    if xp is np:
+        if pred:
+            raise FittingError(message)
+    elif checks is not None:
+        checks.append((pred, message))
 
 
 def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: int | None = None,
          n_control_u: int | None = None, align: str = "angle", v_parametrization: str = "chord",
-         smoothing_v: float | None = None) -> NURBS:
+         smoothing_v: float | None = None, traced_checks: bool = True) -> NURBS:
     """Loft closed 3-D section curves (ordered along the vessel) into one NURBS surface.
+
+    Differentiable: ``jax.grad`` (and ``jax.jit``) of a loss of the surface with respect to the
+    sections' control points (hence, through :func:`~aortaiga.fitting.interpolate_closed`,
+    the data points) goes through the alignment and the column fit. The discrete decisions
+    (orientation sign, whole-span shift, the bracket of each angle-resampling parameter) are
+    piecewise constant and taken from the values (stop-gradient under tracing); the continuous
+    ones (centroids, normals, the carried frame, the resampling parameters, solved by Newton
+    with an implicit-function derivative) are differentiated.
 
     Args:
         curves: ``S >= 2`` closed (periodic) non-rational NURBS curves in mm (LPS), ordered
@@ -165,6 +231,16 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
         v_parametrization: ``"uniform"``, ``"chord"`` or ``"centripetal"`` (averaged over the
             columns).
         smoothing_v: bending-energy weight of the v approximation (only with ``n_control_v``).
+        traced_checks: only matters under JAX tracing (``jit``/``grad``/``vmap``), where the
+            host checks below cannot run: ``True`` (default) runs the geometric checks
+            (winding, crossing, star shape, knot compatibility) with ``equinox.error_if``,
+            which raises a runtime error carrying the same message when a check fails (under
+            ``equinox.filter_jit`` equinox's ``RuntimeError``; under plain ``jax.jit`` XLA
+            wraps it, on CPU as ``ValueError("INTERNAL: CpuCallback error ...")``); it
+            inserts a host callback, so a jitted function containing it is not kept in JAX's
+            persistent compilation cache. ``False`` leaves them out (the caller
+            answers for valid sections). Concrete (eager) calls always check on the host and
+            raise :class:`~aortaiga.errors.FittingError`.
 
     Returns:
         NURBS surface: ``knots = (U periodic, V clamped)``, ``degrees = (p_u, p_v)``,
@@ -180,39 +256,47 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
         raise FittingError(f"align must be one of {ALIGNMENTS}, got {align!r}")
     secs = _sections(curves)
     S = len(secs)
-    samples = [_samples(s) for s in secs]
-    centres = np.stack([s.mean(axis=0) for s in samples])
-    normals = np.stack([_newell_normal(s - c) for s, c in zip(samples, centres)])
-    areas = np.linalg.norm(normals, axis=-1)
-    if np.any(areas <= 1e-12 * np.max(areas)):
-        raise FittingError(f"loft: section {int(np.argmin(areas))} encloses no area")
+    # NumPy on concrete sections (the eager path, unchanged), jax.numpy under tracing
+    xp = np if all(isinstance(s[1], np.ndarray) for s in secs) else jnp
+    checks = None if (xp is np or not traced_checks) else []
+    samples = _map_sections(lambda sec: _samples(sec, xp), secs, xp)
+    centres = xp.stack([s.mean(axis=0) for s in samples])
+    normals = xp.stack([_newell_normal(s - c, xp) for s, c in zip(samples, centres)])
+    areas = xp.linalg.norm(normals, axis=-1)
+    _fail(checks, xp, xp.any(areas <= 1e-12 * xp.max(areas)),
+          "loft: section " + (f"{int(np.argmin(areas))} " if xp is np else "") + "encloses no area")
     normals = normals / areas[:, None]
     # vessel direction at every section (forward/backward differences of the centroids)
-    direc = np.gradient(centres, axis=0)
-    dn = np.linalg.norm(direc, axis=-1)
-    if np.any(dn <= 0):
-        raise FittingError("loft: two consecutive sections have the same centroid")
-    side = np.einsum("ij,ij->i", normals, direc / dn[:, None])
-    if np.any(np.abs(side) < 1e-6):
-        i = int(np.argmin(np.abs(side)))
-        raise FittingError(f"loft: section {i} lies along the vessel direction, not across it")
-    if not (np.all(side > 0) or np.all(side < 0)):
-        wrong = np.flatnonzero(np.sign(side) != np.sign(np.median(side)))
-        raise FittingError(
-            f"loft: sections {wrong.tolist()} are wound the other way round the vessel than the "
-            "rest (different orientation); reverse their point order so every section has the "
-            "same orientation"
-        )
-    sgn = float(np.sign(side[0]))
+    direc = xp.gradient(centres, axis=0)
+    dn = xp.linalg.norm(direc, axis=-1)
+    _fail(checks, xp, xp.any(dn <= 0), "loft: two consecutive sections have the same centroid")
+    side = xp.einsum("ij,ij->i", normals, direc / dn[:, None])
+    if xp is np:
+        if np.any(np.abs(side) < 1e-6):
+            i = int(np.argmin(np.abs(side)))
+            raise FittingError(f"loft: section {i} lies along the vessel direction, not across it")
+        if not (np.all(side > 0) or np.all(side < 0)):
+            wrong = np.flatnonzero(np.sign(side) != np.sign(np.median(side)))
+            raise FittingError(
+                f"loft: sections {wrong.tolist()} are wound the other way round the vessel than "
+                "the rest (different orientation); reverse their point order so every section has "
+                "the same orientation"
+            )
+    elif checks is not None:
+        checks.append((jnp.any(jnp.abs(side) < 1e-6),
+                       "loft: a section lies along the vessel direction, not across it"))
+        checks.append((~(jnp.all(side > 0) | jnp.all(side < 0)),
+                       "loft: some sections are wound the other way round the vessel than the rest "
+                       "(different orientation); reverse their point order so every section has "
+                       "the same orientation"))
+    sgn = xp.sign(_stop(side[0], xp))
     ahead = normals * sgn  # unit normals pointing along the vessel
     for i in range(S - 1):
         a = (samples[i + 1] - centres[i]) @ ahead[i]
         b = (samples[i] - centres[i + 1]) @ ahead[i + 1]
-        if np.min(a) <= 0 or np.max(b) >= 0:
-            raise FittingError(
-                f"loft: sections {i} and {i + 1} cross or touch (or are out of order along the "
-                "vessel); sections must be ordered and must not intersect"
-            )
+        _fail(checks, xp, (xp.min(a) <= 0) | (xp.max(b) >= 0),
+              f"loft: sections {i} and {i + 1} cross or touch (or are out of order along the "
+              "vessel); sections must be ordered and must not intersect")
 
     # reference directions: section 0's first point, carried along by the rotations taking one
     # section normal to the next (discrete rotation-minimising frame: no twist)
@@ -220,9 +304,9 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
     e1 = samples[0][0] - centres[0]
     for i in range(S):
         if i:
-            e1 = _rotation_between(normals[i - 1], normals[i]) @ e1
+            e1 = _rotation_between(normals[i - 1], normals[i], xp) @ e1
         e1 = e1 - (e1 @ normals[i]) * normals[i]
-        e1 = e1 / np.linalg.norm(e1)
+        e1 = e1 / xp.linalg.norm(e1)
         frames.append(e1)
 
     if align == "angle":
@@ -230,41 +314,59 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
         n_u = int(n_control_u) if n_control_u is not None else max(s[1].shape[0] for s in secs)
         if n_u < p_u + 1:
             raise FittingError(f"loft: n_control_u={n_u} is too small for degree {p_u}")
-        pts = [_angle_resample(sec, centres[i], normals[i], frames[i], n_u, f"loft (section {i})")
-               for i, sec in enumerate(secs)]
-        fit = interpolate_closed(np.stack(pts), p_u, "uniform", repeated_first=False)
-        U = np.asarray(fit.knots[0])
-        nets = np.asarray(fit.control_points)[:, :n_u]
+        names = [f"loft (section {i})" for i in range(S)]
+        if xp is np:
+            pts = [_angle_resample(sec, centres[i], normals[i], frames[i], n_u, names[i])[0]
+                   for i, sec in enumerate(secs)]
+        else:
+            pts, monotone = _map_sections(
+                lambda sec, c, nrm, e: _angle_resample(sec, c, nrm, e, n_u, "loft", jnp),
+                secs, xp, centres, normals, frames)
+            if checks is not None:
+                checks.append((~jnp.all(monotone), _not_star_shaped("loft: a section")))
+        fit = interpolate_closed(xp.stack(pts), p_u, "uniform", repeated_first=False)
+        U = fit.knots[0]
+        nets = fit.control_points[:, :n_u]
+        if xp is np:
+            U, nets = np.asarray(U), np.asarray(nets)
     else:
         knots0, P0, p_u = secs[0]
         for i, (k, P, p) in enumerate(secs):
-            if p != p_u or k.shape != knots0.shape or not np.allclose(k, knots0, rtol=0, atol=1e-12 * max(1.0, np.abs(knots0).max())):
-                raise FittingError(
-                    f"loft: section {i} has another degree or knot vector than section 0; use "
-                    "align='angle' (refits all sections on a common knot vector)"
-                )
+            message = (f"loft: section {i} has another degree or knot vector than section 0; use "
+                       "align='angle' (refits all sections on a common knot vector)")
+            if p != p_u or k.shape != knots0.shape:
+                raise FittingError(message)
+            same = xp.allclose(k, knots0, rtol=0,
+                               atol=1e-12 * xp.maximum(1.0, xp.abs(knots0).max()))
+            _fail(checks, xp, xp.logical_not(same), message)
         U = knots0
-        nets = np.stack([s[1] for s in secs])
+        nets = xp.stack([s[1] for s in secs])
         n_u = nets.shape[1]
         if align == "shift":
-            uniform = np.allclose(np.diff(U), np.diff(U)[0], rtol=1e-12, atol=0)
-            if not uniform:
-                raise FittingError("loft: align='shift' needs uniform periodic knots")
+            uniform = xp.allclose(xp.diff(U), xp.diff(U)[0], rtol=1e-12, atol=0)
+            _fail(checks, xp, xp.logical_not(uniform),
+                  "loft: align='shift' needs uniform periodic knots")
             # start each section at the span boundary whose curve point lies nearest (in polar
             # angle) to the section's reference direction; a shift by whole spans of uniform
             # periodic knots changes the parametrization, not the curve.
-            lo, T = float(U[p_u]), float(U[n_u + p_u] - U[p_u])
-            t_k = lo + T * np.arange(n_u) / n_u
+            lo, T = U[p_u], U[n_u + p_u] - U[p_u]
+            t_k = lo + T * xp.arange(n_u) / n_u
+            shifted = []
+            B = None if xp is np else design_matrix(U, p_u, t_k, periodic=True)  # shared U
             for i in range(S):
-                c = _eval(U, p_u, nets[i], t_k) - centres[i]
-                e2 = np.cross(normals[i], frames[i])
-                ang = np.arctan2(c @ e2, c @ frames[i])
-                nets[i] = np.roll(nets[i], -int(np.argmin(np.abs(ang))), axis=0)
+                c = (_eval(U, p_u, nets[i], t_k, xp) if B is None else B @ nets[i]) - centres[i]
+                e2 = xp.cross(normals[i], frames[i])
+                ang = xp.arctan2(c @ e2, c @ frames[i])
+                k = xp.argmin(xp.abs(_stop(ang, xp)))
+                shifted.append(xp.roll(nets[i], -(int(k) if xp is np else k), axis=0))
+            nets = xp.stack(shifted)
+    if checks:
+        nets = _error_if_any(nets, checks)
     # columns along v
     p_v = min(int(degree_v), S - 1)
     if p_v < 1:
         raise FittingError("loft: degree_v must be >= 1")
-    v = _v_parameters(nets, v_parametrization)
+    v = _v_parameters(nets, v_parametrization, xp)
     cols = jnp.asarray(nets.reshape(S, n_u * 3))  # every column coordinate is one 'dimension'
     if n_control_v is None:
         col_fit = interpolate_open(cols, p_v, parameters=v)
@@ -272,7 +374,17 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
         col_fit = approximate_open(cols, int(n_control_v), p_v, parameters=v,
                                    smoothing=smoothing_v)
     n_v = col_fit.control_points.shape[0]
-    Q = np.asarray(col_fit.control_points).reshape(n_v, n_u, 3).transpose(1, 0, 2)  # (n_u, n_v, 3)
+    Q = col_fit.control_points.reshape(n_v, n_u, 3).transpose(1, 0, 2)  # (n_u, n_v, 3)
+    if xp is np:
+        Q = np.asarray(Q)
     p_u = int(len(U) - n_u - 1) // 2
-    Q = np.concatenate([Q, Q[:p_u]], axis=0)
+    Q = xp.concatenate([Q, Q[:p_u]], axis=0)
     return NURBS((jnp.asarray(U), col_fit.knots), Q, (p_u, p_v), periodic=(True, False))
+
+
+def _error_if_any(x, checks):
+    """Attach the traced geometric checks to ``x`` with ``equinox.error_if`` (one per
+    message, so the runtime error names the failed check)."""
+    for pred, message in checks:
+        x = eqx.error_if(x, pred, message)
+    return x
