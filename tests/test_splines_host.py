@@ -14,7 +14,8 @@ import aortaiga  # noqa: F401
 from aortaiga.errors import InputError, ShapeError
 from aortaiga.splines import NURBS, derivatives, evaluate, torus_sector
 from aortaiga.splines import knots as kn
-from aortaiga.splines.host import derivatives_host, evaluate_host
+from aortaiga.splines import design_matrix
+from aortaiga.splines.host import derivatives_host, design_matrix_host, evaluate_host
 
 HYP = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -104,3 +105,24 @@ def test_bad_input_is_refused():
         evaluate_host("not a spline", 0.1)
     with pytest.raises(InputError, match="concrete"):
         jax.jit(lambda s: evaluate_host(s, 0.1, 0.1))(t)
+
+
+@HYP
+@given(seed=st.integers(0, 2**31 - 1), p=st.integers(1, 4), periodic=st.booleans())
+def test_design_matrix_host_matches_scipy_and_jax(seed, p, periodic):
+    rng = np.random.default_rng(seed)
+    if periodic:
+        s = int(rng.integers(1, 7))
+        bp = np.r_[0.0, np.sort(rng.uniform(0.05, 0.95, s - 1)), 1.0] if s > 1 else np.array([0.0, 1.0])
+        U = kn.periodic_knot_vector(bp, p)
+    else:
+        U = random_open_knots(rng, p + 1 + int(rng.integers(0, 8)), p)
+    u = rng.uniform(-0.5, 1.5, (5, 7))
+    B = design_matrix_host(U, p, u, n_derivs=2, periodic=periodic)
+    J = np.asarray(design_matrix(U, p, u, n_derivs=2, periodic=periodic))
+    assert B.shape == J.shape
+    np.testing.assert_allclose(B, J, rtol=0, atol=1e-12 * max(1.0, np.abs(J).max()))
+    if not periodic:  # scipy, columns one at a time (extrapolating like ours)
+        n = U.size - p - 1
+        ref = np.stack([BSpline(U, np.eye(n)[i], p)(u, nu=1) for i in range(n)], -1)
+        np.testing.assert_allclose(B[1], ref, rtol=0, atol=1e-10 * max(1.0, np.abs(ref).max()))

@@ -25,7 +25,7 @@ from .basis import _basis_flat
 from .evaluate import _rational_from_homogeneous
 from .spline import NURBS
 
-__all__ = ["evaluate_host", "derivatives_host"]
+__all__ = ["evaluate_host", "derivatives_host", "design_matrix_host"]
 
 # Points per block: bounds the gathered local net, (block, (p+1)^d, dim+1) floats.
 _BLOCK = 32768
@@ -133,3 +133,36 @@ def evaluate_host(spline: NURBS, *params) -> np.ndarray:
     if spline.rational:
         a = a[:, :-1] / a[:, -1:]
     return a.reshape(shape + (spline.dim,))
+
+
+def design_matrix_host(knots, degree: int, u, n_derivs: int = 0, periodic: bool = False) -> np.ndarray:
+    """NumPy twin of :func:`aortaiga.splines.design_matrix` for concrete input: the dense
+    collocation matrix ``B[..., m, i] = N_i^{(d)}(u_m)``, shape ``S + (n_f,)`` (or
+    ``(k + 1,) + S + (n_f,)`` with ``n_derivs = k > 0``), ``n_f = n`` or ``n - p`` periodic (the
+    last ``p`` columns folded onto the first ``p``)."""
+    if any(isinstance(x, jax.core.Tracer) for x in (knots, u)):
+        raise InputError("design_matrix_host needs concrete input; use aortaiga.splines.design_matrix under jax")
+    if isinstance(n_derivs, bool) or not isinstance(n_derivs, (int, np.integer)) or n_derivs < 0:
+        raise InputError(f"n_derivs must be a non-negative int, got {n_derivs!r}")
+    U = np.asarray(knots, dtype=np.float64)
+    p, nd = int(degree), int(n_derivs)
+    if U.ndim != 1 or U.shape[0] < 2 * p + 2:
+        raise ShapeError(f"a degree-{p} knot vector needs at least {2 * p + 2} knots, got shape {U.shape}")
+    n = U.shape[0] - p - 1
+    uu = np.asarray(u, dtype=np.float64)
+    flat = uu.reshape(-1)
+    if periodic:
+        flat = U[p] + np.mod(flat - U[p], U[n] - U[p])
+    span = _span(U, p, n, flat)
+    ders = _basis_flat(U, p, flat, span, nd)
+    vals = np.stack([np.stack(row, axis=-1) for row in ders], axis=0)  # (nd+1, M, p+1)
+    n_f = n - p if periodic else n
+    cols = span[:, None] - p + np.arange(p + 1)
+    if periodic:
+        cols = np.mod(cols, n_f)
+    out = np.zeros((nd + 1, flat.shape[0], n_f))
+    rows = np.broadcast_to(np.arange(flat.shape[0])[:, None], cols.shape)
+    for d in range(nd + 1):  # add.at: a periodic column can receive two terms when n - p <= p
+        np.add.at(out[d], (rows, cols), vals[d])
+    out = out.reshape((nd + 1,) + uu.shape + (n_f,))
+    return out[0] if nd == 0 else out
