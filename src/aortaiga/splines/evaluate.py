@@ -264,7 +264,7 @@ def _chunk_rational_tangent(coeffs, dcoeffs, s, t, p: int) -> jax.Array:
     rows = jax.lax.gather(coeffs, s, _GATHER_ROWS, (1, coeffs.shape[1]),
                           mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
     # Horner for the primal (A, w): it is not transposed, and a product-sum here becomes an
-    # XLA:CPU library reduction per chunk (measured 3x slower for the whole loop)
+    # XLA:CPU library reduction per chunk (the transposed loop measured 1.6x slower)
     a = horner(rows.reshape(s.shape[0], p + 1, -1), t[:, 0])[:, 0]
     da = _chunk_tangent(dcoeffs, s, t, p, 0)
     w = a[:, -1:]
