@@ -74,7 +74,9 @@ def main():
         "LevenbergMarquardt": optx.LevenbergMarquardt(rtol=tol, atol=tol),
         "Dogleg": optx.Dogleg(rtol=tol, atol=tol),
         "BFGS": optx.BFGS(rtol=tol, atol=tol),
+        "NonlinearCG": optx.NonlinearCG(rtol=tol, atol=tol),
         "Newton (root of the gradient)": optx.Newton(rtol=tol, atol=tol),
+        "Chord (root of the gradient)": optx.Chord(rtol=tol, atol=tol),
     }
     for par in args.parametrizations.split(","):
         lsq = approximate_closed(E, 12, parametrization=par, n_project=4)

@@ -25,17 +25,18 @@ TOL = 1e-8
 # needs; at 0.03 it is indefinite there on these sections (measured min/max eigenvalue
 # -1.6e-3 / 0.15) and Newton diverges on 4 of 6 (reported as FittingError, tested below).
 MU = 0.3
-# Agreement bound between solvers, mm. The eliminated solvers stop when a step changes P by
-# less than ~TOL * 15 mm; the reference alternation is converged to 1e-11 (linear rate, so its
-# error is a few times its last step). Measured on these sections: largest difference 3e-7 mm
-# (Newton, BFGS, Gauss-Newton, Levenberg-Marquardt, Dogleg) and 2e-5 mm for the default
-# alternation (tolerance 1e-6); 1e-4 mm is a thousandth of the noise (0.1 mm).
-AGREE_MM = 1e-4
+# Agreement bound between solvers, mm. Every solver stops when a step changes the control
+# points (O(15 mm)) by less than its tolerance; the reference alternation is converged to
+# 1e-11. Measured on these sections (largest control-point difference to the reference):
+# Newton 4e-10, Gauss-Newton 4e-8, Levenberg-Marquardt 4e-8, Dogleg 1e-7, BFGS 1.1e-6 (all at
+# TOL) and 5.1e-6 mm for the default alternation (tolerance 1e-6, linear rate, so its error is
+# a few of its last steps). 2e-5 mm keeps a 4x margin over the worst and is 1/5000 of the noise.
+AGREE_MM = 2e-5
 
+# One or two solvers per family (Dogleg agrees as well, 1e-7 mm; it is in the benchmark).
 FAMILIES = {
     "least squares: GaussNewton": optx.GaussNewton(rtol=TOL, atol=TOL),
     "least squares: LevenbergMarquardt": optx.LevenbergMarquardt(rtol=TOL, atol=TOL),
-    "least squares: Dogleg": optx.Dogleg(rtol=TOL, atol=TOL),
     "minimiser: BFGS": optx.BFGS(rtol=TOL, atol=TOL),
     "root finder: Newton": optx.Newton(rtol=TOL, atol=TOL),
     "fixed point: FixedPointIteration (default)": None,
@@ -66,7 +67,7 @@ def test_solver_family_beats_least_squares_and_agrees_with_alternation(sections,
     # and it is the same minimiser as the alternation's fixed point
     dp = np.abs(np.asarray(fit.control_points) - np.asarray(ref.control_points)).max()
     assert dp < AGREE_MM, (name, dp)
-    np.testing.assert_allclose(fit.distance_rms, ref.distance_rms, rtol=1e-5)
+    np.testing.assert_allclose(fit.distance_rms, ref.distance_rms, rtol=1e-6)  # 2.4e-7 measured
 
 
 def test_alternation_fixed_point_does_not_depend_on_tangential_weight(sections):
