@@ -296,7 +296,9 @@ def test_piecewise_basis_equals_cox_de_boor(kv, outside, seed):
     r2, c2, d2 = design_matrix_sparse(U, p, u)
     np.testing.assert_array_equal(np.asarray(cols), np.asarray(c2))
     np.testing.assert_array_equal(np.asarray(rows), np.asarray(r2))
-    np.testing.assert_allclose(data, d2, rtol=0, atol=1e-13)
+    # extrapolated values grow like (distance outside)^p (343 for 0.3 beyond a 0.05 span):
+    # round-off is relative to the largest value
+    np.testing.assert_allclose(data, d2, rtol=0, atol=1e-13 * max(1.0, float(np.abs(d2).max())))
 
 
 def test_span_lookup_on_strongly_graded_breakpoints():
