@@ -115,8 +115,9 @@ class PiecewisePolynomial(eqx.Module):
         return f - 1 if self.rational else f
 
     def _homogeneous(self, u: jax.Array, nd: int) -> jax.Array:
-        # The barrier materializes (span, t) once: otherwise XLA re-runs the span lookup for
-        # every output coordinate it fuses the gather into.
+        # The barrier asks for (span, t) to be materialized once rather than the lookup being
+        # re-run per output coordinate (XLA:CPU strips it before fusion and materializes the
+        # lookup by itself; timed the same with and without).
         s, t = jax.lax.optimization_barrier(self.basis._locate(u))
         return _span_polynomials(self.coeffs, s, t, self.degree, nd)  # (M, nd + 1, F)
 
