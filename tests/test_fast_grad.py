@@ -238,3 +238,24 @@ def test_rational_parameter_gradient_matches_scipy_quotient_rule():
     B = basis_matrix(U, p, u)
     ref = x1 + (B * w[None, :] / (B @ w)[:, None]) @ dP
     np.testing.assert_allclose(jv, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+
+
+def test_rational_hessian_in_the_weights_matches_the_cox_de_boor_path():
+    # second derivatives differentiate the rule's chunked loop (primal recomputed per chunk);
+    # the reference is plain autodiff of the A2.2 path (traced knots), a separate code path
+    rng = np.random.default_rng(17)
+    p, n = 3, 8
+    U = random_open_knots(rng, n, p)
+    P = jnp.asarray(rng.normal(size=(n, 2)) * 5.0)
+    w = jnp.asarray(rng.uniform(0.5, 2.0, n))
+    u = jnp.asarray(rng.uniform(0.0, 1.0, M_PRIME))
+    g = jnp.asarray(rng.normal(size=(M_PRIME, 2)))
+    c = curve(U, P, p, weights=w)
+    pb = curve_evaluator(c).basis
+    fast = lambda w_: jnp.sum(piecewise_polynomial(pb, P, w_)(u) * g)  # noqa: E731
+    general = jax.jit(lambda w_, K: jnp.sum(evaluate_module.evaluate(
+        c.replace(weights=w_, knots=(K,)), u) * g))
+    H = jax.jit(jax.jacfwd(jax.grad(fast)))(w)
+    H_ref = jax.hessian(general)(w, jnp.asarray(U))
+    np.testing.assert_allclose(H, H_ref, rtol=0, atol=1e-11 * float(jnp.abs(H_ref).max()))
+    np.testing.assert_allclose(H, H.T, rtol=0, atol=1e-11 * float(jnp.abs(H).max()))
