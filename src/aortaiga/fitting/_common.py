@@ -287,7 +287,8 @@ def span_quadrature(breakpoints: jax.Array, n_gauss: int) -> tuple[jax.Array, ja
 
 
 def project_points(knots, degree: int, control_points, points, t0, periodic: bool,
-                   n_iter: int = 8, anchor=None, anchor_weight=0.0, anchor_scale=None):
+                   n_iter: int = 8, anchor=None, anchor_weight=0.0, anchor_scale=None,
+                   step_tol: float | None = None):
     """Foot-point projection of points onto a curve: Newton on ``C'(t).(C(t) - D) = 0``.
 
     Args:
@@ -306,6 +307,10 @@ def project_points(knots, degree: int, control_points, points, t0, periodic: boo
             ``s^2`` is the mean ``|C'(t)|^2`` of the current iterate, which makes the anchored
             objective depend on the curve's speed (a fixed value makes it one fixed function
             of the curve and the parameters, see :mod:`aortaiga.fitting.odf`).
+        step_tol: ``None``: exactly ``n_iter`` steps (reverse-differentiable). A float: at
+            most ``n_iter`` steps, stopping once no parameter moves by more than ``step_tol``
+            mean knot spans (a ``while_loop``: not reverse-differentiable, for callers that
+            supply the derivative themselves, e.g. by the implicit function theorem).
 
     Returns:
         ``(t, distance)``, shapes ``(m,)``: foot parameters (closed: not wrapped) and
@@ -331,7 +336,21 @@ def project_points(knots, degree: int, control_points, points, t0, periodic: boo
         t = t + jnp.clip(-g / h, -max_step, max_step)
         return t if periodic else jnp.clip(t, lo, hi)
 
-    t = jax.lax.fori_loop(0, int(n_iter), body, t0)
+    if step_tol is None:
+        t = jax.lax.fori_loop(0, int(n_iter), body, t0)
+    else:
+        tol = float(step_tol) * (hi - lo) / (n - p)
+
+        def cond(state):
+            i, _, moved = state
+            return (i < int(n_iter)) & (moved > tol)
+
+        def step(state):
+            i, t, _ = state
+            t_new = body(i, t)
+            return i + 1, t_new, jnp.max(jnp.abs(t_new - t))
+
+        _, t, _ = jax.lax.while_loop(cond, step, (0, t0, jnp.asarray(jnp.inf, t0.dtype)))
     c = design_matrix(knots, p, t, periodic=periodic) @ control_points
     return t, norm_safe(c - points)
 

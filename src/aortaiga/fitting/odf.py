@@ -49,8 +49,14 @@ The fit is one optimistix problem whose kind follows the ``solver`` passed:
   residual vector ``r(P) = (sqrt(w_k / W) (C(t*_k; P) - D_k), sqrt(mu s^2 w_k / W)
   (t*_k - t0_k), sqrt(lambda) E-rows . P)`` with ``|r|^2 = phi``; minimisers get ``phi``;
   root finders solve ``grad phi(P) = 0`` (the first-order optimality condition of the same
-  objective, with the exact reduced Hessian as Jacobian; a root finder can also stop at a
-  saddle, which from the least-squares start has not been observed). The derivative of
+  objective, with the exact reduced Hessian as Jacobian). Root finders have no
+  globalisation (no line search or trust region, and a root may be a saddle): Newton needs a
+  start where the reduced Hessian is positive definite. Measured on 6 x 40 unevenly spaced
+  noisy ellipse points with uniform start parameters: at the default anchor the Hessian is
+  indefinite at the least-squares start (eigenvalues -1.6e-3 .. 0.15) and Newton diverges on 4
+  of 6 sections (reported as ``FittingError``, never returned); with ``anchor_weight=0.3`` it
+  converges in 4-7 steps. Prefer least squares (Gauss-Newton) or the alternation from poor
+  starts. The derivative of
   ``t*`` follows from the implicit function theorem on the 1-D stationarity condition
   ``g = C'(t) . (C(t) - D) + mu s^2 (t - t0) = 0``: ``dt* = -(dg/dP dP + dg/dD dD +
   dg/dt0 dt0) / (dg/dt)``, supplied as a ``jax.custom_jvp`` (so it also serves the
@@ -148,8 +154,9 @@ def _anchored_foot(p: int, n_iter: int):
 
     @jax.custom_jvp
     def foot(knots, P, D, t0, mu, s2):
+        # stops once converged (1e-12 spans): the derivative is the IFT's, never the loop's
         t, _ = project_points(knots, p, P, D, t0, periodic=True, n_iter=n_iter, anchor=t0,
-                              anchor_weight=mu, anchor_scale=s2)
+                              anchor_weight=mu, anchor_scale=s2, step_tol=1e-12)
         return t
 
     @foot.defjvp
@@ -343,9 +350,10 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
             the final distances.
         linear_solver: lineax solver of the start fit and the alternation's linear steps
             (default Cholesky).
-        n_foot: Newton steps of the anchored foot-point problem from ``t0`` for the
+        n_foot: most Newton steps of the anchored foot-point problem from ``t0`` for the
             eliminated solvers (least squares, minimisers, root finders); each step moves at
-            most half a knot span.
+            most half a knot span, and the iteration stops once no parameter moves by more
+            than 1e-12 spans.
 
     Returns:
         :class:`CurveFit` whose ``parameters`` are (up to the tolerance) the foot points, so
