@@ -236,12 +236,30 @@ def centerline_from_spline(spline, residuals_mm=None, knot_spacing_mm: float = f
         m = max(1, int(math.ceil(approx / 1.0)))
         pieces.append(np.linspace(a, b, m + 1)[:-1])
     u_table = np.concatenate(pieces + [np.array([hi])])
-    half = 0.5 * np.diff(u_table)
-    nodes = u_table[:-1, None] + half[:, None] * (_GL_NODES[None, :] + 1.0)
-    speed = np.linalg.norm(bspl(nodes, nu=1), axis=-1)
-    if np.min(speed) < 1e-12:
-        raise GeometryError("the centerline spline has a zero tangent (a cusp); refit it")
-    ds = half * (speed @ _GL_WEIGHTS)
+
+    def gauss(a, b):  # 10-point Gauss-Legendre arclength of each piece [a, b]
+        half = 0.5 * (b - a)
+        speed = np.linalg.norm(bspl(a[:, None] + half[:, None] * (_GL_NODES[None, :] + 1.0), nu=1), axis=-1)
+        return half * (speed @ _GL_WEIGHTS), speed.min() if speed.size else np.inf
+
+    # The speed |C'| is not a polynomial (a square root), and near a sharp bend it varies too
+    # fast for 10 nodes per millimetre: halve a piece until its rule agrees with that of its
+    # halves to 1e-13 (adaptive Gauss-Legendre).
+    a, b = u_table[:-1], u_table[1:]
+    for _ in range(20):
+        whole, vmin = gauss(a, b)
+        if vmin < 1e-12:
+            raise GeometryError("the centerline spline has a zero tangent (a cusp); refit it")
+        mid = 0.5 * (a + b)
+        halves = gauss(a, mid)[0] + gauss(mid, b)[0]
+        bad = np.abs(whole - halves) > 1e-13 * np.maximum(halves, 1e-12)
+        if not np.any(bad):
+            break
+        a, b = np.concatenate([a, mid[bad]]), np.concatenate([np.where(bad, mid, b), b[bad]])
+        order = np.argsort(a)
+        a, b = a[order], b[order]
+    u_table = np.concatenate([a, b[-1:]])
+    ds = gauss(a, b)[0]
     s_table = np.concatenate([[0.0], np.cumsum(ds)])
     length = float(s_table[-1])
     if not length > 0:
