@@ -119,3 +119,15 @@ def test_solvers_that_cannot_pose_this_problem_raise_fitting_error():
     with pytest.raises(FittingError, match="did not converge"):
         fit_orthogonal_closed(bad_start, 12, parametrization="uniform",
                               solver=optx.Newton(rtol=TOL, atol=TOL), max_steps=1000)
+
+
+def test_smoothing_and_weights_reach_the_same_minimiser():
+    # the bending-energy rows and per-point weights enter the eliminated residual and the
+    # alternation's step the same way (measured difference 1e-10 mm at these tolerances)
+    pts = _noisy_ellipses(3, 3)
+    w = np.random.default_rng(0).uniform(0.5, 2.0, (3, 40))
+    kw = dict(parametrization="chord", smoothing=1e-5, weights=w, max_steps=4000)
+    ref = fit_orthogonal_closed(pts, 16, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11),
+                                **kw)
+    fit = fit_orthogonal_closed(pts, 16, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10), **kw)
+    assert np.abs(np.asarray(fit.control_points) - np.asarray(ref.control_points)).max() < 1e-8
