@@ -46,6 +46,7 @@ import numpy as np
 
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
+from ..splines.host import design_matrix_host
 from ..splines.spline import NURBS
 from ._common import CurveFit, is_concrete
 from .closed import interpolate_closed
@@ -84,8 +85,9 @@ def _sections(curves) -> list[tuple[jax.Array | np.ndarray, jax.Array | np.ndarr
 
 
 def _eval(knots, p, P, t, xp=np):
-    c = design_matrix(knots, p, t, periodic=True) @ P
-    return np.asarray(c) if xp is np else c
+    if xp is np:  # host checks in NumPy: no JIT compile per section shape (aortaiga.splines.host)
+        return design_matrix_host(knots, p, t, periodic=True) @ np.asarray(P)
+    return design_matrix(knots, p, t, periodic=True) @ P
 
 
 def _samples(sec, xp=np, k_per_span: int = 8):
@@ -145,11 +147,13 @@ def _angle_resample(sec, centre, normal, e1, n_u: int, what: str, xp=np):
     for it in range(4):  # Newton refinement of angle(C(t)) = target
         last = it == 3
         Pi, ci, a1, a2 = (P, centre, e1, e2) if last else (sg(P), sg(centre), sg(e1), sg(e2))
-        B = design_matrix(knots, p, tk, n_derivs=1, periodic=True)
+        if xp is np:
+            B = design_matrix_host(knots, p, tk, n_derivs=1, periodic=True)
+            Pi = np.asarray(Pi)
+        else:
+            B = design_matrix(knots, p, tk, n_derivs=1, periodic=True)
         c = B[0] @ Pi
         d = B[1] @ Pi
-        if xp is np:
-            c, d = np.asarray(c), np.asarray(d)
         c = c - ci
         x, y = c @ a1, c @ a2
         dx, dy = d @ a1, d @ a2
