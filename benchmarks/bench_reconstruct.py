@@ -8,7 +8,10 @@ fresh processes (process start, imports and JIT compilation included every time)
 
 1. with an empty JAX compilation cache (the very first run on a machine);
 2. with the cache the first run filled (every later run: the usual cold start);
-3. once more, to see the spread.
+3. once more, to see the spread;
+4. on a *different* scan (another modality, orientation, shape and spacing) with the cache the
+   first scan filled: fits pad their sizes to shape buckets, so a new patient should find its
+   compiled code in the cache too (``--no-other`` skips this).
 
 Prints wall time, peak resident memory of the child process and the stage timings from
 ``report.json``. Nothing is written outside the temporary folder.
@@ -48,6 +51,7 @@ def main() -> None:
     ap.add_argument("--spacing", type=float, nargs=3, default=None, help="mm per axis (default covers ~ the thorax)")
     ap.add_argument("--orientation", default="coronal")
     ap.add_argument("--modality", default="MR")
+    ap.add_argument("--no-other", action="store_true", help="skip the run on a different scan")
     args = ap.parse_args()
 
     from aortaiga.imaging.dicom_write import write_dicom_series
@@ -72,12 +76,21 @@ def main() -> None:
         for label in ("empty compilation cache", "warm compilation cache", "warm compilation cache (again)"):
             wall, peak, report = run_cli(tmp / "dicom", tmp / f"out-{len(rows)}", cache)
             rows.append((label, wall, peak, report["timings_s"]))
-        print(f"\n{'run':34} {'wall [s]':>9} {'peak RSS [MB]':>14}")
+        if not args.no_other:
+            # another patient: CT, axial, 120 x 400 x 448 at 2.0 x 0.7 x 0.7 mm, other noise seed
+            other_mod = "CT" if args.modality == "MR" else "MR"
+            vol2, _ = make_phantom(shape=(120, 400, 448), spacing=(2.0, 0.7, 0.7), orientation="axial",
+                                   modality=other_mod, seed=1)
+            write_dicom_series(vol2, tmp / "dicom-other", modality=other_mod)
+            wall, peak, report = run_cli(tmp / "dicom-other", tmp / "out-other", cache)
+            rows.append((f"other scan ({other_mod} axial), same cache", wall, peak, report["timings_s"]))
+        print(f"\n{'run':40} {'wall [s]':>9} {'peak RSS [MB]':>14}")
         for label, wall, peak, _ in rows:
-            print(f"{label:34} {wall:9.1f} {peak:14.0f}")
-        print("\nstage timings of the last run [s]:")
-        for k, v in rows[-1][3].items():
-            print(f"  {k:16} {v:8.2f}")
+            print(f"{label:40} {wall:9.1f} {peak:14.0f}")
+        for label, _, _, timings in rows[2:]:
+            print(f"\nstage timings, {label} [s]:")
+            for k, v in timings.items():
+                print(f"  {k:18} {v:8.2f}")
         print("\ntarget: <= 20 s wall from a cold process start, peak memory <= 2048 MB")
 
 
