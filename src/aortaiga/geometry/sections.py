@@ -503,7 +503,9 @@ class _Sampler:
         return vals.reshape(pts.shape[:-1])
 
 
-def _make_sampler(image, mask, affine, centres, radius_bound, order) -> _Sampler:
+def _make_sampler(image, mask, affine, centres, radius_bound, order, copy: bool = True) -> _Sampler:
+    """With ``copy=False`` (a quick probe at order 1) a floating-point image is sampled in place
+    (a view of the crop, no float64 copy of ~10^7 voxels)."""
     ref = image if image is not None else mask
     inv_full = np.linalg.inv(affine)
     idx = centres @ inv_full[:3, :3].T + inv_full[:3, 3]
@@ -519,7 +521,9 @@ def _make_sampler(image, mask, affine, centres, radius_bound, order) -> _Sampler
     inv = shift @ inv_full
     img = None
     if image is not None:
-        img = np.asarray(image[sl], dtype=np.float64)
+        crop = image[sl]
+        img = crop if (not copy and order == 1 and np.issubdtype(crop.dtype, np.floating)) \
+            else np.asarray(crop, dtype=np.float64)
         if order > 1:
             img = _ndi.spline_filter(img, order=order, mode="mirror")
     msk = None if mask is None else np.asarray(mask[sl], dtype=np.float32)
@@ -770,7 +774,7 @@ def sample_sections(
     bound = float(max_plane_radius_mm) if max_plane_radius_mm is not None else (
         float(plane_radius_mm) * 2 if plane_radius_mm is not None else 0.0)
     # Crop bound: estimate from a coarse ray-cast on the full arrays at the middle station.
-    probe = _make_sampler(img, msk, aff, centres, 0.0 if bound else 60.0, 1)
+    probe = _make_sampler(img, msk, aff, centres, 0.0 if bound else 60.0, 1, copy=False)
     if not bound:
         est = [
             _initial_radius(probe, centres[i], frames[i], level, pixel, 60.0)
