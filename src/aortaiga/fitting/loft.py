@@ -170,14 +170,14 @@ def _not_star_shaped(what: str) -> str:
 
 
 def _map_sections(fn, secs, xp, *per_section):
-    """``fn((knots, P, p), *args_i)`` for every section ``i``: a Python loop on the host (the
-    eager path) returning a list; under tracing, when the sections share their shapes, one
-    ``jax.vmap`` returning stacked outputs (one copy of ``fn`` in the compiled program instead
-    of ``S``: measured 47 s -> a few seconds of XLA compilation for 4 sections)."""
+    """``fn((knots, P, p), *args_i)`` for every section ``i``: a Python loop returning a list
+    on the host (the eager path) and under tracing for sections of different shapes; under
+    tracing, when the sections share their shapes, one ``jax.vmap`` returning stacked outputs
+    (one copy of ``fn`` in the compiled program instead of ``S``: measured 47 s -> 11 s of XLA
+    compilation of the gradient for 4 sections)."""
     shapes = {(tuple(s[0].shape), tuple(s[1].shape), s[2]) for s in secs}
     if xp is np or len(shapes) > 1:
-        out = [fn(sec, *(a[i] for a in per_section)) for i, sec in enumerate(secs)]
-        return out if xp is np else jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
+        return [fn(sec, *(a[i] for a in per_section)) for i, sec in enumerate(secs)]
     p = secs[0][2]
     knots = jnp.stack([jnp.asarray(s[0]) for s in secs])
     nets = jnp.stack([jnp.asarray(s[1]) for s in secs])
@@ -323,9 +323,12 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
             pts = [_angle_resample(sec, centres[i], normals[i], frames[i], n_u, names[i])[0]
                    for i, sec in enumerate(secs)]
         else:
-            pts, monotone = _map_sections(
+            out = _map_sections(
                 lambda sec, c, nrm, e: _angle_resample(sec, c, nrm, e, n_u, "loft", jnp),
                 secs, xp, centres, normals, frames)
+            if isinstance(out, list):  # sections of different shapes
+                out = (jnp.stack([o[0] for o in out]), jnp.stack([o[1] for o in out]))
+            pts, monotone = out
             if checks is not None:
                 checks.append((~jnp.all(monotone), _not_star_shaped("loft: a section")))
         fit = interpolate_closed(xp.stack(pts), p_u, "uniform", repeated_first=False)
