@@ -35,7 +35,12 @@ The fit is one optimistix problem whose kind follows the ``solver`` passed:
   that restores the tangential gradient the anchor leaves at the foot point: the step is then
   ``P' = P - H_alpha^{-1} grad_P F`` with ``H_alpha = sum_k (w_k / W) A_k^T G_k^2 A_k +
   lambda H_E`` (``G_k^2 = I - (1 - alpha) T_k T_k^T``), a preconditioned gradient step, so the
-  fixed points are exactly the stationary points of ``F`` for every ``alpha``. Plain
+  fixed points are exactly the stationary points of ``F`` for every ``alpha``. The weight is
+  per point, ``alpha_k = max(alpha_min, mu s^2 / (|C'(t_k)|^2 + mu s^2))``: the second term is
+  the tangential curvature of the reduced objective (the tangential error and the anchor act
+  as springs in series), below which the step overshoots and diverges; with it the step is
+  close to Gauss-Newton on the reduced objective (measured, 100 x 40 points: 16 / 45 steps
+  median / max, against 73 / 152 for the earlier uncorrected step with ``alpha = 0.1``). Plain
   alternation (``alpha = 1``) converges only linearly and slowly - measured: not converged after
   1000 iterations on 40 noisy ellipse points - because parameters and control points are
   coupled along the curve; small ``alpha`` removes most of that coupling.
