@@ -460,8 +460,11 @@ def reconstruct(
     # Point k of every section lies at the same polar angle of the rotation-minimizing frame, so
     # uniform closed interpolation makes the section curves compatible as they are (the same
     # periodic knot vector, aligned start points): loft them without resampling.
-    fits = interpolate_closed(np.asarray(sections.points), degree=degree, parametrization="uniform")
-    surface = loft(fits, degree_v=degree, align="none")
+    # bucket=True: the section count changes with every scan; padded shapes let a new scan
+    # reuse the compiled fits from the persistent cache (aortaiga.fitting._bucket).
+    fits = interpolate_closed(np.asarray(sections.points), degree=degree, parametrization="uniform",
+                              bucket=True)
+    surface = loft(fits, degree_v=degree, align="none", bucket=True)
     extraction = bezier_extraction(surface)
     done("loft")
 

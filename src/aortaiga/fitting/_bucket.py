@@ -4,11 +4,13 @@ JAX compiles a jitted fit once per array shape (0.5-3 s each on a CPU). The pers
 compilation cache (:func:`aortaiga.enable_compilation_cache`) only helps when the next input
 has a shape that was compiled before, and in a reconstruction the batch size (number of
 sections) and the number of points along the vessel change with every scan. Eager (concrete)
-calls therefore pad these sizes up to the next bucket, ``8 * {1, 1.5, 2, 3, 4, 6, 8, ...}``
-(at most 50% padding), and mask the padding out exactly: padded batch members are copies of
+fits called with ``bucket=True`` (the reconstruction pipeline does) therefore pad these sizes up to the next bucket (point and control-point counts to
+``8 * {1, 1.5, 2, 3, 4, 6, 8, ...}``, at most 50% padding; batch sizes to a multiple of 8, since
+every padded member costs steady-state time), and mask the padding out exactly: padded batch members are copies of
 the last one and are dropped, padded points carry weight 0 and padded unknowns are fixed by
-identity rows (see :mod:`aortaiga.fitting.open`). Traced calls (under ``jax.jit``/``grad``)
-keep their exact shapes: there the caller's compilation is the one that matters.
+identity rows (see :mod:`aortaiga.fitting.open`). Padding costs steady-state time, so the
+default is exact shapes; traced calls (under ``jax.jit``/``grad``) always keep their exact
+shapes: there the caller's compilation is the one that matters.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["bucket_size", "pad_batch", "take_batch"]
+__all__ = ["bucket_size", "batch_bucket", "pad_batch", "take_batch"]
 
 
 def bucket_size(n: int, minimum: int = 8) -> int:
@@ -28,6 +30,15 @@ def bucket_size(n: int, minimum: int = 8) -> int:
             return size * 3 // 2
         size *= 2
     return size
+
+
+def batch_bucket(b: int) -> int:
+    """Batch sizes: exact up to 8, then the next multiple of 8. Padding a batch costs its
+    share of every steady-state call (unlike padding a compile-time size), so the buckets are
+    finer than :func:`bucket_size`'s (measured: 100 sections padded to 128 took 1.3-1.6x as long
+    as unpadded; to 104, within the run-to-run noise)."""
+    b = int(b)
+    return b if b <= 8 else 8 * -(-b // 8)
 
 
 def pad_batch(x, size: int) -> np.ndarray:

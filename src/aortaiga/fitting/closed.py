@@ -32,7 +32,7 @@ import numpy as np
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.knots import uniform_periodic_knot_vector
-from ._bucket import bucket_size, pad_batch, take_batch
+from ._bucket import batch_bucket, bucket_size, pad_batch, take_batch
 from ._common import (
     CurveFit,
     as_points,
@@ -151,7 +151,7 @@ def _prepare_closed(points, degree, repeated_first, what, min_points):
 
 def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform", *,
                        knot_placement: str = "data", repeated_first: bool | None = None,
-                       solver=None, linear_solver=None) -> CurveFit:
+                       solver=None, linear_solver=None, bucket: bool = False) -> CurveFit:
     """Closed (periodic, C^{p-1}) B-spline through every point.
 
     Args:
@@ -168,6 +168,11 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
             optimistix least-squares solver, e.g. ``optx.GaussNewton(rtol, atol)``, which then
             minimises the residual ``A P - D`` with the implicit adjoint.
         linear_solver: lineax solver of the direct solve (default ``lineax.LU()``).
+        bucket: pad the batch, point and control-point counts up to shape buckets
+            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
+            with different sizes share one compilation, also across processes through the
+            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
+            the default is exact shapes. Ignored under tracing.
 
     Returns:
         :class:`CurveFit` with ``m`` segments, ``m`` distinct control points (net ``m + p``)
@@ -184,8 +189,8 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
     flat, batch = _prepare_closed(points, p, repeated_first, "interpolate_closed", p + 1)
     placement = np.asarray(KNOT_PLACEMENTS.index(knot_placement), dtype=np.int32)
     b = flat.shape[0]
-    if is_concrete(flat):  # bucketed batch size: see aortaiga.fitting._bucket
-        flat = jnp.asarray(pad_batch(flat, bucket_size(b, minimum=1)))
+    if bucket and is_concrete(flat) and batch_bucket(b) != b:  # see aortaiga.fitting._bucket
+        flat = jnp.asarray(pad_batch(flat, batch_bucket(b)))
     fit = _interp_batch(flat, p, parametrization_index(parametrization), placement,
                         solver, linear_solver)
     if fit.control_points.shape[0] != b:
@@ -271,7 +276,7 @@ def _pad_sections(sections: Sequence, repeated_first, p, what):
 def approximate_closed(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
                        smoothing: float | None = None, weights=None,
                        repeated_first: bool | None = None, solver=None, linear_solver=None,
-                       n_project: int = 0) -> CurveFit:
+                       n_project: int = 0, bucket: bool = False) -> CurveFit:
     """Closed least-squares B-spline with ``n_control`` distinct control points.
 
     The curve has ``n_control`` uniform segments on ``[0, n_control]`` (knots
@@ -298,6 +303,11 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
         n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
             (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
             the geometric distances to round-off from this start, at about 3x the fit's cost).
+        bucket: pad the batch, point and control-point counts up to shape buckets
+            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
+            with different sizes share one compilation, also across processes through the
+            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
+            the default is exact shapes. Ignored under tracing.
 
     Returns:
         :class:`CurveFit`: residuals at the data parameters and geometric distances.
@@ -333,8 +343,8 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             "n_control <= number of points, or add smoothing"
         )
     b = flat.shape[0]
-    if is_concrete(flat) and is_concrete(w):  # bucketed batch size: see aortaiga.fitting._bucket
-        size = bucket_size(b, minimum=1)
+    if bucket and is_concrete(flat) and is_concrete(w) and batch_bucket(b) != b:  # see _bucket
+        size = batch_bucket(b)
         flat, w, mask = (jnp.asarray(pad_batch(x, size)) for x in (flat, w, mask))
     fit = _approx_batch(flat, w, mask, lam, n, p, parametrization_index(parametrization), solver,
                         linear_solver, int(n_project))

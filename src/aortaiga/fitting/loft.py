@@ -212,7 +212,8 @@ def _fail(checks, xp, pred, message: str) -> None:
 
 def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: int | None = None,
          n_control_u: int | None = None, align: str = "angle", v_parametrization: str = "chord",
-         smoothing_v: float | None = None, traced_checks: bool = True) -> NURBS:
+         smoothing_v: float | None = None, traced_checks: bool = True,
+         bucket: bool = False) -> NURBS:
     """Loft closed 3-D section curves (ordered along the vessel) into one NURBS surface.
 
     Differentiable: ``jax.grad`` (and ``jax.jit``) of a loss of the surface with respect to the
@@ -235,6 +236,8 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
         v_parametrization: ``"uniform"``, ``"chord"`` or ``"centripetal"`` (averaged over the
             columns).
         smoothing_v: bending-energy weight of the v approximation (only with ``n_control_v``).
+        bucket: passed to the fits (see :func:`~aortaiga.fitting.interpolate_open`): shape
+            buckets for cold-start tools.
         traced_checks: only matters under JAX tracing (``jit``/``grad``/``vmap``), where the
             host checks below cannot run: ``True`` (default) runs the geometric checks
             (winding, crossing, star shape, knot compatibility) with ``equinox.error_if``,
@@ -331,7 +334,7 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
             pts, monotone = out
             if checks is not None:
                 checks.append((~jnp.all(monotone), _not_star_shaped("loft: a section")))
-        fit = interpolate_closed(xp.stack(pts), p_u, "uniform", repeated_first=False)
+        fit = interpolate_closed(xp.stack(pts), p_u, "uniform", repeated_first=False, bucket=bucket)
         U = fit.knots[0]
         nets = fit.control_points[:, :n_u]
         if xp is np:
@@ -376,10 +379,10 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
     v = _v_parameters(nets, v_parametrization, xp)
     cols = jnp.asarray(nets.reshape(S, n_u * 3))  # every column coordinate is one 'dimension'
     if n_control_v is None:
-        col_fit = interpolate_open(cols, p_v, parameters=v)
+        col_fit = interpolate_open(cols, p_v, parameters=v, bucket=bucket)
     else:
         col_fit = approximate_open(cols, int(n_control_v), p_v, parameters=v,
-                                   smoothing=smoothing_v)
+                                   smoothing=smoothing_v, bucket=bucket)
     n_v = col_fit.control_points.shape[0]
     Q = col_fit.control_points.reshape(n_v, n_u, 3).transpose(1, 0, 2)  # (n_u, n_v, 3)
     if xp is np:

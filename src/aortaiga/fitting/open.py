@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
-from ._bucket import bucket_size, pad_batch
+from ._bucket import batch_bucket, bucket_size, pad_batch
 from ._common import (
     CurveFit,
     _chords,
@@ -191,7 +191,8 @@ def _unpad(fit: CurveFit, b: int, m: int, n: int, p: int) -> CurveFit:
 
 
 def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
-                     parameters=None, solver=None, linear_solver=None) -> CurveFit:
+                     parameters=None, solver=None, linear_solver=None,
+                     bucket: bool = False) -> CurveFit:
     """Open (clamped) B-spline through every point, end points included.
 
     Args:
@@ -203,6 +204,11 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
         solver: ``None`` for a direct lineax LU solve of the banded ``m x m`` system, or an
             optimistix least-squares solver (implicit adjoint).
         linear_solver: lineax solver of the direct solve.
+        bucket: pad the batch, point and control-point counts up to shape buckets
+            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
+            with different sizes share one compilation, also across processes through the
+            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
+            the default is exact shapes. Ignored under tracing.
 
     Returns:
         :class:`CurveFit` with ``m`` control points and averaging knots (eq. 9.8) on ``[0, 1]``.
@@ -211,11 +217,11 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
     check_parametrization(parametrization)
     flat, prm, batch = _prepare_open(points, parameters, "interpolate_open", p + 1)
     b, m = flat.shape[:2]
-    if is_concrete(flat) and (prm is None or is_concrete(prm)):
+    if bucket and is_concrete(flat) and (prm is None or is_concrete(prm)):
         # bucketed batch and point counts (aortaiga.fitting._bucket): exact, see _interp_one
         size = bucket_size(m)
         D, prm_p, _ = _pad_points(flat, prm, None, size)
-        B = bucket_size(b, minimum=1)
+        B = batch_bucket(b)
         D = jnp.asarray(pad_batch(D, B))
         prm_p = None if prm_p is None else jnp.asarray(pad_batch(prm_p, B))
         fit = _interp_batch(D, prm_p, np.asarray(m, dtype=np.int32), p,
@@ -291,7 +297,7 @@ def _approx_batch(D, w, prm, count, n_valid, smoothing, n, p, parametrization, f
 def approximate_open(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
                      parameters=None, smoothing: float | None = None, weights=None,
                      fix_ends: bool = True, solver=None, linear_solver=None,
-                     n_project: int = 0) -> CurveFit:
+                     n_project: int = 0, bucket: bool = False) -> CurveFit:
     """Open (clamped) least-squares B-spline with ``n_control`` control points.
 
     Minimises ``sum_k w_k |C(t_k) - D_k|^2 / sum_k w_k + lambda int_0^1 |C''(u)|^2 du``
@@ -311,6 +317,11 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
             (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
             the geometric distances to round-off from this start, at about 3x the fit's cost).
+        bucket: pad the batch, point and control-point counts up to shape buckets
+            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
+            with different sizes share one compilation, also across processes through the
+            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
+            the default is exact shapes. Ignored under tracing.
 
     Returns:
         :class:`CurveFit` with knots from eqs. 9.68-9.69 on ``[0, 1]``.
@@ -333,13 +344,13 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
     w = np.ones(flat.shape[:2]) if weights is None else prepare_weights(weights, flat, batch, what)
     lam = prepare_smoothing(smoothing, what)
     b, m = flat.shape[:2]
-    if is_concrete(flat) and is_concrete(w) and (prm is None or is_concrete(prm)):
+    if bucket and is_concrete(flat) and is_concrete(w) and (prm is None or is_concrete(prm)):
         # Bucketed batch, point and control-point counts (aortaiga.fitting._bucket), exact (see
         # _approx_one). The foot-point projection's step bound depends on the knot count, so
         # with n_project > 0 the control-point count is kept exact.
         N = bucket_size(n) if int(n_project) == 0 else n
         D, prm_p, w_p = _pad_points(flat, prm, w, bucket_size(m))
-        B = bucket_size(b, minimum=1)
+        B = batch_bucket(b)
         D, w_p = jnp.asarray(pad_batch(D, B)), jnp.asarray(pad_batch(w_p, B))
         prm_p = None if prm_p is None else jnp.asarray(pad_batch(prm_p, B))
         fit = _approx_batch(D, w_p, prm_p, np.asarray(m, dtype=np.int32),

@@ -291,7 +291,8 @@ def _least_squares_open(points, params, n_control, degree):
 
     try:
         fit = approximate_open(np.asarray(points), int(n_control), degree=int(degree),
-                               parameters=np.asarray(params), fix_ends=False, n_project=0)
+                               parameters=np.asarray(params), fix_ends=False, n_project=0,
+                               bucket=True)  # centroid counts vary per scan
     except FittingError as exc:
         raise GeometryError(f"centerline fit failed: {exc}") from None
     return fit.curve()

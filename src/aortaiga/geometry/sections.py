@@ -322,7 +322,7 @@ def _fit_closed_batch(contours: list, n_control: int, degree: int):
     size = max(8, 1 << (len(batch) - 1).bit_length())
     stack = np.stack(batch + [batch[-1]] * (size - len(batch)))
     try:
-        fit = approximate_closed(stack, int(n_control), degree=int(degree), n_project=0)
+        fit = approximate_closed(stack, int(n_control), degree=int(degree), n_project=0, bucket=True)
     except FittingError as exc:
         raise GeometryError(f"circular spline regression of the sections failed: {exc}") from None
     return np.asarray(fit.knots)[: len(batch)], np.asarray(fit.control_points)[: len(batch)]
