@@ -333,8 +333,8 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
         counts = np.sum(np.asarray(mask), axis=1)
     else:
         flat, batch = _prepare_closed(points, p, repeated_first, what, p + 1)
-        mask = np.ones(flat.shape[:2], dtype=bool)
-        w = np.ones(flat.shape[:2]) if weights is None else prepare_weights(weights, flat, batch, what)
+        mask = jnp.ones(flat.shape[:2], dtype=bool)
+        w = prepare_weights(weights, flat, batch, what)
         counts = np.full(flat.shape[0], flat.shape[1])
     lam = prepare_smoothing(smoothing, what)
     if lam is None and np.any(counts < n):
