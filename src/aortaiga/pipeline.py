@@ -415,9 +415,15 @@ def reconstruct(
     done("tracking")
     say(f"tracked {len(track.records)} planes, arch slice {track.arch_slice}")
 
-    stage("marching_cubes")
-    vertices, faces = lumen_surface(axial, mask_ax, level=track.lumen_level)
-    done("marching_cubes")
+    # The lumen mesh is needed only by the quality stage and the STL: triangulate it on the
+    # second core while the centerline, sections and loft run (its result is awaited below).
+    import concurrent.futures
+
+    mesher = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="aortaiga-mesh")
+    t_mesh = _time.perf_counter()
+    mesh_job = mesher.submit(lambda: (lumen_surface(axial, mask_ax, level=track.lumen_level),
+                                      _time.perf_counter() - t_mesh))
+    mesher.shutdown(wait=False)
 
     stage("centerline")
     radius = float(np.median(track.radius_mm)) if len(track.radius_mm) else None
@@ -467,6 +473,10 @@ def reconstruct(
     surface = loft(fits, degree_v=degree, align="none", bucket=True)
     extraction = bezier_extraction(surface)
     done("loft")
+
+    stage("marching_cubes")  # the wait for the background triangulation
+    (vertices, faces), timings["marching_cubes_concurrent"] = mesh_job.result()
+    done("marching_cubes")
 
     stage("quality")
     samples = _sample_surface(surface)
