@@ -709,7 +709,6 @@ def _distance_stats(d) -> dict:
 def _quality(samples, curves, valid, centerline, sections, vertices, faces, axial, mask_ax) -> dict:
     """The report's quality figures (see :func:`reconstruct`)."""
     import numpy as np
-    from scipy import ndimage
 
     from .metrics import points_to_mesh_distance
 
@@ -721,11 +720,16 @@ def _quality(samples, curves, valid, centerline, sections, vertices, faces, axia
     # of the finest voxel spacing.
     frames = np.asarray(sections.frames)
     inv = np.linalg.inv(axial.affine)
-    mask_f = mask_ax.astype(np.float32)  # once: the volume has ~10^7 voxels
+    shape = np.asarray(mask_ax.shape)
 
     def in_mask(p):
-        idx = p @ inv[:3, :3].T + inv[:3, 3]
-        return ndimage.map_coordinates(mask_f, idx.T, order=0, mode="constant") > 0.5
+        # nearest voxel (floor(x + 1/2), as order-0 interpolation), False outside the volume;
+        # a direct lookup, without converting the ~10^7-voxel mask to float
+        idx = np.floor(p @ inv[:3, :3].T + inv[:3, 3] + 0.5).astype(np.intp)
+        inside = np.all((idx >= 0) & (idx < shape), axis=1)
+        out = np.zeros(len(p), dtype=bool)
+        out[inside] = mask_ax[tuple(idx[inside].T)]
+        return out
 
     counts = []
     for i in range(len(sections)):
