@@ -237,3 +237,23 @@ def test_reference_algorithm_is_beaten(tracked):
           f"oblique: Dice {dice(res.mask):.3f}, leak {leak(res.mask)} voxels")
     assert dice(res.mask) > dice(ref.mask)
     assert leak(res.mask) < leak(ref.mask)
+
+
+def test_given_axial_stack_of_an_oblique_series():
+    """``axial=`` (the caller's ``to_axial``) is accepted for an oblique series, whose axial
+    stack is resampled to another shape, and gives the same result as reformatting inside;
+    ``mask_axial`` is the mask on that stack, a non-axial ``axial=`` is refused."""
+    from aortaiga.errors import InputError
+    from aortaiga.imaging.reformat import to_axial
+
+    vol, truth = make_phantom(orientation="oblique", modality="MR", seed=3)
+    ax = to_axial(vol)
+    assert ax.shape != vol.shape
+    inside = track_aorta(vol, seed_lps=truth.seed_lps)
+    given = track_aorta(vol, seed_lps=truth.seed_lps, axial=ax)
+    assert given.mask_axial.shape == ax.shape and given.mask.shape == vol.shape
+    np.testing.assert_array_equal(given.mask, inside.mask)
+    np.testing.assert_array_equal(given.mask_axial, inside.mask_axial)
+    np.testing.assert_allclose(given.path_lps, inside.path_lps, rtol=0, atol=1e-12)
+    with pytest.raises(InputError, match="axial stack"):
+        track_aorta(vol, seed_lps=truth.seed_lps, axial=vol)

@@ -836,8 +836,8 @@ def track_aorta(
         )
     if axial is None:
         ax = _axial(volume)
-    elif not isinstance(axial, Volume) or not _is_axial(axial) or \
-            not np.allclose(np.sort(axial.shape), np.sort(volume.shape)):
+    elif not isinstance(axial, Volume) or not _is_axial(axial):
+        # (an oblique series' axial stack is resampled: its shape differs from the volume's)
         raise InputError("track_aorta: axial= must be the axial stack of the volume (to_axial(volume))")
     else:
         ax = axial
