@@ -185,7 +185,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _no_numpy_hugepages() -> None:
+    """Stop NumPy from asking for transparent huge pages for large arrays (this process only).
+
+    NumPy ``madvise(MADV_HUGEPAGE)``s every array of 4 MiB or more. Where the kernel's THP
+    ``defrag`` setting is ``madvise`` (a common default), each such first touch may compact
+    memory synchronously: on the development machine that turned an 80 MB copy of the volume
+    from 0.04 s into 0.9-1.2 s, and a whole ``reconstruct`` from ~18 s into ~22 s. A short-lived
+    command gains nothing from huge pages' fewer TLB misses. ``NUMPY_MADVISE_HUGEPAGE`` set in
+    the environment is left to decide.
+    """
+    import os
+
+    if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
+        return
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage  # NumPy >= 2
+    except ImportError:  # pragma: no cover - NumPy 1.x
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return
+    _set_madvise_hugepage(False)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _no_numpy_hugepages()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.version:
