@@ -490,22 +490,24 @@ def estimate_lumen_level(image, mask, affine=None) -> float:
 class _Sampler:
     """Crop of the image (and mask) around the centerline, indexed in LPS mm."""
 
-    image: np.ndarray | None  # float64 crop or None
-    mask: np.ndarray | None  # float32 crop or None
+    image: np.ndarray | None  # crop (a view at order <= 1; spline coefficients above) or None
+    mask: np.ndarray | None  # uint8 crop (a view of the boolean mask) or None
     inv: np.ndarray  # 4x4: LPS -> crop index
     order: int
     shape: tuple
 
     def sample(self, arr, pts, order):
         idx = pts @ self.inv[:3, :3].T + self.inv[:3, 3]
+        # ndimage interpolates in double whatever the input type: asking for float64 output
+        # gives the same values as a float64 copy of the crop would, without the copy.
         vals = _ndi.map_coordinates(arr, idx.reshape(-1, 3).T, order=order, mode="constant",
-                                    cval=np.nan, prefilter=False)
+                                    cval=np.nan, prefilter=False, output=np.float64)
         return vals.reshape(pts.shape[:-1])
 
 
-def _make_sampler(image, mask, affine, centres, radius_bound, order, copy: bool = True) -> _Sampler:
-    """With ``copy=False`` (a quick probe at order 1) a floating-point image is sampled in place
-    (a view of the crop, no float64 copy of ~10^7 voxels)."""
+def _make_sampler(image, mask, affine, centres, radius_bound, order) -> _Sampler:
+    """Crop around the centres. At ``order <= 1`` the image and mask are sampled in place
+    (views of the crop: no copy of ~10^7 voxels); higher orders need the spline coefficients."""
     ref = image if image is not None else mask
     inv_full = np.linalg.inv(affine)
     idx = centres @ inv_full[:3, :3].T + inv_full[:3, 3]
@@ -521,12 +523,14 @@ def _make_sampler(image, mask, affine, centres, radius_bound, order, copy: bool 
     inv = shift @ inv_full
     img = None
     if image is not None:
-        crop = image[sl]
-        img = crop if (not copy and order == 1 and np.issubdtype(crop.dtype, np.floating)) \
-            else np.asarray(crop, dtype=np.float64)
+        img = image[sl]
+        if img.dtype == bool:
+            img = img.view(np.uint8)
+        elif img.dtype.kind not in "iuf" or img.dtype == np.float16:  # types ndimage refuses
+            img = np.asarray(img, dtype=np.float64)
         if order > 1:
-            img = _ndi.spline_filter(img, order=order, mode="mirror")
-    msk = None if mask is None else np.asarray(mask[sl], dtype=np.float32)
+            img = _ndi.spline_filter(np.asarray(img, dtype=np.float64), order=order, mode="mirror")
+    msk = None if mask is None else np.asarray(mask[sl], dtype=bool).view(np.uint8)
     return _Sampler(img, msk, inv, order, img.shape if img is not None else msk.shape)
 
 
@@ -774,7 +778,7 @@ def sample_sections(
     bound = float(max_plane_radius_mm) if max_plane_radius_mm is not None else (
         float(plane_radius_mm) * 2 if plane_radius_mm is not None else 0.0)
     # Crop bound: estimate from a coarse ray-cast on the full arrays at the middle station.
-    probe = _make_sampler(img, msk, aff, centres, 0.0 if bound else 60.0, 1, copy=False)
+    probe = _make_sampler(img, msk, aff, centres, 0.0 if bound else 60.0, 1)
     if not bound:
         est = [
             _initial_radius(probe, centres[i], frames[i], level, pixel, 60.0)
