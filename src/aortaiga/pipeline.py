@@ -595,13 +595,18 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     table = evaluate_host(surface, U, V)  # (n_u, 241, 3)
     c = np.asarray(centres, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64)
-    # signed plane distance of every table point, per plane: (S, n_u, 241)
-    f = np.einsum("uvk,sk->suv", table, n) - np.einsum("sk,sk->s", c, n)[:, None, None]
-    dist = np.linalg.norm(table[None] - c[:, None, None, :], axis=-1)
+    # Signed plane distance of every table point, per plane, and squared distance to the
+    # plane's centre, (S, n_u, 241) each, as two matrix products: the broadcast difference
+    # table - centre would be a (S, n_u, 241, 3) temporary, ~1 s of the quality stage.
+    flat = table.reshape(-1, 3)
+    shape = (len(c), *table.shape[:2])
+    f = (n @ flat.T).reshape(shape) - np.einsum("sk,sk->s", c, n)[:, None, None]
+    dist2 = ((flat * flat).sum(axis=1)[None, :] - 2.0 * (c @ flat.T)
+             + (c * c).sum(axis=1)[:, None]).reshape(shape)
     # pick, per (plane, u), the sign change closest to the plane centre
     # A plane through a boundary ring of the surface has f == 0 there: that counts as a crossing.
     cross = f[..., :-1] * f[..., 1:] <= 0
-    score = np.where(cross, dist[..., :-1], np.inf)
+    score = np.where(cross, dist2[..., :-1], np.inf)
     j = np.argmin(score, axis=-1)
     ok = np.isfinite(np.take_along_axis(score, j[..., None], -1)[..., 0])
     fa = np.take_along_axis(f, j[..., None], -1)[..., 0]
