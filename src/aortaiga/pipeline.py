@@ -385,6 +385,8 @@ def reconstruct(
     volume = load_volume(dicom_dir, series=series) if Path(dicom_dir).is_dir() else load_volume(dicom_dir)
     axial = to_axial(volume)
     done("load")
+    # The figure process imports matplotlib on the second core while the tracking runs.
+    figure_job = _FigureJob() if figures else None
     say(f"volume {volume.shape} (axial stack {axial.shape}), spacing {np.round(axial.spacing, 3).tolist()} mm, {volume.modality or 'unknown modality'}")
 
     n_ax = axial.shape[0]
@@ -480,8 +482,9 @@ def reconstruct(
 
     stage("quality")
     samples = _sample_surface(surface)
-    # The figures need nothing the quality stage computes: draw them on the second core meanwhile.
-    figure_job = _FigureJob(axial, track, centerline, sections, samples) if figures else None
+    # The figures need nothing the quality stage computes: drawn on the second core meanwhile.
+    if figure_job is not None:
+        figure_job.submit(_figure_data(axial, track, centerline, sections, samples))
     frames = np.asarray(sections.frames)
     curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2],
                                    max_distance=np.asarray(sections.d_max_mm) + 2.0 * float(axial.spacing.max()))
@@ -821,59 +824,99 @@ def _truth_metrics(truth, samples, curves, valid, centerline, sections) -> dict:
 
 
 class _FigureJob:
-    """Draws the report's figures (:func:`_figures`) in a background thread into a private
-    temporary folder; :meth:`publish` waits, re-raises any error and copies the PNGs into the
-    staged outputs. matplotlib (pyplot included) is used by this one thread only while it runs;
-    NumPy, scipy and the PNG encoder release the GIL, so on two cores it overlaps with the
-    quality stage. The folder is removed when the job is published or garbage-collected (a
-    failed run), after the thread has finished."""
+    """The report's figures, drawn by a child process (:mod:`aortaiga._figure_worker`) on the
+    other core while the quality stage runs.
 
-    def __init__(self, *args):
+    Started early (``_FigureJob()`` right after loading), so that the child's imports
+    (matplotlib, ~2 s) overlap the tracking; :meth:`submit` hands it the plain-array job of
+    :func:`_figure_data`; :meth:`publish` waits and copies the PNGs into the staged outputs.
+    Where the child cannot be started or does not deliver, the figures are drawn in this
+    process instead (same code, :func:`aortaiga._figure_worker.draw`), so a drawing error is
+    raised here as before. The private folder is removed, and a still running child killed,
+    when the job is published or garbage-collected (a failed run).
+    """
+
+    def __init__(self):
+        import os
+        import subprocess
+        import sys
         import tempfile
-        import threading
         import weakref
         from pathlib import Path
 
         self._dir = Path(tempfile.mkdtemp(prefix="aortaiga-figures-"))
-        self._result: dict | None = None
-        self._error: BaseException | None = None
+        self._job: dict | None = None
         self.seconds = 0.0
-        self._thread = threading.Thread(target=self._run, args=args, name="aortaiga-figures", daemon=True)
-        self._thread.start()
-        self._cleanup = weakref.finalize(self, _FigureJob._remove, self._thread, self._dir)
+        self._proc = None
+        env = dict(os.environ)
+        # the child must import this very aortaiga, wherever it was imported from
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        if sys.executable:
+            try:
+                with open(self._dir / "stderr.txt", "wb") as err:
+                    self._proc = subprocess.Popen(
+                        [sys.executable, "-m", "aortaiga._figure_worker", str(self._dir)],
+                        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err, env=env)
+            except OSError:
+                self._proc = None
+        self._cleanup = weakref.finalize(self, _FigureJob._remove, self._proc, self._dir)
 
     @staticmethod
-    def _remove(thread, folder) -> None:
+    def _remove(proc, folder) -> None:
         import shutil
 
-        thread.join()
+        if proc is not None:
+            if proc.poll() is None:
+                try:
+                    proc.stdin.close()  # cancels a child still waiting for its job
+                except OSError:
+                    pass
+                try:
+                    proc.wait(timeout=5)
+                except Exception:
+                    proc.kill()
+                    proc.wait()
         shutil.rmtree(folder, ignore_errors=True)
 
-    def _run(self, *args) -> None:
-        t0 = _time.perf_counter()
-        folder = self._dir
+    def submit(self, job: dict) -> None:
+        import pickle
 
-        class _Folder:  # the part of StagedOutputs that _figures uses
-            @staticmethod
-            def path(name):
-                return folder / name
-
+        self._job = job
+        if self._proc is None or self._proc.poll() is not None:
+            return
+        with open(self._dir / "job.pickle", "wb") as f:
+            pickle.dump(job, f, protocol=pickle.HIGHEST_PROTOCOL)
         try:
-            self._result = _figures(_Folder, *args)
-        except BaseException as exc:  # re-raised in the caller's thread by publish()
-            self._error = exc
-        self.seconds = _time.perf_counter() - t0
+            self._proc.stdin.write(b"go\n")
+            self._proc.stdin.close()
+        except OSError:  # the child died: publish() draws here
+            pass
 
     def publish(self, out) -> dict:
+        import json
         import shutil
         from pathlib import Path
 
-        self._thread.join()
+        from ._figure_worker import draw
+
         try:
-            if self._error is not None:
-                raise self._error
+            drawn = None
+            if self._proc is not None:
+                self._proc.wait()
+                try:
+                    result = json.loads((self._dir / "result.json").read_text())
+                except (OSError, ValueError):
+                    result = {}
+                if "figures" in result:
+                    drawn = {t: self._dir / name for t, name in result["figures"].items()}
+                    self.seconds = float(result.get("seconds", 0.0))
+            if drawn is None:
+                t0 = _time.perf_counter()
+                drawn = draw(self._job, self._dir)
+                self.seconds = _time.perf_counter() - t0
             figs = {}
-            for title, path in (self._result or {}).items():
+            for title, path in drawn.items():
                 dst = out.path(Path(path).name)
                 shutil.copyfile(path, dst)
                 figs[title] = dst
@@ -882,34 +925,32 @@ class _FigureJob:
             self._cleanup()
 
 
-def _figures(out, axial, track, centerline, sections, samples) -> dict:
-    """Write the report's PNG figures into the staging folder; returns ``{title: path}``."""
+def _figure_data(axial, track, centerline, sections, samples) -> dict:
+    """The job of :func:`aortaiga._figure_worker.draw`: plain arrays for the report's figures
+    (signals, sections over their slices, three MIPs with the surface, one slice's enhancement)."""
     import numpy as np
 
     from . import report as rep
 
-    figs = {}
     conv = np.asarray(track.convergence)
-    figs["Diameters, centres and convergence along the vessel"] = rep.signals_figure(
-        np.asarray(sections.stations_mm), np.asarray(sections.d_min_mm), np.asarray(sections.d_max_mm),
-        np.asarray(sections.centres), list(sections.segments), out.path("signals.png"),
-        convergence=conv if conv.size else None,
-        convergence_index=np.asarray(track.convergence_slices) if conv.size else None,
-        arch_index=track.arch_slice,
-    )
-    figs["Sections over their axial slices"] = rep.sections_overlay_figure(
-        np.asarray(axial.array), axial.affine, np.asarray(sections.points), out.path("sections.png"))
-    figs["Surface over the image (three orthogonal MIPs)"] = rep.orthogonal_views_figure(
-        np.asarray(axial.array), axial.affine, samples.S[::2, ::2].reshape(-1, 3), out.path("views.png"))
-    try:
-        from .imaging.enhance import enhancement_figure
-
-        k = int(np.clip(np.median([r.slice_index for r in track.records]), 0, axial.shape[0] - 1))
-        figs["Enhancement histograms (one axial slice)"] = enhancement_figure(
-            np.asarray(axial.array[k]), out.path("enhancement.png"))
-    except ImportError:
-        pass
-    return figs
+    signals = {
+        "s_mm": np.asarray(sections.stations_mm), "d_min_mm": np.asarray(sections.d_min_mm),
+        "d_max_mm": np.asarray(sections.d_max_mm), "centres_lps": np.asarray(sections.centres),
+        "segments": list(sections.segments),
+        "convergence": conv if conv.size else None,
+        "convergence_index": np.asarray(track.convergence_slices) if conv.size else None,
+        "arch_index": track.arch_slice,
+    }
+    image = np.asarray(axial.array)
+    k = int(np.clip(np.median([r.slice_index for r in track.records]), 0, axial.shape[0] - 1))
+    return {"figures": [
+        ("signals", "Diameters, centres and convergence along the vessel", "signals.png", signals),
+        ("overlay", "Sections over their axial slices", "sections.png",
+         rep.sections_overlay_panels(image, axial.affine, np.asarray(sections.points))),
+        ("views", "Surface over the image (three orthogonal MIPs)", "views.png",
+         rep.orthogonal_views(image, axial.affine, samples.S[::2, ::2].reshape(-1, 3))),
+        ("enhancement", "Enhancement histograms (one axial slice)", "enhancement.png", np.array(image[k])),
+    ]}
 
 
 def demo(out_dir="demo-out", *, progress: _Callable[[str], None] | None = None, modality: str = "MR",

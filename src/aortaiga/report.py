@@ -117,29 +117,51 @@ def sections_overlay_figure(
         affine: its ``(4, 4)`` index -> LPS affine.
         section_points_lps: ``(S, N, 3)`` resampled section points.
     """
-    plt = _pyplot()
+    return draw_sections_overlay(sections_overlay_panels(image, affine, section_points_lps, n_panels), path)
+
+
+def sections_overlay_panels(image, affine, section_points_lps, n_panels: int = 6) -> list[dict]:
+    """The data of :func:`sections_overlay_figure`'s panels: per chosen section the crop of its
+    axial slice (``"crop"``, 2-D), the crop's ``"extent"`` in voxel indices, the section's
+    fractional ``"rows"`` and ``"cols"`` and a ``"title"``. Small arrays, so the drawing can
+    happen in another process."""
     inv = np.linalg.inv(affine)
-    pts = section_points_lps
+    pts = np.asarray(section_points_lps, dtype=np.float64)
     idx = pts @ inv[:3, :3].T + inv[:3, 3]  # (S, N, 3) fractional (slice, row, col)
     # Prefer sections that are nearly axial (small spread in slice index) so the overlay is honest.
     spread = idx[..., 0].max(axis=1) - idx[..., 0].min(axis=1)
     order = np.argsort(spread)
     chosen = np.sort(order[: max(1, min(n_panels, len(order)))])
-    cols = min(3, len(chosen))
-    rows = int(np.ceil(len(chosen) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
-    for ax in axes.ravel():
-        ax.axis("off")
-    for ax, s in zip(axes.ravel(), chosen):
+    panels = []
+    for s in chosen:
         k = int(np.clip(np.rint(idx[s, :, 0].mean()), 0, image.shape[0] - 1))
         r, c = idx[s, :, 1], idx[s, :, 2]
         pad = max(10.0, 1.5 * (r.max() - r.min()))
         r0, r1 = int(max(0, r.min() - pad)), int(min(image.shape[1], r.max() + pad))
         c0, c1 = int(max(0, c.min() - pad)), int(min(image.shape[2], c.max() + pad))
-        ax.imshow(image[k, r0:r1, c0:c1], cmap="gray", extent=(c0 - 0.5, c1 - 0.5, r1 - 0.5, r0 - 0.5))
+        panels.append({
+            "crop": np.array(image[k, r0:r1, c0:c1]),
+            "extent": (c0 - 0.5, c1 - 0.5, r1 - 0.5, r0 - 0.5),
+            "rows": r, "cols": c,
+            "title": f"section {s} on slice {k} (spread {spread[s]:.1f} slices)",
+        })
+    return panels
+
+
+def draw_sections_overlay(panels: Sequence[dict], path: str | Path) -> Path:
+    """Draw :func:`sections_overlay_panels` into a PNG (written atomically)."""
+    plt = _pyplot()
+    cols = min(3, len(panels))
+    rows = int(np.ceil(len(panels) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, panel in zip(axes.ravel(), panels):
+        r, c = panel["rows"], panel["cols"]
+        ax.imshow(panel["crop"], cmap="gray", extent=panel["extent"])
         ax.plot(np.r_[c, c[:1]], np.r_[r, r[:1]], "-", color="tab:red", lw=1)
         ax.plot(c[0], r[0], "o", color="yellow", ms=4)
-        ax.set_title(f"section {s} on slice {k} (spread {spread[s]:.1f} slices)", fontsize=8)
+        ax.set_title(panel["title"], fontsize=8)
     fig.tight_layout()
     return _save(fig, Path(path))
 
@@ -152,20 +174,34 @@ def orthogonal_views_figure(
 ) -> Path:
     """Maximum-intensity projections of the axial stack in the three LPS planes with the NURBS
     surface sample points projected on top."""
-    plt = _pyplot()
+    return draw_orthogonal_views(orthogonal_views(image, affine, surface_points_lps), path)
+
+
+def orthogonal_views(image, affine, surface_points_lps) -> list[dict]:
+    """The data of :func:`orthogonal_views_figure`: per view the MIP (``"image"``), the points'
+    fractional pixel coordinates (``"x"``, ``"y"``), the pixel ``"aspect"``, whether the rows
+    run upwards (``"flip"``) and a ``"title"``."""
     inv = np.linalg.inv(affine)
-    idx = surface_points_lps.reshape(-1, 3) @ inv[:3, :3].T + inv[:3, 3]
+    idx = np.asarray(surface_points_lps, dtype=np.float64).reshape(-1, 3) @ inv[:3, :3].T + inv[:3, 3]
     sp = np.linalg.norm(affine[:3, :3], axis=0)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 5))
     views = [
-        ("axial MIP (x right->left, y)", image.max(axis=0), idx[:, 2], idx[:, 1], sp[1] / sp[2], False),
-        ("coronal MIP (x, z)", image.max(axis=1), idx[:, 2], idx[:, 0], sp[0] / sp[2], True),
-        ("sagittal MIP (y, z)", image.max(axis=2), idx[:, 1], idx[:, 0], sp[0] / sp[1], True),
+        ("axial MIP (x right->left, y)", 0, idx[:, 2], idx[:, 1], sp[1] / sp[2], False),
+        ("coronal MIP (x, z)", 1, idx[:, 2], idx[:, 0], sp[0] / sp[2], True),
+        ("sagittal MIP (y, z)", 2, idx[:, 1], idx[:, 0], sp[0] / sp[1], True),
     ]
-    for ax, (title, mip, px, py, aspect, flip) in zip(axes, views):
-        ax.imshow(mip, cmap="gray", aspect=aspect, origin="lower" if flip else "upper")
-        ax.plot(px, py, ",", color="tab:red", alpha=0.5)
-        ax.set_title(title, fontsize=9)
+    return [{"title": title, "image": np.asarray(image).max(axis=axis), "x": px, "y": py,
+             "aspect": float(aspect), "flip": flip}
+            for title, axis, px, py, aspect, flip in views]
+
+
+def draw_orthogonal_views(views: Sequence[dict], path: str | Path) -> Path:
+    """Draw :func:`orthogonal_views` into a PNG (written atomically)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5))
+    for ax, v in zip(axes, views):
+        ax.imshow(v["image"], cmap="gray", aspect=v["aspect"], origin="lower" if v["flip"] else "upper")
+        ax.plot(v["x"], v["y"], ",", color="tab:red", alpha=0.5)
+        ax.set_title(v["title"], fontsize=9)
         ax.axis("off")
     fig.tight_layout()
     return _save(fig, Path(path))

@@ -1,0 +1,73 @@
+"""The report figures' child process (aortaiga._figure_worker) and its in-process fallback."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from aortaiga.pipeline import _FigureJob
+
+
+class _Out:
+    def __init__(self, folder):
+        self.folder = folder
+
+    def path(self, name):
+        return self.folder / name
+
+
+def _job():
+    s = np.linspace(0.0, 100.0, 12)
+    signals = {"s_mm": s, "d_min_mm": 20 + np.sin(s / 10), "d_max_mm": 24 + np.cos(s / 10),
+               "centres_lps": np.c_[s, 0.5 * s, -s], "segments": ["ascending"] * 4 + ["arch"] * 4 + ["descending"] * 4}
+    rng = np.random.default_rng(0)
+    return {"figures": [
+        ("signals", "signals", "signals.png", signals),
+        ("enhancement", "enhancement", "enhancement.png", rng.random((40, 50))),
+    ]}
+
+
+def _is_png(path) -> bool:
+    return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_child_process_draws_the_figures(tmp_path):
+    job = _FigureJob()
+    assert job._proc is not None
+    job.submit(_job())
+    figs = job.publish(_Out(tmp_path))
+    assert job._proc.returncode == 0  # drawn by the child, not by the fallback
+    assert sorted(p.name for p in figs.values()) == ["enhancement.png", "signals.png"]
+    assert all(_is_png(p) for p in figs.values())
+    assert job.seconds > 0
+    assert not job._dir.exists()  # the private folder is removed
+
+
+def test_cancelled_child_exits_and_leaves_nothing(tmp_path):
+    job = _FigureJob()
+    proc, folder = job._proc, job._dir
+    del job  # a run that failed before its figures: the finalizer cancels the child
+    assert proc.wait(timeout=60) == 0
+    assert not folder.exists()
+
+
+def test_without_a_child_the_figures_are_drawn_here(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "no-such-python"))
+    job = _FigureJob()
+    assert job._proc is None
+    job.submit(_job())
+    figs = job.publish(_Out(tmp_path))
+    assert all(_is_png(p) for p in figs.values())
+
+
+def test_a_drawing_error_in_the_child_is_raised_here(tmp_path):
+    job = _FigureJob()
+    bad = _job()
+    bad["figures"].append(("histogram", "bad", "bad.png", None))
+    job.submit(bad)
+    with pytest.raises(ValueError, match="unknown figure kind"):
+        job.publish(_Out(tmp_path))
+    assert job._proc.returncode == 1
+    assert not job._dir.exists()
