@@ -19,6 +19,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .errors import PrecisionError
 
@@ -71,3 +72,26 @@ def float_dtype():
     """The floating dtype used for geometry (always float64)."""
     require_x64()
     return jnp.float64
+
+
+def device_array(x, dtype=None) -> jax.Array:
+    """``x`` as a JAX array, without compiling anything for host data.
+
+    ``jnp.asarray`` of a NumPy array (or ``jnp.ones``, or an eager reshape or slice of a JAX
+    array) runs a small jitted program, compiled once per shape and dtype: 25-60 ms each on a
+    cold start, and a ``reconstruct`` run paid about forty of them. Host data (NumPy arrays,
+    lists, scalars) is therefore copied with ``jax.device_put``; JAX arrays and tracers go
+    through ``jnp.asarray`` as before (a no-op when the dtype already matches).
+    """
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype=dtype)
+    return jax.device_put(np.asarray(x, dtype=dtype))
+
+
+def host_or_traced(x, fn):
+    """``fn`` applied on the host (NumPy) to a concrete array, then put back on the device;
+    applied as it is to a tracer. For eager reshapes, transposes and slices, which would
+    otherwise compile one small program per shape (see :func:`device_array`)."""
+    if isinstance(x, jax.core.Tracer):
+        return fn(x)
+    return jax.device_put(np.asarray(fn(np.asarray(x)), order="C"))  # (ascontiguousarray makes 0-d 1-d)

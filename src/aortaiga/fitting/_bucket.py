@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import device_array
+
 __all__ = ["bucket_size", "batch_bucket", "pad_batch", "take_batch"]
 
 
@@ -54,4 +56,4 @@ def pad_batch(x, size: int) -> np.ndarray:
 def take_batch(tree, b: int):
     """The first ``b`` members of every array leaf, sliced on the host (an eager slice of a
     device array would itself compile once per shape)."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[:b]), tree)
+    return jax.tree_util.tree_map(lambda x: device_array(np.asarray(x)[:b]), tree)

@@ -25,7 +25,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .._config import require_x64
+from .._config import device_array, host_or_traced, require_x64
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.spline import NURBS
@@ -49,9 +49,9 @@ def is_concrete(*xs) -> bool:
 def parametrization_index(parametrization) -> jax.Array:
     """``"uniform"/"chord"/"centripetal"`` -> int32 ``0/1/2`` (arrays pass through)."""
     if isinstance(parametrization, str):
-        return jnp.asarray(PARAMETRIZATIONS.index(check_parametrization(parametrization)),
-                           dtype=jnp.int32)
-    return jnp.asarray(parametrization)
+        return device_array(PARAMETRIZATIONS.index(check_parametrization(parametrization)),
+                            dtype=np.int32)
+    return device_array(parametrization)
 
 
 def check_parametrization(parametrization: str) -> str:
@@ -72,7 +72,7 @@ def as_points(points, min_dim: int = 1) -> jax.Array:
     """``points`` as a float64 JAX array of shape ``(..., m, dim)``."""
     require_x64()
     try:
-        arr = jnp.asarray(points, dtype=jnp.float64)
+        arr = device_array(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise FittingError(f"points must be an array of shape (..., m, dim): {exc}") from None
     if arr.ndim < 2:
@@ -182,11 +182,17 @@ def prepare_weights(weights, flat: jax.Array, batch: tuple[int, ...], what: str)
     given weights broadcast from ``B + (m,)`` (one extra trailing entry, for a repeated closing
     point that was dropped, is dropped too) and checked finite, ``>= 0``, not all zero."""
     if weights is None:
-        return jnp.ones(flat.shape[:2], dtype=jnp.float64)
-    w = jnp.asarray(weights, dtype=jnp.float64)
-    if w.shape[-1] == flat.shape[1] + 1:
-        w = w[..., :-1]
-    w = jnp.broadcast_to(w, batch + flat.shape[1:2]).reshape(flat.shape[:2])
+        return device_array(np.ones(flat.shape[:2]))
+    w = device_array(weights, dtype=np.float64)
+    drop = w.shape[-1] == flat.shape[1] + 1
+    shape = flat.shape[:2]
+
+    def broadcast(a):
+        xp = np if isinstance(a, np.ndarray) else jnp
+        a = a[..., :-1] if drop else a
+        return xp.broadcast_to(a, batch + flat.shape[1:2]).reshape(shape)
+
+    w = host_or_traced(w, broadcast)
     if is_concrete(w):
         h = np.asarray(w)
         if not np.all(np.isfinite(h)) or np.any(h < 0) or np.any(h.sum(axis=1) <= 0):
@@ -201,7 +207,7 @@ def prepare_smoothing(smoothing, what: str):
         return None
     if is_concrete(smoothing) and not (np.isfinite(smoothing) and float(smoothing) >= 0):
         raise FittingError(f"{what}: smoothing must be finite and >= 0, got {smoothing!r}")
-    return jnp.asarray(smoothing, dtype=jnp.float64)
+    return device_array(smoothing, dtype=np.float64)
 
 
 # --- parametrization ---------------------------------------------------------------------
@@ -456,7 +462,9 @@ class CurveFit(eqx.Module):
                 f"this fit has batch shape {self.batch_shape}; pass an index with "
                 f"{len(self.batch_shape)} entries"
             )
-        return NURBS((self.knots[idx],), self.control_points[idx], (self.degree,),
+        take = lambda a: a[idx]  # noqa: E731  (on the host when concrete: no compile)
+        return NURBS((host_or_traced(self.knots, take),), host_or_traced(self.control_points, take),
+                     (self.degree,),
                      periodic=(self.periodic,))
 
     def curves(self) -> list[NURBS]:
@@ -492,7 +500,7 @@ def unflatten_batch(fit: CurveFit, batch: tuple[int, ...]) -> CurveFit:
     """Give a fit over a flat batch ``(b, ...)`` the batch shape ``batch``."""
     if len(batch) == 1:  # already the right shape: skip nine eager reshapes
         return fit
-    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), fit)
+    return jax.tree_util.tree_map(lambda x: host_or_traced(x, lambda a: a.reshape(batch + a.shape[1:])), fit)
 
 
 def masked_residual_stats(resid: jax.Array, weights: jax.Array | None):

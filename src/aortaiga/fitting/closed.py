@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import device_array, host_or_traced
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.knots import uniform_periodic_knot_vector
@@ -135,7 +136,7 @@ def _prepare_closed(points, degree, repeated_first, what, min_points):
     flattened ``(b, m, dim)`` array and the batch shape."""
     pts = as_points(points, min_dim=2)
     batch = tuple(pts.shape[:-2])
-    flat = pts.reshape((-1,) + tuple(pts.shape[-2:]))
+    flat = host_or_traced(pts, lambda a: a.reshape((-1,) + tuple(a.shape[-2:])))
     if is_concrete(flat):
         host = np.asarray(flat)
         if host.shape[0] == 0:
@@ -190,7 +191,7 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
     placement = np.asarray(KNOT_PLACEMENTS.index(knot_placement), dtype=np.int32)
     b = flat.shape[0]
     if bucket and is_concrete(flat) and batch_bucket(b) != b:  # see aortaiga.fitting._bucket
-        flat = jnp.asarray(pad_batch(flat, batch_bucket(b)))
+        flat = device_array(pad_batch(flat, batch_bucket(b)))
     fit = _interp_batch(flat, p, parametrization_index(parametrization), placement,
                         solver, linear_solver)
     if fit.control_points.shape[0] != b:
@@ -270,7 +271,7 @@ def _pad_sections(sections: Sequence, repeated_first, p, what):
         out[i, : a.shape[0]] = a
         out[i, a.shape[0]:] = a[-1]  # padding repeats a valid point (harmless, weight 0)
         mask[i, : a.shape[0]] = True
-    return jnp.asarray(out), jnp.asarray(mask)
+    return device_array(out), device_array(mask)
 
 
 def approximate_closed(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
@@ -333,7 +334,7 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
         counts = np.sum(np.asarray(mask), axis=1)
     else:
         flat, batch = _prepare_closed(points, p, repeated_first, what, p + 1)
-        mask = jnp.ones(flat.shape[:2], dtype=bool)
+        mask = device_array(np.ones(flat.shape[:2], dtype=bool))
         w = prepare_weights(weights, flat, batch, what)
         counts = np.full(flat.shape[0], flat.shape[1])
     lam = prepare_smoothing(smoothing, what)
@@ -345,7 +346,7 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
     b = flat.shape[0]
     if bucket and is_concrete(flat) and is_concrete(w) and batch_bucket(b) != b:  # see _bucket
         size = batch_bucket(b)
-        flat, w, mask = (jnp.asarray(pad_batch(x, size)) for x in (flat, w, mask))
+        flat, w, mask = (device_array(pad_batch(x, size)) for x in (flat, w, mask))
     fit = _approx_batch(flat, w, mask, lam, n, p, parametrization_index(parametrization), solver,
                         linear_solver, int(n_project))
     if fit.control_points.shape[0] != b:

@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import device_array
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.host import design_matrix_host
@@ -377,19 +378,19 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
     if p_v < 1:
         raise FittingError("loft: degree_v must be >= 1")
     v = _v_parameters(nets, v_parametrization, xp)
-    cols = jnp.asarray(nets.reshape(S, n_u * 3))  # every column coordinate is one 'dimension'
+    cols = device_array(nets.reshape(S, n_u * 3))  # every column coordinate is one 'dimension'
     if n_control_v is None:
         col_fit = interpolate_open(cols, p_v, parameters=v, bucket=bucket)
     else:
         col_fit = approximate_open(cols, int(n_control_v), p_v, parameters=v,
                                    smoothing=smoothing_v, bucket=bucket)
     n_v = col_fit.control_points.shape[0]
-    Q = col_fit.control_points.reshape(n_v, n_u, 3).transpose(1, 0, 2)  # (n_u, n_v, 3)
-    if xp is np:
-        Q = np.asarray(Q)
+    # (n_u, n_v, 3); on the host for the eager path (an eager reshape would compile)
+    Q = (np.asarray(col_fit.control_points) if xp is np else col_fit.control_points)
+    Q = Q.reshape(n_v, n_u, 3).transpose(1, 0, 2)
     p_u = int(len(U) - n_u - 1) // 2
     Q = xp.concatenate([Q, Q[:p_u]], axis=0)
-    return NURBS((jnp.asarray(U), col_fit.knots), Q, (p_u, p_v), periodic=(True, False))
+    return NURBS((device_array(U), col_fit.knots), Q, (p_u, p_v), periodic=(True, False))
 
 
 def _error_if_any(x, checks):

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import device_array, host_or_traced
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ._bucket import batch_bucket, bucket_size, pad_batch
@@ -106,11 +107,16 @@ def approximation_knots(params: jax.Array, n_control: int, degree: int, count=No
 def _prepare_open(points, parameters, what, min_points):
     pts = as_points(points, min_dim=1)
     batch = tuple(pts.shape[:-2])
-    flat = pts.reshape((-1,) + tuple(pts.shape[-2:]))
+    flat = host_or_traced(pts, lambda a: a.reshape((-1,) + tuple(a.shape[-2:])))
     prm = None
     if parameters is not None:
-        prm = jnp.asarray(parameters, dtype=jnp.float64)
-        prm = jnp.broadcast_to(prm, batch + flat.shape[1:2]).reshape(flat.shape[:2])
+        shape = flat.shape[:2]
+
+        def broadcast(a):
+            xp = np if isinstance(a, np.ndarray) else jnp
+            return xp.broadcast_to(a, batch + shape[1:]).reshape(shape)
+
+        prm = host_or_traced(device_array(parameters, dtype=np.float64), broadcast)
     if is_concrete(flat):
         host = np.asarray(flat)
         if host.shape[0] == 0:
@@ -182,9 +188,9 @@ def _unpad(fit: CurveFit, b: int, m: int, n: int, p: int) -> CurveFit:
     host: an eager slice of a device array would compile once per shape)."""
     h = lambda x: np.asarray(x)  # noqa: E731
     return CurveFit(
-        jnp.asarray(h(fit.control_points)[:b, :n]), jnp.asarray(h(fit.knots)[:b, : n + p + 1]),
-        jnp.asarray(h(fit.parameters)[:b, :m]),
-        *(jnp.asarray(h(x)[:b]) for x in (fit.residual_max, fit.residual_rms, fit.distance_max,
+        device_array(h(fit.control_points)[:b, :n]), device_array(h(fit.knots)[:b, : n + p + 1]),
+        device_array(h(fit.parameters)[:b, :m]),
+        *(device_array(h(x)[:b]) for x in (fit.residual_max, fit.residual_rms, fit.distance_max,
                                           fit.distance_rms, fit.success, fit.num_steps)),
         fit.degree, False,
     )
@@ -222,8 +228,8 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
         size = bucket_size(m)
         D, prm_p, _ = _pad_points(flat, prm, None, size)
         B = batch_bucket(b)
-        D = jnp.asarray(pad_batch(D, B))
-        prm_p = None if prm_p is None else jnp.asarray(pad_batch(prm_p, B))
+        D = device_array(pad_batch(D, B))
+        prm_p = None if prm_p is None else device_array(pad_batch(prm_p, B))
         fit = _interp_batch(D, prm_p, np.asarray(m, dtype=np.int32), p,
                             parametrization_index(parametrization), solver, linear_solver)
         fit = _unpad(fit, b, m, m, p)
@@ -351,8 +357,8 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         N = bucket_size(n) if int(n_project) == 0 else n
         D, prm_p, w_p = _pad_points(flat, prm, w, bucket_size(m))
         B = batch_bucket(b)
-        D, w_p = jnp.asarray(pad_batch(D, B)), jnp.asarray(pad_batch(w_p, B))
-        prm_p = None if prm_p is None else jnp.asarray(pad_batch(prm_p, B))
+        D, w_p = device_array(pad_batch(D, B)), device_array(pad_batch(w_p, B))
+        prm_p = None if prm_p is None else device_array(pad_batch(prm_p, B))
         fit = _approx_batch(D, w_p, prm_p, np.asarray(m, dtype=np.int32),
                             np.asarray(n, dtype=np.int32), lam, N, p,
                             parametrization_index(parametrization), bool(fix_ends), solver,

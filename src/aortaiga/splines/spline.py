@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import require_x64
+from .._config import device_array, require_x64
 from ..errors import ShapeError, WeightError
 from .knots import validate_knot_vector
 
@@ -75,18 +75,18 @@ class NURBS(eqx.Module):
             knots = (knots,)
         if len(knots) != d:
             raise ShapeError(f"{len(knots)} knot vectors given for {d} parametric directions")
-        cp = jnp.asarray(control_points, dtype=jnp.float64)
+        cp = device_array(control_points, dtype=np.float64)
         if cp.ndim != d + 1:
             raise ShapeError(
                 f"control_points must have shape (n_1, ..., n_{d}, dim) with {d + 1} axes, "
                 f"got shape {tuple(cp.shape)}"
             )
         if weights is None:
-            w = jnp.ones(cp.shape[:-1], dtype=jnp.float64)
+            w = device_array(np.ones(cp.shape[:-1]))
             if rational is None:
                 rational = False
         else:
-            w = jnp.asarray(weights, dtype=jnp.float64)
+            w = device_array(weights, dtype=np.float64)
             if tuple(w.shape) != tuple(cp.shape[:-1]):
                 raise ShapeError(
                     f"weights must have shape {tuple(cp.shape[:-1])} (the control net without its "
@@ -100,7 +100,7 @@ class NURBS(eqx.Module):
                 u = validate_knot_vector(
                     u, p, n_control=cp.shape[k], periodic=per, name=f"knot vector {k}"
                 )
-            kv.append(jnp.asarray(u, dtype=jnp.float64))
+            kv.append(device_array(u, dtype=np.float64))
         # Checks on concrete inputs run in NumPy: a jnp reduction would compile once per shape.
         if _is_concrete(cp) and not bool(np.all(np.isfinite(np.asarray(cp)))):
             raise ShapeError("control_points contain NaN or infinite values")
