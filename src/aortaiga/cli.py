@@ -241,5 +241,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def run() -> None:
+    """The console entry point: :func:`main`, then a quick exit after a successful command.
+
+    Tearing down the interpreter after JAX has compiled and run something takes 0.5-0.7 s
+    (the XLA backend and its thread pools are destroyed one by one), a cost every CLI call
+    would pay after its work is done. After success (every output already written and closed
+    atomically, the figure process joined) the process ends with ``os._exit`` once its
+    standard streams are flushed. After an error the normal exit runs, so that finalizers
+    remove any temporary files of the failed run.
+    """
+    import os
+
+    code = main()
+    if code == 0:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()
