@@ -644,7 +644,6 @@ def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, h
     grid is evaluated (so the shortcut can never hide an error).
     """
     import numpy as np
-    from matplotlib.path import Path as _MplPath
     from scipy.spatial import cKDTree
 
     q = curve_pts[valid] - centre
@@ -653,7 +652,7 @@ def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, h
     ax = (np.arange(n) + 0.5) * pixel_mm - half_mm
     X, Y = np.meshgrid(ax, ax, indexing="ij")
     xy = np.stack([X.ravel(), Y.ravel()], axis=1)
-    ours = _MplPath(poly).contains_points(xy)
+    ours = _inside_polygon(poly, xy)
     pts3 = centre + xy[:, :1] * e1 + xy[:, 1:] * e2
     if band_mm is None:
         ref = reference_fn(pts3)
@@ -670,6 +669,36 @@ def _section_overlap(curve_pts, valid, centre, e1, e2, reference_fn, pixel_mm, h
     fn = int(np.sum(~ours & ref))
     tn = int(np.sum(~ours & ~ref))
     return tp, fp, fn, tn
+
+
+def _inside_polygon(poly, xy):
+    """Even-odd point-in-polygon test of the points ``xy (M, 2)`` for the closed polygon
+    ``poly (V, 2)``, in plane coordinates centred near the polygon's middle.
+
+    The exact test (matplotlib's) costs O(V) per point; it is run only for points in the
+    annulus that can contain the boundary: a point nearer the origin than the boundary's
+    nearest edge has the origin's status, and one beyond the farthest vertex is outside.
+    On a section's grid (180 vertices, up to 200 x 200 points) that leaves ~1/3 of the points.
+    """
+    import numpy as np
+    from matplotlib.path import Path as _MplPath
+
+    path = _MplPath(poly)
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", -a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    r_in = float(np.min(np.linalg.norm(a + t[:, None] * ab, axis=1)))  # origin -> boundary
+    r_out = float(np.max(np.linalg.norm(poly, axis=1)))
+    r = np.hypot(xy[:, 0], xy[:, 1])
+    inner = r < r_in * (1.0 - 1e-9)
+    outer = r > r_out * (1.0 + 1e-9)
+    out = np.zeros(len(xy), dtype=bool)
+    if np.any(inner):
+        out[inner] = bool(path.contains_point((0.0, 0.0)))
+    band = ~(inner | outer)
+    out[band] = path.contains_points(xy[band])
+    return out
 
 
 def _confusion_summary(counts, segments) -> dict:
