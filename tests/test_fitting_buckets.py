@@ -87,9 +87,12 @@ def test_padded_closed_batches_equal_exact_shapes(seed, b):
     _same(approximate_closed(D, 12, bucket=True), jax.jit(lambda d: approximate_closed(d, 12))(D))
 
 
-def test_one_compilation_serves_a_bucket():
+def test_one_compilation_serves_a_bucket(monkeypatch):
     """Different point counts, control-point counts and batch sizes inside one bucket reuse one
     compiled fit (the point of bucketing: a new scan hits the persistent cache)."""
+    from aortaiga import _exported
+
+    monkeypatch.setattr(_exported, "_dir", None)  # count the jit's own compilations
     rng = np.random.default_rng(1)
     before = open_mod._approx_batch._cached._cache_size()
     # m in (96, 128] and n in (24, 32]: one bucket each (the helix is a fresh shape here)

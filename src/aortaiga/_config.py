@@ -10,6 +10,7 @@ float32.
 
 The persistent XLA compilation cache is *not* switched on by importing the library (it writes
 to disk); the CLI switches it on, and library users may call :func:`enable_compilation_cache`.
+It also keeps the fits' exported (traced and lowered) programs (:mod:`aortaiga._exported`).
 """
 
 from __future__ import annotations
@@ -65,6 +66,10 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    # ... and the fits' lowered programs beside it, so a new process skips their tracing too
+    from . import _exported
+
+    _exported.set_directory(directory / "exported")
     return directory
 
 

@@ -472,6 +472,14 @@ class CurveFit(eqx.Module):
         return [self.curve(tuple(int(i) for i in ix)) for ix in np.ndindex(*self.batch_shape)]
 
 
+def run_batch(fn, args, degree: int, periodic: bool) -> CurveFit:
+    """``fn(*args)`` (a jitted batch fit returning a :class:`CurveFit`), through the stored
+    exported programs of :mod:`aortaiga._exported` when they are switched on."""
+    from .. import _exported
+
+    return _exported.call(fn, tuple(args), CurveFit(*([0] * 9), int(degree), bool(periodic)))
+
+
 def raise_if_failed(fit: CurveFit, what: str) -> CurveFit:
     """Host check of ``fit.success`` (skipped under tracing)."""
     if is_concrete(fit.success):

@@ -51,6 +51,7 @@ from ._common import (
     periodic_knots_jax,
     project_points,
     raise_if_failed,
+    run_batch,
     resolve_repeated_first,
     solve_linear,
     unflatten_batch,
@@ -192,8 +193,8 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
     b = flat.shape[0]
     if bucket and is_concrete(flat) and batch_bucket(b) != b:  # see aortaiga.fitting._bucket
         flat = device_array(pad_batch(flat, batch_bucket(b)))
-    fit = _interp_batch(flat, p, parametrization_index(parametrization), placement,
-                        solver, linear_solver)
+    fit = run_batch(_interp_batch, (flat, p, parametrization_index(parametrization), placement,
+                                    solver, linear_solver), p, True)
     if fit.control_points.shape[0] != b:
         fit = take_batch(fit, b)
     return raise_if_failed(unflatten_batch(fit, batch), "interpolate_closed")
@@ -347,8 +348,8 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
     if bucket and is_concrete(flat) and is_concrete(w) and batch_bucket(b) != b:  # see _bucket
         size = batch_bucket(b)
         flat, w, mask = (device_array(pad_batch(x, size)) for x in (flat, w, mask))
-    fit = _approx_batch(flat, w, mask, lam, n, p, parametrization_index(parametrization), solver,
-                        linear_solver, int(n_project))
+    fit = run_batch(_approx_batch, (flat, w, mask, lam, n, p, parametrization_index(parametrization),
+                                    solver, linear_solver, int(n_project)), p, True)
     if fit.control_points.shape[0] != b:
         fit = take_batch(fit, b)
     return raise_if_failed(unflatten_batch(fit, batch), what)

@@ -35,6 +35,7 @@ from ._common import (
     prepare_weights,
     project_points,
     raise_if_failed,
+    run_batch,
     solve_linear,
     span_quadrature,
     unflatten_batch,
@@ -230,12 +231,13 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
         B = batch_bucket(b)
         D = device_array(pad_batch(D, B))
         prm_p = None if prm_p is None else device_array(pad_batch(prm_p, B))
-        fit = _interp_batch(D, prm_p, np.asarray(m, dtype=np.int32), p,
-                            parametrization_index(parametrization), solver, linear_solver)
+        fit = run_batch(_interp_batch, (D, prm_p, np.asarray(m, dtype=np.int32), p,
+                                        parametrization_index(parametrization), solver,
+                                        linear_solver), p, False)
         fit = _unpad(fit, b, m, m, p)
     else:
-        fit = _interp_batch(flat, prm, None, p, parametrization_index(parametrization), solver,
-                            linear_solver)
+        fit = run_batch(_interp_batch, (flat, prm, None, p, parametrization_index(parametrization),
+                                        solver, linear_solver), p, False)
     return raise_if_failed(unflatten_batch(fit, batch), "interpolate_open")
 
 
@@ -359,13 +361,13 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         B = batch_bucket(b)
         D, w_p = device_array(pad_batch(D, B)), device_array(pad_batch(w_p, B))
         prm_p = None if prm_p is None else device_array(pad_batch(prm_p, B))
-        fit = _approx_batch(D, w_p, prm_p, np.asarray(m, dtype=np.int32),
-                            np.asarray(n, dtype=np.int32), lam, N, p,
-                            parametrization_index(parametrization), bool(fix_ends), solver,
-                            linear_solver, int(n_project))
+        fit = run_batch(_approx_batch, (D, w_p, prm_p, np.asarray(m, dtype=np.int32),
+                                        np.asarray(n, dtype=np.int32), lam, N, p,
+                                        parametrization_index(parametrization), bool(fix_ends),
+                                        solver, linear_solver, int(n_project)), p, False)
         fit = _unpad(fit, b, m, n, p)
     else:
-        fit = _approx_batch(flat, w, prm, None, None, lam, n, p,
-                            parametrization_index(parametrization), bool(fix_ends), solver,
-                            linear_solver, int(n_project))
+        fit = run_batch(_approx_batch, (flat, w, prm, None, None, lam, n, p,
+                                        parametrization_index(parametrization), bool(fix_ends),
+                                        solver, linear_solver, int(n_project)), p, False)
     return raise_if_failed(unflatten_batch(fit, batch), what)
