@@ -13,8 +13,9 @@ fresh processes (process start, imports and JIT compilation included every time)
    first scan filled: fits pad their sizes to shape buckets, so a new patient should find its
    compiled code in the cache too (``--no-other`` skips this).
 
-Prints wall time, peak resident memory of the child process and the stage timings from
-``report.json``. Nothing is written outside the temporary folder.
+Prints wall time, peak resident memory of the child process (and of the figure process it
+starts, from ``report.json``; the two run side by side, so their sum bounds the total) and the
+stage timings from ``report.json``. Nothing is written outside the temporary folder.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ def main() -> None:
         rows = []
         for label in ("empty compilation cache", "warm compilation cache", "warm compilation cache (again)"):
             wall, peak, report = run_cli(tmp / "dicom", tmp / f"out-{len(rows)}", cache)
-            rows.append((label, wall, peak, report["timings_s"]))
+            rows.append((label, wall, peak, report["timings_s"], report.get("figures_process_peak_rss_mb")))
         if not args.no_other:
             # another patient: CT, axial, 120 x 400 x 448 at 2.0 x 0.7 x 0.7 mm, other noise seed
             other_mod = "CT" if args.modality == "MR" else "MR"
@@ -83,11 +84,13 @@ def main() -> None:
                                    modality=other_mod, seed=1)
             write_dicom_series(vol2, tmp / "dicom-other", modality=other_mod)
             wall, peak, report = run_cli(tmp / "dicom-other", tmp / "out-other", cache)
-            rows.append((f"other scan ({other_mod} axial), same cache", wall, peak, report["timings_s"]))
-        print(f"\n{'run':40} {'wall [s]':>9} {'peak RSS [MB]':>14}")
-        for label, wall, peak, _ in rows:
-            print(f"{label:40} {wall:9.1f} {peak:14.0f}")
-        for label, _, _, timings in rows[2:]:
+            rows.append((f"other scan ({other_mod} axial), same cache", wall, peak, report["timings_s"],
+                         report.get("figures_process_peak_rss_mb")))
+        print(f"\n{'run':40} {'wall [s]':>9} {'peak RSS [MB]':>14} {'+ figure process [MB]':>22}")
+        for label, wall, peak, _, fig_mb in rows:
+            fig = "-" if fig_mb is None else f"{fig_mb:.0f} (sum {peak + fig_mb:.0f})"
+            print(f"{label:40} {wall:9.1f} {peak:14.0f} {fig:>22}")
+        for label, _, _, timings, _ in rows[2:]:
             print(f"\nstage timings, {label} [s]:")
             for k, v in timings.items():
                 print(f"  {k:18} {v:8.2f}")

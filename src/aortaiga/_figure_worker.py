@@ -11,7 +11,8 @@ Protocol (parent: :class:`aortaiga.pipeline._FigureJob`):
 2. The parent writes the job, plain arrays only (:func:`draw`), to ``FOLDER/job.pickle`` and
    sends ``go``; closing standard input without it cancels the child.
 3. The child draws the PNGs into ``FOLDER`` and writes ``FOLDER/result.json``:
-   ``{"figures": {title: file name}, "seconds": s}``, or ``{"error": message}`` (exit code 1).
+   ``{"figures": {title: file name}, "seconds": s, "peak_rss_mb": MB}``, or ``{"error": message}``
+   (exit code 1).
 
 The job holds image crops and maximum-intensity projections, never the DICOM header.
 """
@@ -74,8 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         with open(folder / "job.pickle", "rb") as f:
             job = pickle.load(f)
         figures = draw(job, folder)
+        import resource
+
         result = {"figures": {title: p.name for title, p in figures.items()},
-                  "seconds": time.perf_counter() - t0}
+                  "seconds": time.perf_counter() - t0,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
         code = 0
     except Exception as exc:  # reported to the parent, which redraws in its own process
         result, code = {"error": f"{type(exc).__name__}: {exc}"}, 1

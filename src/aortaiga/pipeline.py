@@ -562,6 +562,7 @@ def reconstruct(
             figs = figure_job.publish(out)
             report["figures"] = {k: Path(v).name for k, v in figs.items()}
             timings["figures_concurrent"] = figure_job.seconds
+            report["figures_process_peak_rss_mb"] = figure_job.peak_rss_mb
         done("write")  # the report itself is the last, tiny, file
         timings["total"] = _time.perf_counter() - t_start
         report["timings_s"] = {k: round(float(v), 4) for k, v in timings.items()}
@@ -876,6 +877,7 @@ class _FigureJob:
         self._dir = Path(tempfile.mkdtemp(prefix="aortaiga-figures-"))
         self._job: dict | None = None
         self.seconds = 0.0
+        self.peak_rss_mb: float | None = None  # of the child process, when it drew them
         self._proc = None
         env = dict(os.environ)
         # the child must import this very aortaiga, wherever it was imported from
@@ -940,6 +942,7 @@ class _FigureJob:
                 if "figures" in result:
                     drawn = {t: self._dir / name for t, name in result["figures"].items()}
                     self.seconds = float(result.get("seconds", 0.0))
+                    self.peak_rss_mb = result.get("peak_rss_mb")
             if drawn is None:
                 t0 = _time.perf_counter()
                 drawn = draw(self._job, self._dir)
