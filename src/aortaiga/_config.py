@@ -88,8 +88,10 @@ def device_array(x, dtype=None) -> jax.Array:
     lists, scalars) is therefore copied with ``jax.device_put``; JAX arrays and tracers go
     through ``jnp.asarray`` as before (a no-op when the dtype already matches).
     """
-    if isinstance(x, (jax.Array, jax.core.Tracer)):
-        return jnp.asarray(x, dtype=dtype)
+    if isinstance(x, (jax.Array, jax.core.Tracer)) or (
+            isinstance(x, (list, tuple))
+            and any(isinstance(e, (jax.Array, jax.core.Tracer)) for e in jax.tree_util.tree_leaves(x))):
+        return jnp.asarray(x, dtype=dtype)  # (lists of traced arrays cannot go through NumPy)
     return jax.device_put(np.asarray(x, dtype=dtype))
 
 
