@@ -71,3 +71,15 @@ def test_a_drawing_error_in_the_child_is_raised_here(tmp_path):
         job.publish(_Out(tmp_path))
     assert job._proc.returncode == 1
     assert not job._dir.exists()
+
+
+def test_a_hung_child_is_killed_and_the_figures_drawn_here(tmp_path, monkeypatch):
+    import aortaiga.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "_FIGURE_TIMEOUT_S", 0.5)
+    job = _FigureJob()
+    job._job = _job()  # submitted without the "go" line: the child waits forever
+    figs = job.publish(_Out(tmp_path))
+    assert job._proc.returncode != 0  # killed
+    assert all(_is_png(p) for p in figs.values())
+    assert not job._dir.exists()

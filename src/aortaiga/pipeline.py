@@ -853,6 +853,9 @@ def _truth_metrics(truth, samples, curves, valid, centerline, sections) -> dict:
     return out
 
 
+_FIGURE_TIMEOUT_S = 300.0  # the child draws in ~2 s; far beyond that it is taken as hung
+
+
 class _FigureJob:
     """The report's figures, drawn by a child process (:mod:`aortaiga._figure_worker`) on the
     other core while the quality stage runs.
@@ -934,7 +937,11 @@ class _FigureJob:
         try:
             drawn = None
             if self._proc is not None:
-                self._proc.wait()
+                try:
+                    self._proc.wait(timeout=_FIGURE_TIMEOUT_S)
+                except Exception:  # a hung child: give up on it and draw here
+                    self._proc.kill()
+                    self._proc.wait()
                 try:
                     result = json.loads((self._dir / "result.json").read_text())
                 except (OSError, ValueError):
