@@ -264,3 +264,17 @@ def test_cli_as_subprocess(tmp_path, tube_file):
     assert run.returncode == 2
     assert run.stderr.strip().count("\n") == 0 and "unsupported version 7" in run.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+def test_cli_entry_compiles_quickly_unless_told_otherwise(monkeypatch):
+    import os
+
+    from aortaiga import cli
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    cli._quick_xla_compiles()
+    assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=0"
+    user = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=3"
+    monkeypatch.setenv("XLA_FLAGS", user)
+    cli._quick_xla_compiles()  # the user's level stays
+    assert os.environ["XLA_FLAGS"] == user

@@ -241,8 +241,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _quick_xla_compiles() -> None:
+    """Compile this process's XLA programs without LLVM's optimization passes.
+
+    The command line's programs are small fits that run for milliseconds, while compiling
+    them costs seconds on a machine's first run (later runs load them from the persistent
+    cache). Measured on ``reconstruct``: the fits compile in 2.5 s instead of 3.7 s at
+    ``--xla_backend_optimization_level=0``, with the same stage times afterwards. Must run
+    before JAX starts its backend; a level already given in ``XLA_FLAGS`` is kept.
+    """
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " --xla_backend_optimization_level=0").strip()
+
+
 def run() -> None:
-    """The console entry point: :func:`main`, then a quick exit after a successful command.
+    """The console entry point: :func:`main` with quick XLA compiles
+    (:func:`_quick_xla_compiles`), then a quick exit after a successful command.
 
     Tearing down the interpreter after JAX has compiled and run something takes 0.5-0.7 s
     (the XLA backend and its thread pools are destroyed one by one), a cost every CLI call
@@ -253,6 +270,7 @@ def run() -> None:
     """
     import os
 
+    _quick_xla_compiles()
     code = main()
     if code == 0:
         sys.stdout.flush()
