@@ -278,3 +278,21 @@ def test_cli_entry_compiles_quickly_unless_told_otherwise(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", user)
     cli._quick_xla_compiles()  # the user's level stays
     assert os.environ["XLA_FLAGS"] == user
+
+
+def test_cli_entry_turns_numpy_huge_pages_off_unless_told_otherwise(monkeypatch):
+    from numpy._core.multiarray import _get_madvise_hugepage, _set_madvise_hugepage
+
+    from aortaiga import cli
+
+    before = _get_madvise_hugepage()
+    try:
+        _set_madvise_hugepage(True)
+        monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")
+        cli._no_numpy_hugepages()  # the environment decides
+        assert _get_madvise_hugepage() is True
+        monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE")
+        cli._no_numpy_hugepages()
+        assert _get_madvise_hugepage() is False
+    finally:
+        _set_madvise_hugepage(before)

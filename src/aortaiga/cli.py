@@ -210,7 +210,6 @@ def _no_numpy_hugepages() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _no_numpy_hugepages()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.version:
@@ -258,8 +257,10 @@ def _quick_xla_compiles() -> None:
 
 
 def run() -> None:
-    """The console entry point: :func:`main` with quick XLA compiles
-    (:func:`_quick_xla_compiles`), then a quick exit after a successful command.
+    """The console entry point: :func:`main` in a process set up for a short command (no
+    NumPy huge pages, :func:`_no_numpy_hugepages`; quick XLA compiles,
+    :func:`_quick_xla_compiles`), then a quick exit after a successful command. Calling
+    :func:`main` itself (e.g. from Python) changes none of these process-wide settings.
 
     Tearing down the interpreter after JAX has compiled and run something takes 0.5-0.7 s
     (the XLA backend and its thread pools are destroyed one by one), a cost every CLI call
@@ -270,6 +271,7 @@ def run() -> None:
     """
     import os
 
+    _no_numpy_hugepages()
     _quick_xla_compiles()
     code = main()
     if code == 0:

@@ -484,7 +484,7 @@ def reconstruct(
     samples = _sample_surface(surface)
     # The figures need nothing the quality stage computes: drawn on the second core meanwhile.
     if figure_job is not None:
-        figure_job.submit(_figure_data(axial, track, centerline, sections, samples))
+        figure_job.submit(_figure_data(axial, track, sections, samples))
     frames = np.asarray(sections.frames)
     curves, valid = plane_sections(surface, sections.centres, frames[:, :, 2],
                                    max_distance=np.asarray(sections.d_max_mm) + 2.0 * float(axial.spacing.max()))
@@ -964,7 +964,7 @@ class _FigureJob:
             self._cleanup()
 
 
-def _figure_data(axial, track, centerline, sections, samples) -> dict:
+def _figure_data(axial, track, sections, samples) -> dict:
     """The job of :func:`aortaiga._figure_worker.draw`: plain arrays for the report's figures
     (signals, sections over their slices, three MIPs with the surface, one slice's enhancement)."""
     import numpy as np
