@@ -29,6 +29,7 @@ from aortaiga.splines import knots as kn
 
 # the module, not the function of the same name re-exported by aortaiga.splines
 evaluate_module = importlib.import_module("aortaiga.splines.evaluate")
+span_ops_module = importlib.import_module("aortaiga.splines.span_ops")
 
 HYP = settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 M_PRIME, M_ROUND, M_SMALL = 4099, 5000, 48
@@ -205,7 +206,7 @@ def test_periodic_net_gradient_wraps_parameters():
 
 @pytest.mark.parametrize("m", [1, 47, 4095, 4096, 4099, 5000, 10**6, 2**20, 999_983])
 def test_chunking_covers_every_parameter(m):
-    chunk, n_chunks = evaluate_module._chunking(m)
+    chunk, n_chunks = span_ops_module._chunking(m)
     main = chunk * n_chunks
     assert 0 <= m - main and (n_chunks == 0 or m - main < chunk)
     if n_chunks == 0:

@@ -45,6 +45,14 @@ def directory() -> Path | None:
     return _dir
 
 
+def _kernel_calls():
+    # our own custom calls (aortaiga.splines.span_ops), which jax.export does not know as
+    # stable; the key below ties a stored program to this build of them
+    from .splines.span_ops import FFI_TARGETS
+
+    return [jax.export.DisabledSafetyCheck.custom_call(t) for t in FFI_TARGETS]
+
+
 def _source_digest() -> str:
     """Digest of aortaiga's own source files and the versions of the libraries traced."""
     global _digest
@@ -54,11 +62,16 @@ def _source_digest() -> str:
         import lineax
         import optimistix
 
+        from .splines import span_ops
+
         h = hashlib.sha256()
         root = Path(__file__).resolve().parent
-        for f in sorted(root.rglob("*.py")):
+        for f in sorted([*root.rglob("*.py"), *root.rglob("*.cc")]):
             h.update(str(f.relative_to(root)).encode())
             h.update(f.read_bytes())
+        # a program lowered with the C++ kernels calls them: it is only for processes that
+        # have them too
+        h.update(f"kernels={span_ops.KERNEL['available']};".encode())
         for mod in (jax, jaxlib, equinox, lineax, optimistix):
             h.update(f"{mod.__name__}={getattr(mod, '__version__', '?')};".encode())
         h.update(f"x64={jax.config.read('jax_enable_x64')};backend={jax.default_backend()}".encode())
@@ -111,7 +124,7 @@ def call(fn, args: tuple, template):
                     full[i] = x
                 return tuple(jax.tree_util.tree_leaves(fn(*full)))
 
-            exp = jax.export.export(jax.jit(flat))(
+            exp = jax.export.export(jax.jit(flat), disabled_checks=_kernel_calls())(
                 *[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in dyn])
             stats["exported"] += 1
             try:

@@ -505,13 +505,30 @@ class SpanLookup(eqx.Module):
 
     def __call__(self, u: jax.Array) -> jax.Array:
         """Span index in ``0 .. ns - 1`` of each parameter (int32, shape of ``u``)."""
-        ns = self.breaks.shape[0] - 1
-        K = self.table.shape[0]
-        c = jnp.clip(jnp.floor((u - self.lo) * self.scale), 0, K - 1).astype(jnp.int32)
-        s = self.table[c]
-        for _ in range(self.n_steps):
-            s = jnp.minimum(s + (u >= self.breaks[s + 1]).astype(jnp.int32), ns - 1)
-        return s
+        return lookup_spans(u, self.table, self.breaks, self.lo, self.scale, self.n_steps)
+
+
+def lookup_spans(u, table, breaks, lo, scale, n_steps: int) -> jax.Array:
+    """:class:`SpanLookup` on its arrays: int32 spans of ``u`` (shape of ``u``).
+
+    The C++ kernel ``_kernels/span_moments.cc`` does the same operations in the same order
+    (it must find the same spans); change both together."""
+    ns = breaks.shape[0] - 1
+    K = table.shape[0]
+    c = jnp.clip(jnp.floor((u - lo) * scale), 0, K - 1).astype(jnp.int32)
+    s = table[c]
+    for _ in range(n_steps):
+        s = jnp.minimum(s + (u >= breaks[s + 1]).astype(jnp.int32), ns - 1)
+    return s
+
+
+def locate(u: jax.Array, arrays, n_steps: int):
+    """Spans ``s`` (int32) and local offsets ``t = u - centres[s]`` of parameters ``u`` already
+    in the domain, from ``arrays = (table, breaks, centres, lo, scale)``
+    (:attr:`PiecewiseBasis.locator`)."""
+    table, breaks, centres, lo, scale = arrays
+    s = lookup_spans(u, table, breaks, lo, scale, n_steps)
+    return s, u - centres[s]
 
 
 @functools.partial(jax.jit, static_argnames=("p",))
@@ -585,13 +602,23 @@ class PiecewiseBasis(eqx.Module):
         self.n_functions = n
         self.periodic = bool(periodic)
 
+    def _wrap(self, u: jax.Array) -> jax.Array:
+        """``u`` itself (open) or wrapped into the domain ``[b_0, b_ns)`` (periodic)."""
+        if not self.periodic:
+            return u
+        lo = self.lookup.breaks[0]
+        return lo + jnp.mod(u - lo, self.lookup.breaks[-1] - lo)
+
+    @property
+    def locator(self) -> tuple[tuple[jax.Array, ...], int]:
+        """``((table, breaks, centres, lo, scale), n_steps)``: what :func:`locate` needs."""
+        lk = self.lookup
+        return (lk.table, lk.breaks, self.centres, lk.lo, lk.scale), lk.n_steps
+
     def _locate(self, u: jax.Array):
         """Wrap (periodic), find spans and local offsets ``t = u - c_s``; flat ``(M,)``."""
-        if self.periodic:
-            lo = self.lookup.breaks[0]
-            u = lo + jnp.mod(u - lo, self.lookup.breaks[-1] - lo)
-        s = self.lookup(u)
-        return s, u - self.centres[s]
+        arrays, n_steps = self.locator
+        return locate(self._wrap(u), arrays, n_steps)
 
     def local(self, u, n_derivs: int = 0):
         """``(first, values)``: ``first`` int32 of shape ``S`` (global index of local function

@@ -39,7 +39,9 @@ from .basis import (
     basis_functions,
     design_matrix,
     horner,
+    locate,
 )
+from .span_ops import rational_gather, rational_parts, span_gather
 from .spline import NURBS
 
 __all__ = [
@@ -115,11 +117,8 @@ class PiecewisePolynomial(eqx.Module):
         return f - 1 if self.rational else f
 
     def _homogeneous(self, u: jax.Array, nd: int) -> jax.Array:
-        # The barrier asks for (span, t) to be materialized once rather than the lookup being
-        # re-run per output coordinate (XLA:CPU strips it before fusion and materializes the
-        # lookup by itself; timed the same with and without).
-        s, t = jax.lax.optimization_barrier(self.basis._locate(u))
-        return _span_polynomials(self.coeffs, s, t, self.degree, nd)  # (M, nd + 1, F)
+        loc, n_steps = self.basis.locator
+        return _span_polynomials(self.coeffs, self.basis._wrap(u), loc, n_steps, self.degree, nd)
 
     def __call__(self, u) -> jax.Array:
         """Points, shape ``u.shape + (dim,)``."""
@@ -139,159 +138,90 @@ class PiecewisePolynomial(eqx.Module):
 # of an (M, (p + 1) F) array of update rows ``t_m^k ybar_m``. On XLA:CPU that array is either
 # materialized (10^6 x 12 doubles, ~40 ms of stores on the development box) or fused into the
 # scatter loop, which then evaluates it element by element (~50 ms more); either way the
-# gradient cost 5-9x the evaluation. The rule below gives JAX the same linear tangent map
-# written as a loop over chunks of ``_CHUNK`` parameters; JAX transposes that loop into one
-# that forms the update rows of a chunk in cache and scatter-adds them at once (~1 ms per
-# 10^5 rows). Because it is a JVP (not a VJP), jax.jvp/jacfwd keep working, and
-# jax.grad/jacrev/linear_transpose get the transposed loop; every rule is differentiable
-# again (Hessians with respect to the parameters). Measured in docs/performance.md
-# ("Spline evaluation").
-_CHUNK = 1024  # target parameters per chunk: update rows of a chunk (<= 128 KiB) stay in L2
-_GATHER_ROWS = jax.lax.GatherDimensionNumbers(
-    offset_dims=(1,), collapsed_slice_dims=(0,), start_index_map=(0,))
+# gradient cost 5-9x the evaluation. The rule below gives JAX the same linear tangent map as
+# the primitive :func:`span_ops.span_gather`, whose transpose :func:`span_ops.span_moments` is
+# a C++ kernel on the CPU (or a chunked XLA loop; see :mod:`aortaiga.splines.span_ops`).
+# Because it is a JVP (not a VJP), jax.jvp/jacfwd keep working, and jax.grad/jacrev/
+# linear_transpose get the transposed map; every rule is differentiable again (Hessians with
+# respect to the parameters). Measured in docs/performance.md ("Spline evaluation").
 
 
-def _chunking(m: int) -> tuple[int, int]:
-    """``(chunk, n_chunks)`` for ``m`` parameters (static); ``chunk * n_chunks <= m``.
-
-    A divisor of ``m`` near ``_CHUNK`` if there is one (the chunked arrays are then reshapes,
-    not copies); otherwise ``_CHUNK`` with an unchunked tail of ``m mod _CHUNK`` rows.
-    """
-    if m < 4 * _CHUNK:
-        return m, 0  # small problems: the direct scatter is cheap (and one fewer loop)
-    for d in range(0, _CHUNK // 2):
-        for c in (_CHUNK - d, _CHUNK + d):
-            if m % c == 0:
-                return c, m // c
-    return _CHUNK, m // _CHUNK
+def _located(u, loc, n_steps):
+    # The barrier asks for (span, t) to be materialized once rather than the lookup being
+    # re-run per output coordinate (XLA:CPU strips it before fusion and materializes the
+    # lookup by itself; timed the same with and without).
+    return jax.lax.optimization_barrier(locate(u, loc, n_steps))
 
 
-def _power_weights(t: jax.Array, p: int, nd: int) -> jax.Array:
-    """``W[m, d, k] = k! / (k - d)! t_m^(k - d)`` (0 for ``k < d``): shape ``(M, nd + 1, p + 1)``,
-    so that ``d^d/dt^d sum_k c_k t^k = sum_k W[., d, k] c_k``. ``t`` has shape ``(M, 1)``."""
-    pows = [jnp.ones_like(t)]
-    for _ in range(p):
-        pows.append(pows[-1] * t)
-    zero = jnp.zeros_like(t)
-    rows = []
-    for d in range(nd + 1):
-        cols = [zero if k < d else float(math.perm(k, d)) * pows[k - d] for k in range(p + 1)]
-        rows.append(jnp.concatenate(cols, axis=1))
-    return jnp.stack(rows, axis=1)
+def _offset_tangent(s, du, dloc):
+    """Tangent of the local offset ``t = u - centres[s]`` (``None`` if it is zero)."""
+    zero = jax.custom_derivatives.SymbolicZero
+    dcentres = dloc[2]
+    dt = None if type(du) is zero else du
+    if type(dcentres) is not zero:
+        dt = -dcentres[s] if dt is None else dt - dcentres[s]
+    return dt
 
 
-@functools.partial(jax.checkpoint, static_argnums=(3, 4))
-def _chunk_tangent(dcoeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
-    """The tangent map on one chunk: ``(C, (nd + 1) F)`` from a coefficient tangent.
-
-    ``s``, ``t`` of shape ``(C, 1)``. Written as broadcast products and a sum (no slices of the
-    gathered rows) so that its transpose is one fused ``W^T ybar`` product per chunk followed
-    by the scatter-add; ``jax.checkpoint`` recomputes ``W`` from ``t`` in the transposed loop
-    instead of storing it (it would be an (M, nd + 1, p + 1) array)."""
-    c = s.shape[0]
-    rows = jax.lax.gather(dcoeffs, s, _GATHER_ROWS, (1, dcoeffs.shape[1]),
-                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-    rows = rows.reshape(c, 1, p + 1, -1)  # (C, 1, p + 1, F)
-    w = _power_weights(t, p, nd)[:, :, :, None]  # (C, nd + 1, p + 1, 1)
-    return jnp.sum(w * rows, axis=2).reshape(c, -1)
-
-
-def _by_chunks(chunk_fn, s: jax.Array, t: jax.Array) -> jax.Array:
-    """``chunk_fn(s_c, t_c)`` (``(C, 1)`` each, result ``(C, W)``) over all chunks: ``(M, W)``."""
-    m = s.shape[0]
-    chunk, n_chunks = _chunking(m)
-    main = chunk * n_chunks
-    parts = []
-    if n_chunks:
-        xs = (s[:main].reshape(n_chunks, chunk, 1), t[:main].reshape(n_chunks, chunk, 1))
-        _, ys = jax.lax.scan(lambda carry, x: (carry, chunk_fn(*x)), None, xs)
-        parts.append(ys.reshape(main, -1))
-    if main < m:
-        parts.append(chunk_fn(s[main:, None], t[main:, None]))
-    return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
-
-
-def _span_tangent(dcoeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
-    """``sum_k W[m, d, k] dcoeffs[s_m, k]``, shape ``(M, nd + 1, F)``, as a loop over chunks."""
-    out = _by_chunks(lambda sc, tc: _chunk_tangent(dcoeffs, sc, tc, p, nd), s, t)
-    return out.reshape(s.shape[0], nd + 1, -1)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
-def _span_polynomials(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int, nd: int) -> jax.Array:
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5))
+def _span_polynomials(coeffs, u, loc, n_steps: int, p: int, nd: int) -> jax.Array:
     """``d^d/dt^d sum_k coeffs[s_m, k] t_m^k`` for ``d = 0 .. nd``: shape ``(M, nd + 1, F)``.
 
-    ``coeffs`` of shape ``(ns, (p + 1) F)`` (row layout ``k F + f``), ``s`` int32 spans and
-    ``t`` local offsets, both ``(M,)``. Horner's rule; see the rule below for derivatives."""
+    ``coeffs`` of shape ``(ns, (p + 1) F)`` (row layout ``k F + f``); ``u`` of shape ``(M,)``
+    in the domain, located by ``loc, n_steps`` (:attr:`PiecewiseBasis.locator`). Horner's
+    rule; see the rule below for derivatives."""
+    s, t = _located(u, loc, n_steps)
     return horner(coeffs[s].reshape(s.shape[0], p + 1, -1), t, nd)
 
 
 @functools.partial(_span_polynomials.defjvp, symbolic_zeros=True)
-def _span_polynomials_jvp(p, nd, primals, tangents):
-    coeffs, s, t = primals
-    dcoeffs, _, dt = tangents  # the span index is piecewise constant: no tangent
+def _span_polynomials_jvp(n_steps, p, nd, primals, tangents):
+    coeffs, u, loc = primals
+    dcoeffs, du, dloc = tangents  # the spans are piecewise constant: only t = u - c_s moves
     zero = jax.custom_derivatives.SymbolicZero
+    s, t = _located(u, loc, n_steps)
+    dt = _offset_tangent(s, du, dloc)
     tangent = None
-    if type(dt) is zero:
-        out = _span_polynomials(coeffs, s, t, p, nd)
+    if dt is None:
+        out = horner(coeffs[s].reshape(s.shape[0], p + 1, -1), t, nd)
     else:  # d/dt of the d-th derivative is the (d + 1)-th
         full = horner(coeffs[s].reshape(s.shape[0], p + 1, -1), t, nd + 1)
         out, tangent = full[:, : nd + 1], full[:, 1:] * dt[:, None, None]
     if type(dcoeffs) is not zero:
-        dc = _span_tangent(dcoeffs, s, t, p, nd)
+        dc = span_gather(dcoeffs, u, loc, n_steps, p, nd)
         tangent = dc if tangent is None else tangent + dc
     if tangent is None:
         tangent = jnp.zeros_like(out)
     return out, tangent
 
 
-def _rational_points_impl(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int) -> jax.Array:
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _rational_points(coeffs, u, loc, n_steps: int, p: int) -> jax.Array:
     """Points ``A / w`` of a rational curve, shape ``(M, dim)`` (arguments as
-    :func:`_span_polynomials`, ``F = dim + 1``). The weight polynomial is gathered from its own
-    table: with one gather of all ``(p + 1) F`` coefficients XLA materializes the gathered rows
-    for its two consumers (``A`` and ``w``), which made rational points ~4x slower."""
-    ns = coeffs.shape[0]
-    c = coeffs.reshape(ns, p + 1, -1)
-    w = horner(c[:, :, -1:][s], t)[:, 0, 0]
-    a = horner(c[:, :, :-1][s], t)[:, 0]
+    :func:`_span_polynomials`), with the tangent rule of :func:`_span_polynomials` and the
+    quotient rule ``(dA - x dw) / w`` as the primitive :func:`span_ops.rational_gather`, whose
+    transpose (the gradient with respect to points and weights) is one kernel pass."""
+    a, w = rational_parts(coeffs, *_located(u, loc, n_steps), p)
     return a / w[:, None]
 
 
-@functools.partial(jax.checkpoint, static_argnums=(4,))
-def _chunk_rational_tangent(coeffs, dcoeffs, s, t, p: int) -> jax.Array:
-    """Quotient-rule tangent ``(dA - x dw) / w`` of the points of one chunk, ``(C, dim)``.
-    Checkpointed so that the transposed loop recomputes ``x, w`` of the chunk from the
-    coefficient table instead of storing them for all points."""
-    rows = jax.lax.gather(coeffs, s, _GATHER_ROWS, (1, coeffs.shape[1]),
-                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-    # Horner for the primal (A, w): it is not transposed, and a product-sum here becomes an
-    # XLA:CPU library reduction per chunk (the transposed loop measured 1.6x slower)
-    a = horner(rows.reshape(s.shape[0], p + 1, -1), t[:, 0])[:, 0]
-    da = _chunk_tangent(dcoeffs, s, t, p, 0)
-    w = a[:, -1:]
-    return (da[:, :-1] - (a[:, :-1] / w) * da[:, -1:]) / w
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _rational_points(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int) -> jax.Array:
-    """:func:`_rational_points_impl` with the chunked tangent rule of :func:`_span_polynomials`
-    (the quotient rule applied chunk by chunk, so the gradient with respect to points and
-    weights is again one scatter-add per chunk)."""
-    return _rational_points_impl(coeffs, s, t, p)
-
-
 @functools.partial(_rational_points.defjvp, symbolic_zeros=True)
-def _rational_points_jvp(p, primals, tangents):
-    coeffs, s, t = primals
-    dcoeffs, _, dt = tangents
+def _rational_points_jvp(n_steps, p, primals, tangents):
+    coeffs, u, loc = primals
+    dcoeffs, du, dloc = tangents
     zero = jax.custom_derivatives.SymbolicZero
+    s, t = _located(u, loc, n_steps)
+    dt = _offset_tangent(s, du, dloc)
     tangent = None
-    if type(dt) is zero:
-        out = _rational_points_impl(coeffs, s, t, p)
+    if dt is None:
+        a, w = rational_parts(coeffs, s, t, p)
+        out = a / w[:, None]
     else:
-        out, tangent = jax.jvp(lambda tt: _rational_points_impl(coeffs, s, tt, p), (t,), (dt,))
+        (a, w), (da, dw) = jax.jvp(lambda tt: rational_parts(coeffs, s, tt, p), (t,), (dt,))
+        out = a / w[:, None]
+        tangent = (da - out * dw[:, None]) / w[:, None]
     if type(dcoeffs) is not zero:
-        dc = _by_chunks(lambda sc, tc: _chunk_rational_tangent(coeffs, dcoeffs, sc, tc, p), s, t)
+        dc = rational_gather(dcoeffs, coeffs, u, loc, n_steps, p)
         tangent = dc if tangent is None else tangent + dc
     if tangent is None:
         tangent = jnp.zeros_like(out)
@@ -303,8 +233,8 @@ def _rational_points_jvp(p, primals, tangents):
 @jax.jit
 def _pp_points(pp: PiecewisePolynomial, u: jax.Array) -> jax.Array:
     if pp.rational:
-        s, t = jax.lax.optimization_barrier(pp.basis._locate(u))
-        return _rational_points(pp.coeffs, s, t, pp.degree)
+        loc, n_steps = pp.basis.locator
+        return _rational_points(pp.coeffs, pp.basis._wrap(u), loc, n_steps, pp.degree)
     return pp._homogeneous(u, 0)[:, 0]
 
 
