@@ -10,6 +10,9 @@ them alike). Extra rows: the gradient by plain autodiff of the coefficient gathe
 fast path did before its custom JVP rule) and evaluation/gradient at the same parameters
 sorted (every chunk then hits one or two spans).
 
+The gradients run through the C++ kernels of ``aortaiga.splines.span_ops`` when they were
+built (the header line says); ``AORTAIGA_DISABLE_KERNELS=1`` times the XLA code instead.
+
 Run:  python benchmarks/bench_splines_eval.py [--n-params 1000000] [--repeat 9]
 Prints a table; writes nothing.
 """
@@ -36,6 +39,7 @@ from aortaiga.splines import (
     open_knot_vector,
     piecewise_polynomial,
 )
+from aortaiga.splines.span_ops import KERNEL
 
 
 def _block(x):
@@ -183,6 +187,7 @@ def main() -> None:
     print(f"cubic 3-D curve, {n} control points (non-uniform knots), {m:,} parameters; "
           f"jax {jax.__version__}, {jax.devices()[0].platform}, best of {args.repeat}; "
           f"load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
+    print(f"gradient kernels: {KERNEL['reason'] if KERNEL['available'] else 'XLA code: ' + KERNEL['reason']}")
     print(f"{'':<44s} {'compile':>8s} {'steady':>10s} {'ratio':>8s}")
     print(f"{'':<44s} {'[s]':>8s} {'[ms]':>10s} {'':>8s}")
     line("scipy BSpline.__call__", "scipy_call", "scipy_call", "(reference)")

@@ -56,6 +56,8 @@ def test_a_built_kernel_is_used_where_a_compiler_exists():
     (setuptools builds it as optional, so a build failure would otherwise pass unnoticed)."""
     if not (shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")):
         pytest.skip("no C++ compiler on this machine")
+    if os.environ.get("AORTAIGA_DISABLE_KERNELS", "").strip() not in ("", "0"):
+        pytest.skip("kernels disabled by AORTAIGA_DISABLE_KERNELS")
     assert so.KERNEL["available"], so.KERNEL["reason"]
 
 
@@ -198,7 +200,8 @@ def test_disabling_the_kernels_selects_the_xla_code_with_the_same_numbers(tmp_pa
                              check=True, env=env).stdout.strip().splitlines()[-1]
         runs[flag] = json.loads(out)
     assert runs["1"][0] == {"available": False, "reason": "disabled by AORTAIGA_DISABLE_KERNELS"}
-    assert runs["0"][0]["available"] == so.KERNEL["available"]
+    if not so.KERNEL["reason"].startswith("disabled"):  # (this process may run disabled too)
+        assert runs["0"][0]["available"] == so.KERNEL["available"]
     np.testing.assert_allclose(runs["0"][1], runs["1"][1], rtol=1e-13, atol=1e-12)
 
 

@@ -41,7 +41,7 @@ from .basis import (
     horner,
     locate,
 )
-from .span_ops import rational_gather, rational_parts, span_gather
+from .span_ops import offset_tangent, rational_gather, rational_parts, span_gather
 from .spline import NURBS
 
 __all__ = [
@@ -153,16 +153,6 @@ def _located(u, loc, n_steps):
     return jax.lax.optimization_barrier(locate(u, loc, n_steps))
 
 
-def _offset_tangent(s, du, dloc):
-    """Tangent of the local offset ``t = u - centres[s]`` (``None`` if it is zero)."""
-    zero = jax.custom_derivatives.SymbolicZero
-    dcentres = dloc[2]
-    dt = None if type(du) is zero else du
-    if type(dcentres) is not zero:
-        dt = -dcentres[s] if dt is None else dt - dcentres[s]
-    return dt
-
-
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5))
 def _span_polynomials(coeffs, u, loc, n_steps: int, p: int, nd: int) -> jax.Array:
     """``d^d/dt^d sum_k coeffs[s_m, k] t_m^k`` for ``d = 0 .. nd``: shape ``(M, nd + 1, F)``.
@@ -180,7 +170,7 @@ def _span_polynomials_jvp(n_steps, p, nd, primals, tangents):
     dcoeffs, du, dloc = tangents  # the spans are piecewise constant: only t = u - c_s moves
     zero = jax.custom_derivatives.SymbolicZero
     s, t = _located(u, loc, n_steps)
-    dt = _offset_tangent(s, du, dloc)
+    dt = offset_tangent(du, dloc[2], lambda: s)
     tangent = None
     if dt is None:
         out = horner(coeffs[s].reshape(s.shape[0], p + 1, -1), t, nd)
@@ -211,7 +201,7 @@ def _rational_points_jvp(n_steps, p, primals, tangents):
     dcoeffs, du, dloc = tangents
     zero = jax.custom_derivatives.SymbolicZero
     s, t = _located(u, loc, n_steps)
-    dt = _offset_tangent(s, du, dloc)
+    dt = offset_tangent(du, dloc[2], lambda: s)
     tangent = None
     if dt is None:
         a, w = rational_parts(coeffs, s, t, p)

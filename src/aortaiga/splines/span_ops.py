@@ -251,17 +251,22 @@ mlir.register_lowering(span_moments_p, _moments_cpu_lowering, platform="cpu")
 
 # --- derivative rules -----------------------------------------------------------------------
 def _is_zero(x) -> bool:
-    return type(x) is ad.Zero
+    # a symbolic zero tangent: JAX's own (primitive rules) or custom_jvp's
+    return isinstance(x, (ad.Zero, jax.custom_derivatives.SymbolicZero))
+
+
+def offset_tangent(du, dcentres, spans):
+    """Tangent of the local offsets ``t = u - centres[s]``, or ``None`` where it is zero: ``du
+    - dcentres[s]`` (the spans are piecewise constant). ``spans()`` gives ``s`` when needed."""
+    dt = None if _is_zero(du) else du
+    if not _is_zero(dcentres):
+        s = spans()
+        dt = -dcentres[s] if dt is None else dt - dcentres[s]
+    return dt
 
 
 def _offset_tangent(u, du, loc, dloc, n_steps):
-    """Tangent of ``t = u - centres[s]`` (``None`` if zero): ``du - dcentres[s]``."""
-    dcentres = dloc[2]
-    dt = None if _is_zero(du) else du
-    if not _is_zero(dcentres):
-        s, _ = locate(u, loc, n_steps)
-        dt = -dcentres[s] if dt is None else dt - dcentres[s]
-    return dt
+    return offset_tangent(du, dloc[2], lambda: locate(u, loc, n_steps)[0])
 
 
 def _gather_jvp(primals, tangents, *, p, nd, n_steps):
@@ -387,11 +392,10 @@ _register_batcher(span_moments_p, _moments_batch)
 # --- rational curves ------------------------------------------------------------------------
 # Points x = A / w of homogeneous coefficients (F = dim + 1): the tangent with respect to the
 # coefficients is (dA - x dw) / w (rational_gather), and its transpose is span_moments of
-# (ybar / w, -(x . ybar) / w) (rational_moments). In XLA the transpose needs x and w at every
-# parameter as separate arrays, and XLA:CPU recomputed or materialized them badly (the
-# gradient measured ~10x the evaluation); the kernel recomputes A and w by Horner's rule in
-# its one pass instead. Both are primitives only for their lowering: every other rule
-# (JVP, batching, transpose's partner) is that of the composite XLA definition below.
+# (ybar / w, -(x . ybar) / w) (rational_moments). The XLA code recomputes x and w chunk by
+# chunk in the transposed loop; the kernel recomputes A and w by Horner's rule in its one
+# pass. Both are primitives only for their lowering: every other rule (JVP, batching,
+# transpose's partner) is that of the composite XLA definition below.
 def rational_parts(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int):
     """``(A, w)`` of a rational curve at spans ``s`` and offsets ``t``: homogeneous points
     ``(M, dim)`` and weights ``(M,)`` (``coeffs`` ``(ns, (p + 1) (dim + 1))``). The weight
@@ -405,23 +409,34 @@ def rational_parts(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int):
     return a, w
 
 
-def _points_and_weights(coeffs, u, loc, n_steps, p):
-    a, w = rational_parts(coeffs, *locate(u, loc, n_steps), p)
-    return a / w[:, None], w
+@functools.partial(jax.checkpoint, static_argnums=(4,))
+def _chunk_rational_gather(coeffs, dc, s, t, p: int) -> jax.Array:
+    """Quotient-rule tangent ``(dA - x dw) / w`` of the points of one chunk, ``(C, dim)``
+    (``s``, ``t`` of shape ``(C, 1)``). Checkpointed so that the transposed loop recomputes
+    ``x, w`` of the chunk from the coefficient table instead of storing them for all points
+    (as whole arrays, XLA:CPU made the transpose 7-12x the evaluation)."""
+    rows = jax.lax.gather(coeffs, s, _GATHER_ROWS, (1, coeffs.shape[1]),
+                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    # Horner for the primal (A, w): it is not transposed, and a product-sum here becomes an
+    # XLA:CPU library reduction per chunk (the transposed loop measured 1.6x slower)
+    a = horner(rows.reshape(s.shape[0], p + 1, coeffs.shape[1] // (p + 1)), t[:, 0])[:, 0]
+    da = _chunk_gather(dc, s, t, p, 0)
+    w = a[:, -1:]
+    return (da[:, :-1] - (a[:, :-1] / w) * da[:, -1:]) / w
 
 
 def rational_gather_xla(dc, coeffs, u, *loc, p: int, n_steps: int) -> jax.Array:
-    """:func:`rational_gather` in plain XLA."""
-    x, w = _points_and_weights(coeffs, u, loc, n_steps, p)
-    dh = span_gather(dc, u, loc, n_steps, p, 0)[:, 0]  # (M, dim + 1): (dA, dw)
-    return (dh[:, :-1] - x * dh[:, -1:]) / w[:, None]
+    """:func:`rational_gather` in plain XLA (a loop over chunks of parameters)."""
+    s, t = locate(u, loc, n_steps)
+    return _by_chunks(lambda sc, tc: _chunk_rational_gather(coeffs, dc, sc, tc, p), s, t)
 
 
 def rational_moments_xla(ybar, coeffs, u, *loc, p: int, n_steps: int) -> jax.Array:
-    """:func:`rational_moments` in plain XLA."""
-    x, w = _points_and_weights(coeffs, u, loc, n_steps, p)
-    yw = jnp.concatenate([ybar, -jnp.sum(x * ybar, axis=1, keepdims=True)], axis=1)
-    return span_moments((yw / w[:, None])[:, None], u, loc, n_steps, p)
+    """:func:`rational_moments` in plain XLA: JAX's transpose of :func:`rational_gather_xla`."""
+    zeros = jax.ShapeDtypeStruct(coeffs.shape, ybar.dtype)
+    (cbar,) = jax.linear_transpose(
+        lambda dc: rational_gather_xla(dc, coeffs, u, *loc, p=p, n_steps=n_steps), zeros)(ybar)
+    return cbar
 
 
 def _rational_moments_kernel(ybar, coeffs, u, table, breaks, centres, lo, scale, *, p: int,
