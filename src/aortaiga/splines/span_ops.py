@@ -21,18 +21,26 @@ column axis, a batch of parameters into the parameter axis). So ``grad``, ``jacf
 ``jacrev``, ``vmap`` and Hessians work.
 
 Why primitives: on XLA:CPU a scatter-add is one serial loop with index arithmetic and a bounds
-check per element, and ``span_moments`` is a scatter of ``(p + 1) F`` values per parameter,
-which made the gradient 2-3x the evaluation. On the CPU, :func:`span_moments` therefore runs
-the C++ kernel ``aortaiga.splines._span_kernels`` (an XLA FFI handler, ``span_moments.cc``;
-several threads with a partial table each) when that extension was built; otherwise, and on
-other platforms, it runs the XLA code below (a loop over chunks of parameters, each forming
-its update rows in cache and scatter-adding them). :data:`KERNEL` says which one is in use and
-why. ``AORTAIGA_DISABLE_KERNELS=1`` in the environment (read at import) selects the XLA code.
+check per element, and ``span_moments`` is a scatter of ``(p + 1) F`` values per parameter
+after the span lookup has written spans and offsets to memory, which made the gradient 1.7-2.9x
+the evaluation. On the CPU, :func:`span_moments` and :func:`rational_moments` therefore lower
+to C++ kernels (XLA FFI handlers in the extension ``aortaiga.splines._span_kernels``, source
+``_kernels/span_moments.cc``) when that extension was built: one pass over ``u`` and ``ybar``
+that finds each span itself (the same operations as :func:`basis.lookup_spans`), recomputes
+``A`` and ``w`` of a rational curve by Horner's rule, and accumulates into the table, in parts
+on XLA's intra-op thread pool summed in a fixed order. Otherwise, and on other platforms,
+they run the XLA code below (a loop over chunks of parameters, each forming its update rows in
+cache and scatter-adding them). :data:`KERNEL` says which one is in use and why;
+``AORTAIGA_DISABLE_KERNELS=1`` in the environment (read at import) selects the XLA code. The
+two paths agree to round-off (tests/test_span_ops.py).
 
-Shapes: ``c`` ``(ns, (p + 1) F)`` (row layout ``k F + f``), ``s`` int32 ``(M,)``, ``t``
-``(M,)``, ``y`` / ``ybar`` ``(M, nd + 1, F)``. Spans must lie in ``[0, ns)`` (the kernel skips
-others for memory safety; the XLA code promises XLA they are in bounds).
-Units are those of the coefficients (mm for anatomy).
+The primitives take the parameters ``u`` (already wrapped into the domain of a periodic curve)
+with the lookup arrays ``loc = (table, breaks, centres, lo, scale)`` and the static
+``n_steps`` of :attr:`basis.PiecewiseBasis.locator`, so the lookup is never materialized for
+the kernels. Shapes: ``c`` ``(ns, (p + 1) F)`` (row layout ``k F + f``), ``u`` ``(M,)``,
+``y`` / ``ybar`` ``(M, nd + 1, F)``. Derivatives flow to ``c`` / ``ybar``, ``u`` and
+``centres``; the other lookup arrays only choose spans (piecewise constant). Units are those
+of the coefficients and parameters (mm and LPS for anatomy).
 """
 
 from __future__ import annotations
