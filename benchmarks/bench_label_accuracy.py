@@ -147,6 +147,17 @@ def markdown(rows: list[dict], command: str) -> str:
         ]:
             v = col(f)
             lines.append(f"- {name}: {np.nanmin(v):.3f} / {np.nanmedian(v):.3f} / {np.nanmax(v):.3f}")
+        lines += ["", "Runs meeting each target (of the reconstructed runs):", ""]
+        for name, f in [
+            ("ascending, arch and descending wall <= 1.5 mm >= 95 %",
+             lambda r: min(r["wall_within_1_5mm"].get(k) or 0.0 for k in ("ascending", "arch", "descending")) >= 0.95),
+            ("root wall <= 1.5 mm >= 95 %", lambda r: (r["wall_within_1_5mm"].get("root") or 0.0) >= 0.95),
+            ("surface median <= 0.25 mm", lambda r: r["surface_median_mm"] <= TARGETS["surface_median_mm"]),
+            ("surface p95 <= 0.8 mm", lambda r: r["surface_p95_mm"] <= TARGETS["surface_p95_mm"]),
+            ("no leak", lambda r: sum(r["leak_mm3"].values()) <= TARGETS["leak_mm3"]),
+            ("centerline inside the lumen everywhere", lambda r: r["centerline_inside_lumen"] >= 1.0),
+        ]:
+            lines.append(f"- {name}: {sum(bool(f(r)) for r in ok)} of {len(ok)}")
     return "\n".join(lines) + "\n"
 
 

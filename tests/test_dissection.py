@@ -1,6 +1,5 @@
-"""A dissection's two lumina in one plane (imaging.dissection): found with the brighter (true)
-lumen first, and not found in one lumen with noise, beside a touching vessel, or beside an
-unenhanced (thrombosed) false lumen."""
+"""A dissection's two lumina in one plane (imaging.dissection) and the tracker following the
+brighter (true) lumen through the analytic phantom's dissection (imaging.track)."""
 
 import numpy as np
 import pytest
@@ -58,3 +57,60 @@ def test_unenhanced_false_lumen_is_one_lumen():
     """A false lumen below a third of the enhancement (thrombosed) is not a lumen to follow."""
     vals, outside, c = _plane(false_factor=0.1)
     assert find_flap(vals, outside, c, 15.0, 1.0, 0.0, STEP) is None
+
+
+def test_tracker_follows_the_true_lumen_through_the_phantom_dissection():
+    """Seed below the flap (analytic CT phantom): the path runs through the dissection in the
+    brighter lumen, comes out where the flap ends and goes on over the arch to the root."""
+    from aortaiga.imaging.phantom import make_phantom
+    from aortaiga.imaging.track import track_aorta
+    from aortaiga.imaging.volume import apply_affine
+
+    vol, truth = make_phantom(modality="CT", dissection=True, seed=1)
+    res = track_aorta(vol, seed_lps=truth.seed_lps)
+    assert res.complete, [st.describe() for st in res.stops]
+    s1, s2 = truth.flap_range
+    _, s_path, _ = truth.aorta.query(res.path_lps)
+    inside = (s_path > s1 + 3.0) & (s_path < s2 - 3.0)
+    assert inside.sum() > 20
+    assert np.mean(truth.lumen_part(res.path_lps[inside]) == 1) >= 0.95  # in the true lumen
+    assert all(rec.dissected for rec, k in zip(res.records, inside) if k)
+    # the path reaches the root and is the whole aorta beyond the flap
+    assert s_path.min() < truth.segment_ranges["ascending"][1] - 50.0
+    above = s_path < s1 - 10.0
+    assert not any(rec.dissected for rec, k in zip(res.records, above) if k)
+    # the mask in the flap's range is the true lumen (the false lumen left out)
+    idx = np.argwhere(res.mask_axial)
+    pts = apply_affine(res.volume.affine, idx.astype(float))
+    _, s_vox, _ = truth.aorta.query(pts)
+    part = truth.lumen_part(pts[(s_vox > s1 + 3.0) & (s_vox < s2 - 3.0)])
+    assert np.mean(part == 1) >= 0.8 and np.mean(part == 2) <= 0.2
+    # reported: one range along the path covering the flap's interior
+    (a, b), = res.dissection
+    assert b - a >= 0.8 * (s2 - s1 - 6.0)
+
+
+def test_reconstruct_reports_the_dissection(tmp_path):
+    """reconstruct on a DICOM series of the dissected CT phantom (coronal, 45 HU noise, a
+    darker false lumen and a faster spiral): a whole model, and report.json says the path
+    followed the true lumen, over the flap's range."""
+    import json
+
+    from aortaiga.imaging.phantom import write_phantom_series
+    from aortaiga.pipeline import reconstruct
+
+    _, truth = write_phantom_series(tmp_path / "dicom", modality="CT", dissection=True, seed=3, noise=0.13,
+                                    false_lumen_factor=0.45, dissection_twist_deg=200.0, orientation="coronal")
+    res = reconstruct(tmp_path / "dicom", tmp_path / "out", seed_lps=truth.seed_lps, figures=False)
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["partial"] is False
+    d = report["tracking"]["dissection"]
+    assert d["followed"] == "true lumen" and len(d["ranges_mm"]) == 1
+    a, b = d["ranges_mm"][0]
+    s1, s2 = truth.flap_range
+    assert b - a >= 0.8 * (s2 - s1 - 6.0)
+    # the sections in that range are the true lumen's: well under half the aorta's section
+    _, s_path, _ = truth.aorta.query(res.tracking.path_lps)
+    inside = (s_path > s1 + 3.0) & (s_path < s2 - 3.0)
+    r = truth.aorta.radius_at(s_path[inside])
+    assert np.median(res.tracking.radius_mm[inside] ** 2 / r**2) < 0.5

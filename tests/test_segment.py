@@ -111,7 +111,8 @@ def test_region_grow_band_and_errors():
 )
 def test_section_properties_ellipse(a, ratio, angle, sr, sc):
     """Area, centroid and axes of digitised ellipses (anisotropic pixels) against the exact
-    values: area within 3 %, axes within one pixel."""
+    values: area within 3 % plus the pixel-counting error along the outline (a fraction of a
+    pixel per pixel of perimeter: it dominates for small ellipses), axes within one pixel."""
     b = a / ratio
     n = int(np.ceil(2.6 * a / min(sr, sc))) + 4
     rr, cc = np.mgrid[:n, :n].astype(float)
@@ -121,7 +122,8 @@ def test_section_properties_ellipse(a, ratio, angle, sr, sc):
     v = -x * np.sin(angle) + y * np.cos(angle)
     mask = (u / a) ** 2 + (v / b) ** 2 <= 1
     p = section_properties(mask, (sr, sc))
-    assert abs(p.area_mm2 - np.pi * a * b) <= 0.03 * np.pi * a * b + 2 * sr * sc
+    perimeter = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))  # Ramanujan
+    assert abs(p.area_mm2 - np.pi * a * b) <= 0.03 * np.pi * a * b + 0.15 * perimeter * max(sr, sc)
     assert np.allclose(p.centroid_rc, c0, atol=0.5)
     px = max(sr, sc)
     assert abs(p.d_max_mm - 2 * a) <= px and abs(p.d_min_mm - 2 * b) <= px

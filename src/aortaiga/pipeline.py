@@ -845,6 +845,9 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
                        "point_lps": [float(v) for v in st.point_lps], "at_field_edge": st.at_field_edge,
                        "natural": st.natural, "description": st.describe()} for st in track.stops],
             "branch_ostia": [o.as_dict() for o in track.branch_ostia],
+            # where the path ran in a dissection's brighter (true) lumen (s along the path, mm)
+            "dissection": ({"followed": "true lumen", "ranges_mm": [[float(a), float(b)] for a, b in track.dissection]}
+                           if track.dissection else None),
         },
         "partial": bool(early),
         "quality": quality,

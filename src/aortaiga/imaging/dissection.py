@@ -7,9 +7,8 @@ the aorta's round outline: two compact regions of different enhancement inside o
 the tube's own size (a flap thinner than the voxels need not be resolved for that).
 
 :func:`find_flap` looks for this in one plane perpendicular to the path. Plain arrays in, a
-:class:`FlapSplit` (or ``None``) out. The tracker (:mod:`aortaiga.imaging.track`) does not use it
-yet: following the true lumen through a dissection, and out of it where the flap ends, is open
-work (docs/architecture.md).
+:class:`FlapSplit` (or ``None``) out; the tracker (:mod:`aortaiga.imaging.track`) decides when
+the path enters and leaves the brighter lumen.
 """
 
 from __future__ import annotations
@@ -29,6 +28,10 @@ ENHANCED_FRACTION = 0.3
 MIN_STEP = 0.2
 #: Each lumen holds at least this fraction of the pair's area.
 MIN_SHARE = 0.08
+
+#: Each lumen is at least this many pixels across somewhere (the rim that the partial volume
+#: leaves along the wall is one or two).
+MIN_THICKNESS_PX = 2.5
 
 _N_RAYS = 48
 _THETA = np.arange(_N_RAYS) * (2 * np.pi / _N_RAYS)
@@ -75,6 +78,48 @@ def _radial_profile(mask: np.ndarray, centre_rc, step_mm: float) -> np.ndarray:
     return np.maximum(r[np.maximum(first_out - 1, 0)] + 0.5, 0.5) * step_mm
 
 
+def _class_pairs(sm, enhanced):
+    """Candidate ``(brighter, dimmer)`` pixel classes of the enhanced pixels: Otsu's two classes
+    (a flap the voxels do not resolve: true and false lumen), then the upper two of three
+    multi-Otsu classes (a resolved flap, with the partial volume about it, is the third)."""
+    from skimage.filters import threshold_multiotsu, threshold_otsu
+
+    v = sm[enhanced]
+    t = float(threshold_otsu(v))
+    yield enhanced & (sm > t), enhanced & (sm <= t)
+    try:
+        t1, t2 = (float(x) for x in threshold_multiotsu(v, classes=3))
+    except ValueError:  # too few distinct values
+        return
+    yield enhanced & (sm > t2), enhanced & (sm > t1) & (sm <= t2)
+
+
+def _lumina(vals, hi_cls, lo_cls, n_all: int, contrast: float):
+    """The two classes as lumina -- each one compact region (its largest connected part holds
+    80 % of it, :data:`MIN_THICKNESS_PX` across somewhere) of :data:`MIN_SHARE` of the
+    enhanced pixels, their levels :data:`MIN_STEP` of the contrast apart -- as
+    ``([brighter, dimmer] masks, levels)``, or None."""
+    parts = []
+    for cls in (hi_cls, lo_cls):
+        n = np.count_nonzero(cls)
+        if n < MIN_SHARE * n_all:
+            return None
+        lab, k = ndimage.label(cls)
+        sizes = ndimage.sum(cls, lab, index=np.arange(1, k + 1))
+        j = int(np.argmax(sizes))
+        if sizes[j] < 0.8 * n:
+            return None
+        part = ndimage.binary_fill_holes(lab == j + 1)
+        # a lumen is a region, not the partial-volume rim of an off-centre outline
+        if ndimage.distance_transform_edt(part).max() < 0.5 * MIN_THICKNESS_PX:
+            return None
+        parts.append(part)
+    level = np.array([float(np.median(vals[p])) for p in parts])
+    if level[0] - level[1] < MIN_STEP * contrast:
+        return None
+    return parts, level
+
+
 def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: float,
               step_mm: float) -> FlapSplit | None:
     """Find two lumina of one aorta in one plane, or ``None`` (one lumen).
@@ -82,9 +127,10 @@ def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: fl
     Inside the aorta's expected outline (``outline_px`` about ``centre_rc``, shrunk by 1.5
     pixels to leave the partial-volume rim out) the enhanced pixels (at least
     :data:`ENHANCED_FRACTION` of the lumen's contrast, after a 3 x 3 median against noise) are
-    split in two classes by Otsu's threshold. They are two lumina when each class is one
-    compact region (its largest connected part holds 80 % of it) of at least
-    :data:`MIN_SHARE` of the pixels, and their levels differ by :data:`MIN_STEP` of the
+    split in two classes by Otsu's threshold (or, where a resolved flap and the partial volume
+    about it make a third, the upper two of three). They are two lumina when each class is one
+    compact region (its largest connected part holds 80 % of it, :data:`MIN_THICKNESS_PX`
+    across somewhere) of at least :data:`MIN_SHARE` of the pixels, and their levels differ by :data:`MIN_STEP` of the
     contrast -- the false lumen's slower filling, with or without a resolved flap. Noise
     splits one lumen into two speckled classes a few noise levels apart, never into two
     regions; a flap the voxels resolve parts them further.
@@ -101,8 +147,6 @@ def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: fl
     Returns:
         :class:`FlapSplit` (brighter lumen first) or ``None``.
     """
-    from skimage.filters import threshold_otsu
-
     from .tube_section import _polygon_mask
 
     contrast = float(lumen) - float(background)
@@ -117,23 +161,14 @@ def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: fl
     enhanced = inside & (sm >= background + ENHANCED_FRACTION * contrast)
     if np.count_nonzero(enhanced) < 20 or np.count_nonzero(enhanced) < 0.5 * np.count_nonzero(inside):
         return None
-    t = float(threshold_otsu(sm[enhanced]))
-    hi_cls, lo_cls = enhanced & (sm > t), enhanced & (sm <= t)
-    n_all = np.count_nonzero(enhanced)
-    parts = []
-    for cls in (hi_cls, lo_cls):
-        n = np.count_nonzero(cls)
-        if n < MIN_SHARE * n_all:
-            return None
-        lab, k = ndimage.label(cls)
-        sizes = ndimage.sum(cls, lab, index=np.arange(1, k + 1))
-        j = int(np.argmax(sizes))
-        if sizes[j] < 0.8 * n:
-            return None
-        parts.append(ndimage.binary_fill_holes(lab == j + 1))
-    level = np.array([float(np.median(vals[p])) for p in parts])
-    if level[0] - level[1] < MIN_STEP * contrast:
+    found = None
+    for hi_cls, lo_cls in _class_pairs(sm, enhanced):
+        found = _lumina(vals, hi_cls, lo_cls, np.count_nonzero(enhanced), contrast)
+        if found is not None:
+            break
+    if found is None:
         return None
+    parts, level = found
     cents = np.array([ndimage.center_of_mass(p) for p in parts])
     areas = np.array([np.count_nonzero(p) for p in parts], float) * step_mm**2
     gap = float(ndimage.distance_transform_edt(~parts[0])[parts[1]].min()) * step_mm

@@ -25,6 +25,8 @@ Two stages:
    Tracking stops at the field's end, where the section is lost, splits or elongates
    abruptly (bifurcation), or where it opens into a chamber (heart: the region attached to
    the section fills the annulus around it); half a radius is given up before a junction.
+   Through an aortic dissection the path follows the brighter (true) lumen
+   (:mod:`aortaiga.imaging.dissection`; :attr:`TrackingResult.dissection` says where).
 
 The 3D mask is then the set of voxels that are brighter than the local lumen level *and* lie
 inside the measured polar radius profile ``r_j(theta)`` (+ a margin of one voxel) of the nearest
@@ -46,6 +48,7 @@ from scipy import ndimage
 from ..errors import InputError, SeedError, TrackingError
 from .segment import section_properties
 from .branches import SUPRA_AORTIC_NAMES, find_branch_ostia
+from .dissection import FlapSplit, find_flap
 from .tube_section import N_RAYS, TubeSection, segment_tube_section, tube_levels
 from .volume import Volume, apply_affine
 
@@ -69,6 +72,7 @@ class SectionRecord:
             around it (image units); their mean is the local lumen iso-level.
         slice_index: fractional axial slice index (axis 0 of :attr:`TrackingResult.volume`) of the
             centroid.
+        dissected: the section is the brighter (true) lumen of a dissection, not the whole aorta.
     """
 
     index: int
@@ -81,6 +85,7 @@ class SectionRecord:
     lumen_intensity: float
     background_intensity: float
     slice_index: float
+    dissected: bool = False
 
     @property
     def level(self) -> float:
@@ -151,6 +156,8 @@ class TrackingResult:
             leave the tracked aorta (kept out of the mask), ordered along the path. With the
             three supra-aortic ones found, the records' segments are anatomical: ascending up to
             the brachiocephalic ostium, arch to 1.5 left-subclavian diameters past its ostium.
+        dissection: ``((s_start, s_end), ...)`` arclength ranges (mm along ``path_lps``) where
+            the path runs in a dissection's brighter (true) lumen (:mod:`aortaiga.imaging.dissection`).
     """
 
     mask: np.ndarray
@@ -166,6 +173,7 @@ class TrackingResult:
     mask_axial: Optional[np.ndarray] = None
     stops: tuple = ()
     branch_ostia: tuple = ()
+    dissection: tuple = ()
 
     @property
     def complete(self) -> bool:
@@ -240,6 +248,7 @@ class _Plane:
     centre: np.ndarray
     normal: np.ndarray
     sec: TubeSection
+    dissected: bool = False  # the section is the brighter (true) lumen of a dissection
 
 
 def _vessel_direction(vol: Volume, image: np.ndarray, seed_lps, max_radius_mm: float) -> np.ndarray:
@@ -565,6 +574,14 @@ class _Course:
     areas: list = dataclasses.field(default_factory=list)
     elong: list = dataclasses.field(default_factory=list)
     profiles: list = dataclasses.field(default_factory=list)
+    anchor: int = 0  # the direction is predicted from the planes since this one (a lumen switch)
+    dissection: "_Dissected | None" = None
+
+    def restart(self, n_planes: int) -> None:
+        """Forget the references (areas, shapes, profiles, direction) before plane ``n_planes``:
+        the tube followed changed (into or out of a dissection's true lumen)."""
+        self.areas, self.elong, self.profiles = [], [], []
+        self.anchor = n_planes
 
     def reference(self) -> tuple[float, float]:
         """Area and elongation the next section is compared with: the median area of the last
@@ -577,7 +594,8 @@ class _Course:
 
     @property
     def h(self) -> float:
-        return 0.2 * self.radius
+        """The step between planes: a fifth of the radius (of the whole aorta in a dissection)."""
+        return 0.2 * (self.dissection.whole_radius if self.dissection is not None else self.radius)
 
 
 def _cut(sampler: _Sampler, course: _Course, p) -> tuple[TubeSection, tuple]:
@@ -594,9 +612,12 @@ def _accept(sampler, course: _Course, planes: list, p, sec: TubeSection, frame) 
     u, w, n = frame
     q = sampler.to_lps(p, u, w, n, sec.centroid)
     normal = course.t.copy()
-    if planes:
-        course.t = _predicted_direction([pl.centre for pl in planes[-4:]] + [q], course.t, course.h)
-    planes.append(_Plane(q, normal, sec))
+    if course.dissection is not None and len(course.dissection.centres) >= 2:
+        course.t = _axis_direction(course.dissection.centres, course.t, course.dissection.whole_radius)
+    elif planes:
+        since = planes[max(len(planes) - 4, course.anchor):]
+        course.t = _predicted_direction([pl.centre for pl in since] + [q], course.t, course.h)
+    planes.append(_Plane(q, normal, sec, course.dissection is not None))
     # the prior of the next section: the median of the last three profiles (one bad section
     # -- a branch base half taken in -- must not let the next creep further into the branch)
     course.profiles.append(sec.profile)
@@ -659,6 +680,24 @@ def _predicted_direction(centres, t_prev, h: float) -> np.ndarray:
     return t
 
 
+def _axis_direction(centres, t_prev, reach_mm: float, max_turn_deg: float = 10.0) -> np.ndarray:
+    """The whole aorta's direction in a dissection: the principal axis of its centres over the
+    last ``reach_mm`` of path (they are estimated from the two lumina plane by plane, so a
+    chord over a few steps would swing), turning by at most ``max_turn_deg`` per step."""
+    C = np.asarray(centres, float)[::-1]
+    run = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
+    C = C[run <= reach_mm]
+    if len(C) < 3:
+        return t_prev
+    _, _, vt = np.linalg.svd(C - C.mean(axis=0))
+    t = vt[0] if np.dot(vt[0], t_prev) >= 0 else -vt[0]
+    ang = np.arccos(np.clip(np.dot(t, t_prev), -1.0, 1.0))
+    if ang > np.radians(max_turn_deg):
+        k = np.radians(max_turn_deg) / ang
+        t = (1 - k) * t_prev + k * t
+    return t / np.linalg.norm(t)
+
+
 def _look_ahead(sampler, course: _Course, reach_mm: float):
     """Planes further along the course's direction (up to ``reach_mm``), the first one that
     continues the tube: ``(point, section, frame)`` or None. A branch ostium, a contact with
@@ -677,6 +716,200 @@ def _look_ahead(sampler, course: _Course, reach_mm: float):
         if np.linalg.norm(q - p) <= 0.35 * course.radius:
             return p, sec, frame
     return None
+
+
+@dataclasses.dataclass
+class _Dissected:
+    """A pass inside a dissection, following its brighter (true) lumen: what it needs to see the
+    whole aorta again where the flap ends.
+
+    Attributes:
+        whole_radius: the whole aorta's radius (mm) where the pass entered the dissection.
+        tissue: ``(background, band background)`` outside the aorta at the entry.
+        offset: ``(3,)`` LPS mm from the true lumen's centroid to the whole aorta's centre.
+        false_level: the false lumen's intensity (the true lumen's background on its flap side).
+        centres: the whole aorta's centres seen so far (LPS mm): the course's direction is the
+            aorta's, not the true lumen's (which spirals about it, and narrows where the flap ends).
+    """
+
+    whole_radius: float
+    tissue: tuple
+    offset: np.ndarray
+    false_level: float
+    centres: list = dataclasses.field(default_factory=list)  # the whole aorta's, LPS mm
+
+
+def _find_split(sampler, course: _Course, centre, normal=None):
+    """:func:`~aortaiga.imaging.dissection.find_flap` in the plane through ``centre`` (the
+    whole aorta's centre) perpendicular to ``normal`` (default the course's direction):
+    ``(split or None, plane)``."""
+    d = course.dissection
+    r = d.whole_radius if d is not None else float(np.median(course.prior))
+    bg = d.tissue[0] if d is not None else course.background
+    plane = sampler.plane(centre, course.t if normal is None else normal, course.u_hint, 1.9 * r + 4 * sampler.step)
+    vals, outside, u, w, n = plane
+    return find_flap(vals, outside, (n, n), r / sampler.step, course.lumen, bg, sampler.step), (centre, *plane)
+
+
+def _split_centres(sampler, split: FlapSplit, plane) -> tuple[np.ndarray, np.ndarray]:
+    """LPS centroids of the true lumen and of the two lumina together (the whole aorta)."""
+    c, _, _, u, w, n = plane
+    return sampler.to_lps(c, u, w, n, split.centroids[0]), sampler.to_lps(c, u, w, n, split.whole_centroid)
+
+
+def _true_lumen_cut(sampler, course: _Course, split: FlapSplit, plane, false_level: float):
+    """Segment the brighter lumen of ``split`` in a plane centred on it, its band bounded below
+    midway to the false lumen: ``(centre, section, frame, whole-centre offset)``."""
+    q, whole = _split_centres(sampler, split, plane)
+    vals, outside, u2, w2, n2 = sampler.plane(q, course.t, course.u_hint, 1.9 * float(split.profile_mm.max()) + 4 * sampler.step)
+    sec = segment_tube_section(vals, outside, float(split.intensity[0]), false_level, sampler.step,
+                               split.profile_mm, band_background=false_level)
+    sec.u, sec.w = u2, w2
+    if sec.ok:
+        sec.band_background = max(sec.band_background, false_level)
+    return q, sec, (u2, w2, n2), whole - q
+
+
+def _in_lumen(sampler, lumen_mask: np.ndarray, plane, q) -> bool:
+    """Whether the LPS point ``q`` falls in ``lumen_mask`` of the plane ``plane``."""
+    c, _, _, u, w, n = plane
+    d = q - c
+    i, j = (int(round(n + float(d @ a) / sampler.step)) for a in (u, w))
+    return 0 <= i < lumen_mask.shape[0] and 0 <= j < lumen_mask.shape[1] and bool(lumen_mask[i, j])
+
+
+def _flap_persists(sampler, course: _Course, planes: list, split: FlapSplit, plane) -> bool:
+    """A flap runs for centimetres: the two lumina are seen again in two of the three planes
+    half a radius apart further along the aorta (a branch base, a bifurcation or the root's
+    outflow change the section within a few planes; noise or a thin flap hides it in one).
+    Each plane further is centred on the whole aorta last seen, along the axis of the path
+    before the last three planes (which may already have slid towards one lumen)."""
+    h = 0.5 * float(np.median(course.prior))
+    before = [pl.centre for pl in planes[:-3]]
+    t = _axis_direction(before, course.t, 3.0 * h, max_turn_deg=90.0) if len(before) >= 3 else course.t
+    centre, seen = _split_centres(sampler, split, plane)[1], 0
+    for _ in range(3):
+        centre = centre + h * t
+        found, at = _find_split(sampler, course, centre, t)
+        if found is not None:
+            centre, seen = _split_centres(sampler, found, at)[1], seen + 1
+    return seen >= 2
+
+
+def _bright_fraction(vals, outside, centre_rc, outline_px, level: float) -> float:
+    """Fraction of the pixels inside ``outline_px`` about ``centre_rc`` (less its partial-volume
+    rim of 1.5 pixels) at or above ``level`` after a 3 x 3 median."""
+    from .tube_section import _polygon_mask
+
+    inside = _polygon_mask(vals.shape[0], vals.shape[1], np.asarray(centre_rc, float), np.maximum(outline_px - 1.5, 1.0))
+    inside &= ~outside
+    if not inside.any():
+        return 0.0
+    return float(np.mean(ndimage.median_filter(vals, size=3, mode="nearest")[inside] >= level))
+
+
+def _whole_again(sampler, course: _Course, centre):
+    """The whole aorta's section near ``centre`` with the tissue levels of the dissection's
+    entry, re-centred in three rounds: ``(plane centre, section, frame)`` or None. Branch bases
+    leak a few rays as anywhere on the arch; a chamber's leak fraction is not taken."""
+    d = course.dissection
+    prior = 1.2 * d.whole_radius
+    for _ in range(3):
+        vals, outside, u, w, n = sampler.plane(centre, course.t, course.u_hint, 1.9 * float(np.max(prior)) + 4 * sampler.step)
+        whole = segment_tube_section(vals, outside, course.lumen, d.tissue[0], sampler.step, prior,
+                                     band_background=d.tissue[1])
+        if not whole.ok:
+            return None
+        at, centre, prior = centre, sampler.to_lps(centre, u, w, n, whole.centroid), whole.profile
+    area = np.pi * d.whole_radius**2
+    if whole.leak_fraction > 0.35 or not 0.6 * area <= whole.area <= 1.6 * area:
+        return None
+    # one lumen: the bright (true-lumen) level fills the whole outline again -- here and half a
+    # radius on -- where in the dissection it filled only the true lumen's part of it
+    for k in (0.0, 0.5):
+        c = at + k * d.whole_radius * course.t
+        vals, outside, u2, w2, n2 = sampler.plane(c, course.t, u, 1.9 * float(np.max(whole.profile)) + 4 * sampler.step)
+        if _bright_fraction(vals, outside, whole.centroid - n + n2, whole.profile / sampler.step,
+                            0.5 * (course.lumen + d.false_level)) < 0.85:
+            return None
+    return at, whole, (u, w, n)
+
+
+def _dissection_step(sampler, course: _Course, planes: list, p, sec: TubeSection, frame, why):
+    """Follow a dissection's brighter (true) lumen: enter it where the tube's section shrinks
+    or is rejected and the plane holds two lumina (:func:`find_flap`), keep to it, and leave
+    it where the flap ends and the whole aorta is one lumen again. Returns the replacement
+    ``(p, sec, frame, why)`` for the plane, or None (the plane as found stands)."""
+    d = course.dissection
+    if d is None:
+        # a flap shrinks the section (to one lumen, or to the brighter where it is unresolved)
+        # within a few planes: against the median of the last two radii of path, not of three
+        # planes, so a gradual shrink over the flap's oblique start counts too
+        recent = float(np.median([pl.sec.area for pl in planes[-10:]]))
+        if why is None and sec.area >= 0.8 * min(course.reference()[0], recent):
+            return None
+        split, plane = _find_split(sampler, course, p)
+        if split is None or not _flap_persists(sampler, course, planes, split, plane):
+            return None
+        q, sec2, frame2, offset = _true_lumen_cut(sampler, course, split, plane, split.intensity[1])
+        if not sec2.ok:
+            return None
+        # the last planes may already have cut the flap (their section was the false lumen, or
+        # both with the flap unresolved): give them up, as a pass gives up those that saw a junction
+        for _ in range(3):
+            if len(planes) <= 3 or _find_split(sampler, course, planes[-1].centre)[0] is None:
+                break
+            planes.pop()
+        course.dissection = _Dissected(float(np.median(course.prior)), (course.background, course.band_background),
+                                       offset, float(split.intensity[1]), [pl.centre for pl in planes[-3:]])
+        course.background = course.band_background = float(split.intensity[1])
+        course.lumen = float(split.intensity[0])
+        course.restart(len(planes))
+        return q, sec2, frame2, None
+    split, plane = _find_split(sampler, course, p + d.offset)
+    if split is not None:
+        d.false_level = 0.7 * d.false_level + 0.3 * float(split.intensity[1])
+        q_true, q_whole = _split_centres(sampler, split, plane)
+        d.offset = q_whole - q_true
+        d.centres.append(q_whole)
+        if why is None and sec.ok:
+            u, w, n = frame
+            if _in_lumen(sampler, split.lumina[0], plane, sampler.to_lps(p, u, w, n, sec.centroid)):
+                sec.band_background = max(sec.band_background, d.false_level)
+                return p, sec, frame, None
+        q, sec2, frame2, offset = _true_lumen_cut(sampler, course, split, plane, d.false_level)
+        if not sec2.ok:
+            return None
+        course.restart(len(planes))
+        return q, sec2, frame2, None
+    if why is None:
+        return None
+    # The true lumen was lost here and no split seen. Further on (up to a radius) either the flap
+    # ended -- the whole aorta is one lumen again, with the tissue levels, its centre and
+    # outline found again (its size changed since the entry) -- or the two lumina are seen
+    # again (noise or the flap's turn hid them in this plane).
+    h = max(course.h, sampler.step)
+    for k in range(int(np.ceil(d.whole_radius / h)) + 1):
+        c = p + d.offset + k * h * course.t
+        found = _whole_again(sampler, course, c)
+        if found is not None:
+            break
+        split, plane = _find_split(sampler, course, c) if k else (None, None)
+        if split is not None:
+            q, sec2, frame2, offset = _true_lumen_cut(sampler, course, split, plane, d.false_level)
+            if sec2.ok:
+                d.offset = offset
+                d.centres.append(q + offset)
+                course.restart(len(planes))
+                return q, sec2, frame2, None
+    else:
+        return None
+    at, whole, (u, w, n) = found
+    whole.u, whole.w = u, w
+    course.background, course.band_background = d.tissue
+    course.dissection = None
+    course.restart(len(planes))
+    return at, whole, (u, w, n), None
 
 
 @dataclasses.dataclass
@@ -707,6 +940,10 @@ def _follow(sampler: _Sampler, centre, direction, r, lumen, bg, max_steps, progr
             why = "lost"
         if why is None and planes and _sidestep(sampler, course, p, sec, frame) > 0.4:
             why = "split"  # the section lies off the path: a daughter vessel of a bifurcation
+        if planes:
+            switched = _dissection_step(sampler, course, planes, p, sec, frame, why)
+            if switched is not None:
+                p, sec, frame, why = switched
         if why is not None and why not in ("field end", "chamber") and len(planes) >= 3:
             ahead = _look_ahead(sampler, course, 1.5 * course.radius)
             if ahead is not None:
@@ -793,7 +1030,9 @@ def _refine(sampler: _Sampler, planes: list[_Plane], iterations: int = 1) -> lis
                 out.append(p)  # keep the tracked cut rather than open a hole in the path
                 continue
             sec.u, sec.w = u, w
-            out.append(_Plane(sampler.to_lps(p.centre, u, w, n, sec.centroid), t, sec))
+            if p.dissected:  # the true lumen's band stays above the false lumen's level
+                sec.band_background = max(sec.band_background, p.sec.band_background)
+            out.append(_Plane(sampler.to_lps(p.centre, u, w, n, sec.centroid), t, sec, p.dissected))
         planes = out
     return planes
 
@@ -1057,6 +1296,7 @@ def track_aorta(
                 lumen_intensity=float(p.sec.lumen),
                 background_intensity=float(p.sec.band_background),
                 slice_index=float(ax.lps_to_index(p.centre)[0]),
+                dissected=bool(p.dissected),
             )
         )
     ostia = find_branch_ostia(ax, mask_ax, path, records)
@@ -1075,9 +1315,27 @@ def track_aorta(
         stop_reasons=(up_reason, down_reason),
         mask_axial=mask_ax,
         branch_ostia=ostia,
+        dissection=_dissected_ranges(path, [p.dissected for p in planes]),
         stops=_stops(ax, path, records, (up_reason, down_reason), over_arch,
                      _beside_lung(sampler, planes[-1], float(np.percentile(arr[::4, ::4, ::4], 1))) if planes else True),
     )
+
+
+def _dissected_ranges(path: np.ndarray, flags) -> tuple:
+    """Contiguous runs of dissected planes as ``(s_start, s_end)`` arclength ranges (mm)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    f = np.asarray(flags, bool)
+    out, i = [], 0
+    while i < len(f):
+        if f[i]:
+            j = i
+            while j + 1 < len(f) and f[j + 1]:
+                j += 1
+            out.append((float(s[i]), float(s[j])))
+            i = j + 1
+        else:
+            i += 1
+    return tuple(out)
 
 
 def _segments_from_ostia(records, path: np.ndarray, ostia) -> list:
