@@ -114,3 +114,36 @@ def test_reconstruct_reports_the_dissection(tmp_path):
     inside = (s_path > s1 + 3.0) & (s_path < s2 - 3.0)
     r = truth.aorta.radius_at(s_path[inside])
     assert np.median(res.tracking.radius_mm[inside] ** 2 / r**2) < 0.5
+
+
+def _lumen_point(truth, s, part):
+    """The centroid of the true (1) or false (2) lumen in the normal plane at arclength s."""
+    a = truth.aorta
+    c, t, r = a.point_at(s), a.tangent_at(s), float(a.radius_at(s))
+    e1 = np.cross(t, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(t, e1)
+    g = np.linspace(-r, r, 61)
+    p = (c + g[:, None, None] * e1 + g[None, :, None] * e2).reshape(-1, 3)
+    return p[truth.lumen_part(p) == part].mean(axis=0)
+
+
+@pytest.mark.parametrize("s, part", [(200.0, 1), (250.0, 1), (290.0, 2)])
+def test_seed_inside_the_dissection(s, part):
+    """A seed in the true lumen (the usual clinical click), or in the false one: the path runs in
+    the true lumen both ways out of the flap and on to the root and the distal end."""
+    from aortaiga.imaging.phantom import make_phantom
+    from aortaiga.imaging.track import track_aorta
+
+    vol, truth = make_phantom(modality="CT", dissection=True, seed=1)
+    seed = _lumen_point(truth, s, part)
+    assert truth.lumen_part(seed[None])[0] == part
+    res = track_aorta(vol, seed_lps=seed)
+    assert res.complete, [st.describe() for st in res.stops]
+    s1, s2 = truth.flap_range
+    _, s_path, _ = truth.aorta.query(res.path_lps)
+    assert s_path.min() < s1 - 100.0 and s_path.max() > s2 + 30.0
+    inside = (s_path > s1 + 3.0) & (s_path < s2 - 3.0)
+    assert np.mean(truth.lumen_part(res.path_lps[inside]) == 1) >= 0.95
+    (a, b), = res.dissection
+    assert b - a >= 0.8 * (s2 - s1 - 6.0)

@@ -46,6 +46,7 @@ class FlapSplit:
         centroids: ``(2, 2)`` fractional pixel (row, col) centroids, in the same order.
         whole_centroid: ``(2,)`` centroid of the whole aorta: the enhanced region holding both
             lumina, within 1.3 outline radii of the given centre.
+        whole_area_mm2: that region's area.
         areas_mm2: ``(2,)`` pixel-counted areas.
         intensity: ``(2,)`` median intensity of each lumen's core.
         union_area_mm2: area of the enhanced pixels inside the outline (both lumina).
@@ -57,6 +58,7 @@ class FlapSplit:
     lumina: tuple
     centroids: np.ndarray
     whole_centroid: np.ndarray
+    whole_area_mm2: float
     areas_mm2: np.ndarray
     intensity: np.ndarray
     union_area_mm2: float
@@ -181,6 +183,7 @@ def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: fl
         lumina=tuple(parts),
         centroids=cents,
         whole_centroid=np.array(ndimage.center_of_mass(whole)),
+        whole_area_mm2=float(np.count_nonzero(whole)) * step_mm**2,
         areas_mm2=areas,
         intensity=level,
         union_area_mm2=float(np.count_nonzero(enhanced)) * step_mm**2,

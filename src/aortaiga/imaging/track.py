@@ -48,7 +48,7 @@ from scipy import ndimage
 from ..errors import InputError, SeedError, TrackingError
 from .segment import section_properties
 from .branches import SUPRA_AORTIC_NAMES, find_branch_ostia
-from .dissection import FlapSplit, find_flap
+from .dissection import ENHANCED_FRACTION, FlapSplit, find_flap
 from .tube_section import N_RAYS, TubeSection, segment_tube_section, tube_levels
 from .volume import Volume, apply_affine
 
@@ -912,6 +912,80 @@ def _dissection_step(sampler, course: _Course, planes: list, p, sec: TubeSection
     return at, whole, (u, w, n), None
 
 
+def _dissection_at_seed(sampler, seed_lps, axes, max_radius_mm: float):
+    """Whether the seed lies in a dissection: two lumina (:func:`find_flap`) in a plane through
+    it, seen again one radius along the vessel on either side.
+
+    The seed's own section may be the true lumen alone, the false one, or both where the flap
+    is not resolved, and the axis chosen for it may be wrong (a narrow true lumen is no round
+    tube), so every candidate axis is tried. In each plane the whole aorta is the enhanced
+    region (a third of the contrast) that holds the seed, against the darkest background that
+    :func:`_seed_levels` measures in any of the planes (a plane along the vessel sees the false
+    lumen beyond the flap, not tissue); of the planes that show a persistent flap, the one that
+    cuts the whole aorta smallest is the vessel's cross-section. Returns ``(true lumen's
+    centre, its radius, its level, (false level, false level), _Dissected, axis)`` or None."""
+    planes, levels = [], []
+    for t in axes:
+        t = np.asarray(t, float) / np.linalg.norm(t)
+        u0 = np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        plane = sampler.plane(seed_lps, t, u0, 2.0 * max_radius_mm)
+        lv, _ = _seed_levels(plane[0], plane[1], plane[4], sampler.step, max_radius_mm)
+        planes.append((t, plane))
+        levels.append(lv)
+    if not any(lv is not None for lv in levels):
+        return None
+    lumen = float(np.median([lv[0] for lv in levels if lv is not None]))
+    bg = float(min(lv[1] for lv in levels if lv is not None))
+    best = None
+    for t, plane in planes:
+        vals, outside, u, w, n = plane
+        whole = _region_at(vals, outside, n, bg + ENHANCED_FRACTION * (lumen - bg), max_radius_mm / sampler.step)
+        if whole is None:
+            continue
+        c_rc, r_px = whole
+        split = find_flap(vals, outside, c_rc, r_px, lumen, bg, sampler.step)
+        if split is None or (best is not None and split.whole_area_mm2 >= best[0].whole_area_mm2):
+            continue
+        q_true, q_whole = _split_centres(sampler, split, (seed_lps, *plane))
+        r_whole = float(np.sqrt(split.whole_area_mm2 / np.pi))
+        if r_whole > max_radius_mm or not any(
+                find_flap(*_plane_args(sampler, q_whole + sign * r_whole * t, t, u, r_whole), lumen, bg,
+                          sampler.step) is not None for sign in (1.0, -1.0)):
+            continue
+        best = (split, q_true, q_whole, r_whole, t)
+    if best is None:
+        return None
+    split, q_true, q_whole, r_whole, t = best
+    false_level = float(split.intensity[1])
+    state = _Dissected(r_whole, (bg, bg), q_whole - q_true, false_level, [q_whole])
+    r_true = float(np.sqrt(split.areas_mm2[0] / np.pi))
+    return q_true, max(r_true, sampler.step), float(split.intensity[0]), (false_level, false_level), state, t
+
+
+def _region_at(vals, outside, n: int, level: float, max_radius_px: float):
+    """Centre (pixel) and equivalent radius (pixels) of the region at or above ``level`` (after a
+    3 x 3 median) that holds the plane's middle ``(n, n)``, within ``max_radius_px`` of it;
+    None where the middle is below the level or the region is larger than that disc allows."""
+    yy, xx = np.ogrid[: vals.shape[0], : vals.shape[1]]
+    disc = ((yy - n) ** 2 + (xx - n) ** 2 <= max_radius_px**2) & ~outside
+    lab, _ = ndimage.label(disc & (ndimage.median_filter(vals, size=3, mode="nearest") >= level))
+    k = lab[n, n]
+    if k == 0:
+        return None
+    region = lab == k
+    area = np.count_nonzero(region)
+    if area >= 0.9 * np.pi * max_radius_px**2:
+        return None
+    return np.array(ndimage.center_of_mass(region)), float(np.sqrt(area / np.pi))
+
+
+def _plane_args(sampler, centre, t, u_hint, radius: float):
+    """``(vals, outside, centre_rc, outline_px)`` of the plane through ``centre`` for
+    :func:`find_flap` with a circular outline of ``radius`` (mm) about the plane's middle."""
+    vals, outside, u, w, n = sampler.plane(centre, t, u_hint, 1.9 * radius + 4 * sampler.step)
+    return vals, outside, (n, n), radius / sampler.step
+
+
 @dataclasses.dataclass
 class _Pass:
     """One tracking pass: its sections, and why and where (the rejected plane's centre, LPS mm)
@@ -922,20 +996,27 @@ class _Pass:
     stop_point: np.ndarray | None
 
 
-def _follow(sampler: _Sampler, centre, direction, r, lumen, bg, max_steps, progress=None) -> _Pass:
+def _follow(sampler: _Sampler, centre, direction, r, lumen, bg, max_steps, progress=None,
+            dissection: _Dissected | None = None) -> _Pass:
     """Oblique-plane tracking from ``centre`` along ``direction`` (:class:`_Pass`). A rejected
     plane is bridged when a plane within 1.5 radii further on
     continues the tube (:func:`_look_ahead`). ``bg``: ``(background, band background)`` at the
-    start (:class:`TubeSection`)."""
+    start (:class:`TubeSection`); ``dissection``: the pass starts in a dissection's true lumen
+    (:func:`_dissection_at_seed`)."""
     t = direction / np.linalg.norm(direction)
     course = _Course(np.asarray(centre, float), t, np.array([0.0, 1.0, 0.0]) if abs(t[1]) < 0.9 else np.array([1.0, 0.0, 0.0]),
                      float(r), float(r), float(lumen), float(bg[0]), float(bg[1]))
+    if dissection is not None:
+        course.dissection = dataclasses.replace(dissection, offset=dissection.offset.copy(),
+                                                centres=list(dissection.centres))
     planes: list[_Plane] = []
     reason, where = "steps", None
     for step in range(max_steps):
         p = course.centre + max(course.h, sampler.step) * course.t if planes else course.centre
         sec, frame = _cut(sampler, course, p)
         why = _rejection(sec, *course.reference())
+        if not planes and course.dissection is not None and sec.ok:
+            why = None  # a true lumen is no round tube: its first section sets the references
         if why is None and planes and _backwards(sampler, course, p, sec, frame):
             why = "lost"
         if why is None and planes and _sidestep(sampler, course, p, sec, frame) > 0.4:
@@ -1223,6 +1304,9 @@ def track_aorta(
     # Plane pixels: the voxel size, or r / 12 for large vessels (sub-pixel weighting keeps the
     # accuracy; the cost per plane falls with the square).
     sampler.step = max(step, r / 12.0)
+    inside = _dissection_at_seed(sampler, seed, [axis, *candidates], max_radius_mm)
+    if inside is not None:  # the seed is in a dissection: start in its brighter (true) lumen
+        centre, r, lumen, bg, inside, axis = inside
     if axis[2] < 0:
         axis = -axis
     if axis[2] >= np.cos(np.radians(45.0)):
@@ -1231,8 +1315,8 @@ def track_aorta(
         conv, conv_slices, arch = np.zeros(0), np.zeros(0, int), None
 
     max_steps = int(4 * np.linalg.norm(np.asarray(ax.shape) * sp) / max(step, 0.2 * r)) + 10
-    up_pass = _follow(sampler, centre, axis, r, lumen, bg, max_steps, progress)
-    down_pass = _follow(sampler, centre, -axis, r, lumen, bg, max_steps, progress)
+    up_pass = _follow(sampler, centre, axis, r, lumen, bg, max_steps, progress, inside)
+    down_pass = _follow(sampler, centre, -axis, r, lumen, bg, max_steps, progress, inside)
     up, up_reason, down, down_reason = up_pass.planes, up_pass.reason, down_pass.planes, down_pass.reason
     z_up = np.array([p.centre[2] for p in up]) if up else np.zeros(1)
     over_arch = len(up) > 5 and z_up[-1] < z_up.max() - 2 * r
