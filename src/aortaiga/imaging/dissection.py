@@ -26,8 +26,12 @@ ENHANCED_FRACTION = 0.3
 #: The two lumina's levels differ by at least this fraction of the contrast (the false lumen
 #: fills later: in arterial-phase CTA it is typically 20-50 % less enhanced).
 MIN_STEP = 0.2
-#: Each lumen holds at least this fraction of the pair's area.
+#: The brighter lumen holds at least this fraction of the pair's area (a compressed true lumen
+#: may be small) ...
 MIN_SHARE = 0.08
+#: ... and the dimmer at least this one (a smaller dim region inside the outline is the partial
+#: volume of an off-centre outline, inflow or a chamber beyond the root, not a false lumen).
+MIN_FALSE_SHARE = 0.25
 
 #: Each lumen is at least this many pixels across somewhere (the rim that the partial volume
 #: leaves along the wall is one or two).
@@ -98,13 +102,14 @@ def _class_pairs(sm, enhanced):
 
 def _lumina(vals, hi_cls, lo_cls, n_all: int, contrast: float):
     """The two classes as lumina -- each one compact region (its largest connected part holds
-    80 % of it, :data:`MIN_THICKNESS_PX` across somewhere) of :data:`MIN_SHARE` of the
-    enhanced pixels, their levels :data:`MIN_STEP` of the contrast apart -- as
+    80 % of it, :data:`MIN_THICKNESS_PX` across somewhere) of :data:`MIN_SHARE` (the brighter)
+    or :data:`MIN_FALSE_SHARE` (the dimmer) of the enhanced pixels, their levels
+    :data:`MIN_STEP` of the contrast apart -- as
     ``([brighter, dimmer] masks, levels)``, or None."""
     parts = []
-    for cls in (hi_cls, lo_cls):
+    for cls, share in ((hi_cls, MIN_SHARE), (lo_cls, MIN_FALSE_SHARE)):
         n = np.count_nonzero(cls)
-        if n < MIN_SHARE * n_all:
+        if n < share * n_all:
             return None
         lab, k = ndimage.label(cls)
         sizes = ndimage.sum(cls, lab, index=np.arange(1, k + 1))
@@ -132,7 +137,8 @@ def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: fl
     split in two classes by Otsu's threshold (or, where a resolved flap and the partial volume
     about it make a third, the upper two of three). They are two lumina when each class is one
     compact region (its largest connected part holds 80 % of it, :data:`MIN_THICKNESS_PX`
-    across somewhere) of at least :data:`MIN_SHARE` of the pixels, and their levels differ by :data:`MIN_STEP` of the
+    across somewhere) of at least :data:`MIN_SHARE` (the brighter) or :data:`MIN_FALSE_SHARE`
+    (the dimmer) of the pixels, and their levels differ by :data:`MIN_STEP` of the
     contrast -- the false lumen's slower filling, with or without a resolved flap. Noise
     splits one lumen into two speckled classes a few noise levels apart, never into two
     regions; a flap the voxels resolve parts them further.
