@@ -131,3 +131,18 @@ def test_reconstruct_real_shape_more(anatomy, tmp_path, modality, resolution, or
                                           spacing=RESOLUTIONS[resolution], orientation=orientation, seed=seed)
     res = reconstruct(tmp_path / "dicom", tmp_path / "out", truth=truth, figures=False)
     _targets(res.report, truth, res.tracking)
+
+
+def test_automatic_seed_when_the_field_reaches_far_below_the_aorta(anatomy):
+    """A CT whose field reaches far below the aorta's end (shape 9: the aorta is in none of the
+    lowest 45 % of the slices but three): the automatic seed looks higher and lands inside the
+    descending aorta (before: 'no persistent bright round region')."""
+    from aortaiga.imaging.reformat import to_axial
+    from aortaiga.imaging.seed import find_descending_aorta_seed
+
+    vol, truth = make_label_phantom(anatomy, modality="CT", spacing=RESOLUTIONS["medium"], seed=9)
+    seed = find_descending_aorta_seed(to_axial(vol))
+    assert truth.signed_distance(seed[None])[0] < -3.0
+    _, s, _ = truth.closest(seed[None])
+    assert s[0] > truth.anatomy.segment_ranges["descending"][0]
+    assert np.linalg.norm(seed - truth.seed_lps) < 60.0

@@ -130,7 +130,8 @@ def find_descending_aorta_seed(
 
     Args:
         volume: an axial stack (axis 0 inferior -> superior; see ``to_axial``).
-        lower_fraction: search the slices in this lower fraction of the stack.
+        lower_fraction: search the slices in this lower fraction of the stack (then up to 0.6
+            and 0.75 of it where the lower part shows no persistent region).
         n_probe_slices: how many slices of that range to examine.
         diameter_range_mm: plausible diameters of the descending aorta.
 
@@ -141,6 +142,25 @@ def find_descending_aorta_seed(
     n = arr.shape[0]
     if n < 3:
         raise SeedError("the volume has fewer than 3 axial slices: cannot look for a seed; give --seed")
+    # A field that reaches far below the aorta's end in the image (a thoracic label drawn into
+    # an abdominal field, a scan cut above the bifurcation) leaves too few low slices with the
+    # aorta in them: look higher, up to three quarters of the stack (still below the arch in a
+    # thoracic field), only when the lower part finds nothing.
+    for fraction in sorted({lower_fraction, max(lower_fraction, 0.6), max(lower_fraction, 0.75)}):
+        found = _seed_on_low_slices(volume, arr, fraction, n_probe_slices, diameter_range_mm)
+        if found is not None:
+            return found
+    raise SeedError(
+        "could not find the descending aorta automatically (no persistent bright round region "
+        "on the low axial slices); give a seed inside it with --seed X Y Z (LPS mm) or --seed-voxel"
+    )
+
+
+def _seed_on_low_slices(volume: Volume, arr: np.ndarray, lower_fraction: float, n_probe_slices: int,
+                        diameter_range_mm) -> np.ndarray | None:
+    """The best linked chain of candidates on probe slices of the lower ``lower_fraction`` of
+    the stack: its lowest point (LPS mm), or None."""
+    n = arr.shape[0]
     sp = volume.spacing
     hi = max(1, int(round(lower_fraction * (n - 1))))
     ks = np.unique(np.linspace(1, hi, min(n_probe_slices, hi)).round().astype(int))
@@ -161,9 +181,6 @@ def find_descending_aorta_seed(
             if support >= max(1, len(per_slice) // 3) and (best is None or total > best[0]):
                 best = (total, k0, cand[0], cand[1])
     if best is None:
-        raise SeedError(
-            "could not find the descending aorta automatically (no persistent bright round region "
-            "on the low axial slices); give a seed inside it with --seed X Y Z (LPS mm) or --seed-voxel"
-        )
+        return None
     _, k, r, c = best
     return volume.index_to_lps([float(k), r, c])
