@@ -147,3 +147,17 @@ def test_seed_inside_the_dissection(s, part):
     assert np.mean(truth.lumen_part(res.path_lps[inside]) == 1) >= 0.95
     (a, b), = res.dissection
     assert b - a >= 0.8 * (s2 - s1 - 6.0)
+
+
+def test_bad_planes_get_a_typed_error():
+    from aortaiga.errors import InputError
+
+    vals, outside, c = _plane()
+    with pytest.raises(InputError, match="2-D plane"):
+        find_flap(vals[None], outside, c, 15.0, 1.0, 0.0, STEP)
+    with pytest.raises(InputError, match="2-D plane"):
+        find_flap(vals, outside[:-1], c, 15.0, 1.0, 0.0, STEP)
+    with pytest.raises(InputError, match="step_mm"):
+        find_flap(vals, outside, c, 15.0, 1.0, 0.0, 0.0)
+    # no contrast (lumen not above the background): one lumen, not an error
+    assert find_flap(vals, outside, c, 15.0, 0.0, 1.0, STEP) is None

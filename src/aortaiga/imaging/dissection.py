@@ -18,6 +18,9 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
+from ..errors import InputError
+from .tube_section import _THETA, N_RAYS, _polygon_mask
+
 __all__ = ["FlapSplit", "find_flap", "ENHANCED_FRACTION", "MIN_STEP"]
 
 #: A false lumen counts as lumen when its enhancement over the background is at least this
@@ -36,9 +39,6 @@ MIN_FALSE_SHARE = 0.25
 #: Each lumen is at least this many pixels across somewhere (the rim that the partial volume
 #: leaves along the wall is one or two).
 MIN_THICKNESS_PX = 2.5
-
-_N_RAYS = 48
-_THETA = np.arange(_N_RAYS) * (2 * np.pi / _N_RAYS)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -133,7 +133,8 @@ def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: fl
 
     Inside the aorta's expected outline (``outline_px`` about ``centre_rc``, shrunk by 1.5
     pixels to leave the partial-volume rim out) the enhanced pixels (at least
-    :data:`ENHANCED_FRACTION` of the lumen's contrast, after a 3 x 3 median against noise) are
+    :data:`ENHANCED_FRACTION` of the lumen's contrast, after a 3 x 3 median and a one-pixel
+    Gaussian against noise) are
     split in two classes by Otsu's threshold (or, where a resolved flap and the partial volume
     about it make a third, the upper two of three). They are two lumina when each class is one
     compact region (its largest connected part holds 80 % of it, :data:`MIN_THICKNESS_PX`
@@ -154,14 +155,21 @@ def find_flap(vals, outside, centre_rc, outline_px, lumen: float, background: fl
 
     Returns:
         :class:`FlapSplit` (brighter lumen first) or ``None``.
-    """
-    from .tube_section import _polygon_mask
 
+    Raises:
+        InputError: ``vals`` is not a 2-D plane, ``outside`` has another shape, or ``step_mm``
+            is not a positive number.
+    """
+    vals = np.asarray(vals, dtype=np.float64)
+    if vals.ndim != 2 or np.shape(outside) != vals.shape:
+        raise InputError(f"find_flap needs a 2-D plane and an 'outside' mask of its shape, got {vals.shape} "
+                         f"and {np.shape(outside)}")
+    if not (np.isfinite(step_mm) and step_mm > 0):
+        raise InputError(f"find_flap: step_mm must be a positive pixel size in mm, got {step_mm!r}")
     contrast = float(lumen) - float(background)
     if not np.isfinite(contrast) or contrast <= 0:
         return None
-    vals = np.asarray(vals, dtype=np.float64)
-    outline = np.broadcast_to(np.asarray(outline_px, float), (_N_RAYS,))
+    outline = np.broadcast_to(np.asarray(outline_px, float), (N_RAYS,))
     inside = _polygon_mask(vals.shape[0], vals.shape[1], np.asarray(centre_rc, float), np.maximum(outline - 1.5, 1.0))
     inside &= ~np.asarray(outside, bool)
     # a 3 x 3 median, then a Gaussian of a pixel: the two lumina's regions, not the noise

@@ -877,7 +877,7 @@ def _dissection_step(sampler, course: _Course, planes: list, p, sec: TubeSection
             if _in_lumen(sampler, split.lumina[0], plane, sampler.to_lps(p, u, w, n, sec.centroid)):
                 sec.band_background = max(sec.band_background, d.false_level)
                 return p, sec, frame, None
-        q, sec2, frame2, offset = _true_lumen_cut(sampler, course, split, plane, d.false_level)
+        q, sec2, frame2, _ = _true_lumen_cut(sampler, course, split, plane, d.false_level)
         if not sec2.ok:
             return None
         course.restart(len(planes))
