@@ -130,13 +130,19 @@ def _add_reconstruct(sub) -> None:
                       help="a point inside the descending aorta, LPS mm")
     seed.add_argument("--seed-voxel", type=int, nargs=3, metavar=("I", "J", "K"),
                       help="a voxel inside the descending aorta (column, row, slice)")
+    p.add_argument("--series", default=None, help="SeriesInstanceUID when the folder holds several")
+    _add_reconstruct_options(p)
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
+def _add_reconstruct_options(p) -> None:
+    """The options of ``reconstruct`` that ``batch`` shares with it (all but the seed and series)."""
     p.add_argument("--first-slice", type=int, default=None,
                    help="first axial slice to track (index in the axial stack, inferior first)")
     p.add_argument("--last-slice", type=int, default=None, help="last axial slice to track")
     p.add_argument("--sections", type=int, default=None, help="number of perpendicular sections")
     p.add_argument("--points-per-section", type=int, default=20)
     p.add_argument("--degree", type=int, default=3)
-    p.add_argument("--series", default=None, help="SeriesInstanceUID when the folder holds several")
     p.add_argument("--convex-hull", action="store_true",
                    help="apply the reference's convex hull to every section (wrong for a non-convex lumen)")
     p.add_argument("--start-angle", type=float, default=0.0, metavar="DEG",
@@ -153,7 +159,27 @@ def _add_reconstruct(sub) -> None:
                    help="reconstruct even where the image strongly contradicts the header's orientation "
                         "(e.g. coronal slices labelled axial; refused by default), in the header's frame as "
                         "it is, with a warning")
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="write no report figures and no report.html")
+
+
+def _reconstruct_options(args) -> dict:
+    """The keyword arguments of :func:`aortaiga.pipeline.reconstruct` from
+    :func:`_add_reconstruct_options`' options."""
+    return dict(
+        first_slice=args.first_slice,
+        last_slice=args.last_slice,
+        n_sections=args.sections,
+        points_per_section=args.points_per_section,
+        degree=args.degree,
+        convex_hull=args.convex_hull,
+        start_angle_deg=args.start_angle,
+        keep_descriptions=args.keep_descriptions,
+        allow_dicom_output=args.allow_dicom_output,
+        resample_uneven=args.resample_uneven,
+        partial=args.partial,
+        trust_orientation=args.trust_orientation,
+        figures=not args.no_figures,
+    )
 
 
 def _run_reconstruct(args) -> int:
@@ -164,20 +190,9 @@ def _run_reconstruct(args) -> int:
         args.output,
         seed_lps=args.seed,
         seed_voxel=args.seed_voxel,
-        first_slice=args.first_slice,
-        last_slice=args.last_slice,
-        n_sections=args.sections,
-        points_per_section=args.points_per_section,
-        degree=args.degree,
         series=args.series,
-        convex_hull=args.convex_hull,
-        start_angle_deg=args.start_angle,
-        keep_descriptions=args.keep_descriptions,
-        allow_dicom_output=args.allow_dicom_output,
-        resample_uneven=args.resample_uneven,
-        partial=args.partial,
-        trust_orientation=args.trust_orientation,
         progress=_progress(args),
+        **_reconstruct_options(args),
     )
     print(result.summary())
     return 0
@@ -197,8 +212,104 @@ def _run_demo(args) -> int:
     return 0
 
 
+# === batch: a cohort on Dask ===============================================================
+def _add_batch(sub) -> None:
+    p = sub.add_parser("batch", help="reconstruct every study of a folder tree or manifest on Dask")
+    p.add_argument("input", help="a folder of studies (DICOM series found by SeriesInstanceUID, NIfTI/MetaImage/"
+                                 "NRRD files), or a CSV manifest with a column 'input'")
+    p.add_argument("-o", "--output", required=True, help="output folder: OUT/<study-id>/ per study, cohort.csv, "
+                                                         "cohort.json, cohort.html")
+    p.add_argument("--scheduler", default="local", metavar="local|ADDRESS",
+                   help="'local' (a LocalCluster, the default) or a running scheduler's address, tcp://host:8786")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes of the local cluster (default: one per CPU core)")
+    p.add_argument("--threads-per-worker", type=int, default=1, metavar="T",
+                   help="studies a worker runs at once (default 1)")
+    p.add_argument("--worker-memory", default="auto", metavar="SIZE",
+                   help="Dask's memory limit of each local worker (default: the machine's memory shared)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="fail a study that runs longer than S seconds (its worker is replaced)")
+    p.add_argument("--memory-limit", default=None, metavar="SIZE",
+                   help="fail a study while its worker holds more than SIZE (e.g. 4G); also the memory its "
+                        "up-front estimate may use")
+    p.add_argument("--seeds", default=None, metavar="CSV",
+                   help="seeds per study: columns id (or input) and seed_x,seed_y,seed_z (LPS mm) or "
+                        "seed_i,seed_j,seed_k (voxel)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the studies whose outputs in OUT are complete (same options); run the rest")
+    p.add_argument("--list", action="store_true",
+                   help="print each study's id and input path (identifiers included: the paths are yours) and exit")
+    _add_reconstruct_options(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="a log line per finished study, no progress bar")
+
+
+def _cohort_progress(args):
+    """A progress display for ``batch``: one redrawn line on a terminal, else (and with
+    ``--quiet``) a line per finished study. Neither shows more than the study id."""
+    t0 = time.perf_counter()
+    bar = sys.stderr.isatty() and not args.quiet
+
+    def show(p) -> None:
+        if bar:
+            eta = "" if p.eta_s is None else f", ETA {_duration(p.eta_s)}"
+            width = 24
+            filled = int(width * p.done / max(p.total, 1))
+            print(f"\r[{'#' * filled}{'.' * (width - filled)}] {p.done}/{p.total} done, {p.failed} failed, "
+                  f"{p.running} running{eta}   ", end="", file=sys.stderr, flush=True)
+            if p.done == p.total and p.last is not None:
+                print(file=sys.stderr)
+        elif p.last is not None:
+            r = p.last
+            what = "ok" if r["status"] == "ok" else f"failed at {r.get('stage')}: {r.get('reason')}"
+            print(f"[{time.perf_counter() - t0:7.1f} s] {p.done}/{p.total} {r['id']} {what}", file=sys.stderr,
+                  flush=True)
+
+    return show
+
+
+def _duration(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    return f"{m} min {s:02d} s" if m else f"{s} s"
+
+
+def _run_batch(args) -> int:
+    import os
+
+    from .batch import CohortOptions, dashboard_link, discover_studies, run_cohort
+
+    if args.list:
+        for study in discover_studies(args.input, args.seeds):
+            extra = f" series {study.series}" if study.series else ""
+            print(f"{study.id}\t{study.source}{extra}" + (f"\t({study.problem})" if study.problem else ""))
+        return 0
+    options = CohortOptions(
+        reconstruct=_reconstruct_options(args),
+        workers=args.workers if args.workers is not None else max((os.cpu_count() or 1) // max(args.threads_per_worker, 1), 1),
+        threads_per_worker=args.threads_per_worker, scheduler=args.scheduler, worker_memory=args.worker_memory,
+        time_limit_s=args.time_limit, memory_limit=args.memory_limit, resume=args.resume)
+
+    def on_client(client) -> None:
+        link = dashboard_link(client)
+        print(f"aortaiga batch: Dask dashboard {link}" if link else
+              "aortaiga batch: no Dask dashboard (pip install bokeh for one)", file=sys.stderr, flush=True)
+
+    result = run_cohort(args.input, args.output, options=options, seeds=args.seeds,
+                        progress=_cohort_progress(args), on_client=on_client)
+    records, timing = result.records, result.timing
+    ok = sum(r["status"] == "ok" for r in records)
+    resumed = sum(bool(r.get("resumed")) for r in records)
+    ratio = "" if timing["ratio"] is None else f" (ratio {timing['ratio']:.2f})"
+    print(f"aortaiga batch: {len(records)} studies, {ok} reconstructed, {len(records) - ok} failed, "
+          f"{resumed} kept from an earlier run\n"
+          f"  wall {timing['wall_s']:.1f} s for {timing['sum_study_s']:.1f} s of study time on "
+          f"{timing['workers']} workers{ratio}")
+    for name in ("cohort.csv", "cohort.json", "cohort.html"):
+        print(f"  {result.out / name}")
+    return 0
+
+
 # === main ==================================================================================
-_COMMANDS = ["demo", "reconstruct", "refine", "extract", "export", "info"]
+_COMMANDS = ["demo", "reconstruct", "batch", "refine", "extract", "export", "info"]
 
 
 def build_parser() -> argparse.ArgumentParser:

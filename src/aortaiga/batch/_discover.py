@@ -1,0 +1,309 @@
+"""Find the studies of a cohort: a folder tree of DICOM series and volume files, or a manifest.
+
+A *study* here is one image series to reconstruct. Its id is derived without patient
+identifiers (never from a folder or file name, which often carry a patient's name): a hash of
+its SeriesInstanceUID, of a volume file's bytes, or the id a manifest gives.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import re
+import warnings
+from pathlib import Path
+
+from ..errors import AortaigaError, InputError
+
+__all__ = ["Study", "discover_studies", "series_study_id", "file_study_id"]
+
+#: file name endings read as volume files (as :data:`aortaiga.imaging.formats.VOLUME_SUFFIXES`)
+_VOLUME_SUFFIXES = (".nii.gz", ".nii", ".mha", ".mhd", ".nrrd", ".nhdr")
+#: what a user-given study id may look like: it names a folder under OUT
+_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+#: bytes hashed at each end of a volume file for its id (a full hash would read it twice)
+_HASH_SPAN = 1 << 20
+_SEED_LPS = ("seed_x", "seed_y", "seed_z")
+_SEED_VOXEL = ("seed_i", "seed_j", "seed_k")
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """One series of a cohort, as :func:`discover_studies` found it.
+
+    Attributes:
+        id: the study's id, also its output folder's name under OUT (no patient identifier).
+        source: the folder (DICOM, searched recursively) or volume file to reconstruct.
+        series: the SeriesInstanceUID to read when ``source`` holds several series, else ``None``.
+        seed_lps: ``(x, y, z)`` LPS mm seed inside the descending aorta, or ``None``.
+        seed_voxel: ``(i, j, k)`` = (column, row, slice) of the series as stored, or ``None``.
+        problem: why the study cannot be run, found while discovering it (``""``: none); such a
+            study is reported failed at stage ``"discover"`` without being run.
+        size: voxels (DICOM) or bytes (volume files): the largest studies are started first.
+    """
+
+    id: str
+    source: Path
+    series: str | None = None
+    seed_lps: tuple[float, float, float] | None = None
+    seed_voxel: tuple[int, int, int] | None = None
+    problem: str = ""
+    size: int = 0
+
+
+def _digest(*parts: bytes) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part)
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+def series_study_id(uid: str) -> str:
+    """The study id of a DICOM series: ``"s-"`` and 16 hex digits of the SHA-256 of its
+    SeriesInstanceUID (a pseudonym: whoever holds the UID can recompute it, nobody can invert it)."""
+    return "s-" + _digest(b"aortaiga.series", uid.encode())
+
+
+def file_study_id(path) -> str:
+    """The study id of a volume file: ``"v-"`` and 16 hex digits of the SHA-256 of its size and
+    its first and last MiB (the name is left out: it often carries the patient's)."""
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(_HASH_SPAN)
+        f.seek(max(size - _HASH_SPAN, 0))
+        tail = f.read(_HASH_SPAN)
+    return "v-" + _digest(b"aortaiga.volume", str(size).encode(), head, tail)
+
+
+def _place_id(kind: str, root: Path, path: Path) -> str:
+    """An id for something that has no UID or content to hash (an empty folder): a hash of its
+    place under the cohort's root."""
+    return kind + "-" + _digest(b"aortaiga.place", str(path.relative_to(root)).encode())
+
+
+def _is_volume_file(path: Path) -> bool:
+    return path.is_file() and path.name.lower().endswith(_VOLUME_SUFFIXES)
+
+
+def _volume_study(path: Path) -> Study:
+    return Study(id=file_study_id(path), source=path, size=path.stat().st_size)
+
+
+def _series_of(entry: Path, root: Path) -> list[Study]:
+    """The studies in one top-level entry of the tree: its DICOM series (by UID) and volume
+    files; one failed study when it holds neither or cannot be scanned."""
+    from ..imaging.dicom import list_series
+
+    volumes = sorted(p for p in entry.rglob("*") if _is_volume_file(p))
+    studies = [_volume_study(p) for p in volumes]
+    try:
+        with warnings.catch_warnings():  # the scan warns with file names: not for a cohort's logs
+            warnings.simplefilter("ignore")
+            infos = list_series(entry)
+    except AortaigaError as exc:
+        if studies:  # volume files and nothing readable as DICOM beside them
+            return studies
+        return [Study(id=_place_id("e", root, entry), source=entry, problem=_scrub(str(exc), root))]
+    several = len(infos) > 1
+    for k, info in enumerate(infos):
+        uid = info.uid
+        sid = series_study_id(uid) if uid else _place_id("s", root, entry) + f"-{k}"
+        studies.append(Study(id=sid, source=entry, series=(uid or f"[{k + 1}]") if several else None,
+                             size=info.n_voxels))
+    return studies
+
+
+def _scrub(text: str, *roots: Path) -> str:
+    """``text`` with every path under one of ``roots`` replaced by ``<input>``: error messages
+    name files, and a cohort's folder and file names often carry patient names."""
+    for root in roots:
+        for form in {str(root), str(Path(root).resolve())}:
+            text = re.sub(re.escape(form) + r"[^\s'\",;:)]*", "<input>", text)
+    return text
+
+
+def _tree(root: Path) -> list[Study]:
+    entries = sorted(root.iterdir())
+    studies: list[Study] = []
+    for entry in entries:
+        if entry.name.startswith("."):
+            continue
+        if entry.is_dir():
+            studies.extend(_series_of(entry, root))
+        elif _is_volume_file(entry):
+            studies.append(_volume_study(entry))
+    if any(e.is_file() and _looks_dicom(e) for e in entries):
+        # DICOM files lying directly in the root: the root is a study folder of its own
+        top = [s for s in _series_of(root, root.parent) if not s.problem]
+        known = {s.id for s in studies}
+        studies.extend(s for s in top if s.id not in known)
+    return studies
+
+
+def _looks_dicom(path: Path) -> bool:
+    """A ``.dcm`` name or the DICOM preamble (PS3.10 7.1: 128 bytes, then ``DICM``)."""
+    if path.name.lower().endswith(".dcm"):
+        return True
+    try:
+        with open(path, "rb") as f:
+            return f.read(132)[128:] == b"DICM"
+    except OSError:
+        return False
+
+
+def _number(row: dict, name: str, line: int, kind=float):
+    text = (row.get(name) or "").strip()
+    try:
+        return kind(text)
+    except ValueError:
+        raise InputError(f"line {line}: {name} {text!r} is not a number") from None
+
+
+def _seed_of(row: dict, line: int) -> tuple[tuple | None, tuple | None]:
+    """``(seed_lps, seed_voxel)`` of a manifest or seeds row (both ``None``: no seed)."""
+    lps = [bool((row.get(c) or "").strip()) for c in _SEED_LPS]
+    vox = [bool((row.get(c) or "").strip()) for c in _SEED_VOXEL]
+    if any(lps) and any(vox):
+        raise InputError(f"line {line}: give the seed either as seed_x,seed_y,seed_z (LPS mm) or as "
+                         "seed_i,seed_j,seed_k (voxel), not both")
+    if any(lps) and not all(lps) or any(vox) and not all(vox):
+        raise InputError(f"line {line}: a seed needs all three of seed_x,seed_y,seed_z or seed_i,seed_j,seed_k")
+    if all(lps):
+        return tuple(_number(row, c, line) for c in _SEED_LPS), None
+    if all(vox):
+        return None, tuple(_number(row, c, line, int) for c in _SEED_VOXEL)
+    return None, None
+
+
+def _read_rows(path: Path, what: str) -> list[tuple[int, dict]]:
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.DictReader(f)
+            fields = [c.strip() for c in (reader.fieldnames or [])]
+            reader.fieldnames = fields
+            rows = [(i + 2, {k: v for k, v in row.items() if k}) for i, row in enumerate(reader)]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"cannot read the {what} {path.name!r} as CSV ({exc})") from None
+    return rows
+
+
+def _check_id(text: str, line: int) -> str:
+    if not _ID_PATTERN.match(text):
+        raise InputError(f"line {line}: the study id {text!r} must be 1-64 letters, digits, '.', '_' or '-' "
+                         "(starting with a letter or digit): it names the study's output folder")
+    return text
+
+
+def _manifest(path: Path) -> list[Study]:
+    """Studies listed by a CSV manifest: a column ``input`` (a folder or volume file, relative
+    to the manifest's folder or absolute) and optional ``id``, ``series`` and seed columns."""
+    rows = _read_rows(path, "manifest")
+    if rows and "input" not in rows[0][1]:
+        raise InputError(f"the manifest {path.name!r} has no column 'input' (its columns: "
+                         f"{', '.join(rows[0][1])}); list one folder or volume file per row under 'input'")
+    studies: list[Study] = []
+    user_ids: set[str] = set()
+    for line, row in rows:
+        text = (row.get("input") or "").strip()
+        if not text:
+            raise InputError(f"line {line} of the manifest has an empty 'input'")
+        source = Path(text) if Path(text).is_absolute() else path.parent / text
+        seed_lps, seed_voxel = _seed_of(row, line)
+        user_id = (row.get("id") or "").strip()
+        series = (row.get("series") or "").strip() or None
+        found = _manifest_entry(source, path.parent, series)
+        if user_id:
+            _check_id(user_id, line)
+            if user_id in user_ids:
+                raise InputError(f"line {line}: the study id {user_id!r} is given twice; give each row its own id")
+            user_ids.add(user_id)
+            if len(found) > 1:
+                found = [Study(id=user_id, source=source, problem=(
+                    f"the folder holds {len(found)} series; name one in the manifest's 'series' column"))]
+            found = [dataclasses.replace(s, id=user_id) for s in found]
+        studies.extend(dataclasses.replace(s, seed_lps=seed_lps, seed_voxel=seed_voxel) for s in found)
+    return studies
+
+
+def _manifest_entry(source: Path, root: Path, series: str | None) -> list[Study]:
+    if _is_volume_file(source):
+        return [_volume_study(source)]
+    if not source.exists():
+        return [Study(id=_place_id("e", root, source) if source.is_relative_to(root) else
+                      "e-" + _digest(b"aortaiga.place", str(source).encode()), source=source,
+                      problem="the manifest's input does not exist")]
+    found = _series_of(source, source.parent)
+    if series is not None:
+        picked = [s for s in found if s.series == series or (s.series is None and not s.problem)]
+        found = [dataclasses.replace(s, series=series) for s in picked[:1]] or [
+            Study(id=series_study_id(series), source=source, series=series,
+                  problem="the manifest's series is not in its folder")]
+    return found
+
+
+def _apply_seeds(studies: list[Study], seeds: Path) -> list[Study]:
+    """Seeds from a CSV with a column ``id`` (a study id) or ``input`` (as in a manifest) and
+    the seed columns; a study without a row keeps its seed (or none: automatic)."""
+    by_id: dict[str, tuple] = {}
+    by_source: dict[Path, tuple] = {}
+    for line, row in _read_rows(seeds, "seeds file"):
+        seed = _seed_of(row, line)
+        if seed == (None, None):
+            raise InputError(f"line {line} of the seeds file gives no seed (seed_x,seed_y,seed_z or seed_i,seed_j,seed_k)")
+        if (row.get("id") or "").strip():
+            by_id[row["id"].strip()] = seed
+        elif (row.get("input") or "").strip():
+            text = row["input"].strip()
+            by_source[(Path(text) if Path(text).is_absolute() else seeds.parent / text).resolve()] = seed
+        else:
+            raise InputError(f"line {line} of the seeds file names no study: give a column 'id' or 'input'")
+    out = []
+    for s in studies:
+        seed = by_id.get(s.id) or by_source.get(s.source.resolve())
+        out.append(dataclasses.replace(s, seed_lps=seed[0], seed_voxel=seed[1]) if seed else s)
+    return out
+
+
+def discover_studies(inputs, seeds=None) -> list[Study]:
+    """The studies of a cohort, in a stable order.
+
+    Args:
+        inputs: a folder tree (each top-level entry is searched recursively: every DICOM series,
+            found once by its SeriesInstanceUID, and every NIfTI/MetaImage/NRRD file is a study;
+            an entry with neither is a failed study), a CSV manifest (see :func:`_manifest`),
+            or a list of folders and volume files.
+        seeds: optional CSV of seeds (columns ``id`` or ``input``, and ``seed_x,seed_y,seed_z``
+            in LPS mm or ``seed_i,seed_j,seed_k`` as voxel column, row, slice).
+
+    Raises:
+        InputError: the input does not exist, a manifest or seeds file is malformed or gives
+            one id twice, or nothing was found.
+    """
+    if isinstance(inputs, (str, Path)):
+        root = Path(inputs)
+        if not root.exists():
+            raise InputError(f"the cohort input {str(root)!r} does not exist; give a folder of studies or a CSV manifest")
+        if root.is_file() and root.suffix.lower() == ".csv":
+            studies = _manifest(root)
+        elif root.is_dir():
+            studies = _tree(root)
+        elif _is_volume_file(root):
+            studies = [_volume_study(root)]
+        else:
+            raise InputError(f"the cohort input {str(root)!r} is neither a folder, a volume file nor a CSV manifest")
+    else:
+        studies = []
+        for item in inputs:
+            item = Path(item)
+            studies.extend(_manifest_entry(item, item.parent, None))
+    if seeds is not None:
+        studies = _apply_seeds(studies, Path(seeds))
+    unique: dict[str, Study] = {}
+    for s in studies:  # a series or file found twice (listed twice, or split over two folders): once
+        unique.setdefault(s.id, s)
+    if not unique:
+        raise InputError("found no study (DICOM series or NIfTI/MetaImage/NRRD file) in the cohort input")
+    return list(unique.values())
