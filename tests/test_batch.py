@@ -274,6 +274,13 @@ def test_a_dead_worker_or_a_time_limit_fails_the_study_and_the_cohort_goes_on(tm
         assert r["reason"] == "exceeded the time limit of 1 s" and r["error"] == "LimitExceeded"
         assert not (tmp_path / "out2" / r["id"]).exists()
 
+    # below what the process itself holds: refused up front or ended by the watchdog
+    result = run_cohort(tmp_path / "in", tmp_path / "out3", options=CohortOptions(
+        workers=1, memory_limit="200M", reconstruct={"figures": False}))
+    for r in result.records:
+        assert r["status"] == "failed" and "memory" in r["reason"], r
+        assert not (tmp_path / "out3" / r["id"]).exists()
+
 
 def test_cli_refusals(tmp_path, capsys):
     from aortaiga import cli

@@ -1221,6 +1221,18 @@ def _segment_masks(truth, s, code) -> dict:
 
 
 _FIGURE_TIMEOUT_S = 300.0  # the child draws in ~2 s; far beyond that it is taken as hung
+_FIGURES_IN_CHILD = True
+
+
+def draw_figures_in_child(enabled: bool) -> None:
+    """Where this process's runs draw their report figures: in a child process started at load
+    time (``True``, the default: in a fresh process the child's matplotlib import, ~2 s,
+    overlaps the tracking on the other core), or in this process after the quality stage
+    (``False``: for a long-lived process that runs many studies, such as a cohort's Dask
+    worker, where matplotlib is imported once and the other cores are busy with other
+    studies). The figures are the same either way."""
+    global _FIGURES_IN_CHILD
+    _FIGURES_IN_CHILD = bool(enabled)
 # A cancelled child exits as soon as it runs (its listening thread); under heavy load starting
 # its interpreter may take seconds. Only a child that has not exited by then is killed.
 _CANCEL_TIMEOUT_S = 30.0
@@ -1257,7 +1269,7 @@ class _FigureJob:
         # the child must import this very aortaiga, wherever it was imported from
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        if sys.executable:
+        if sys.executable and _FIGURES_IN_CHILD:  # else publish() draws here
             try:
                 with open(self._dir / "stderr.txt", "wb") as err:
                     self._proc = subprocess.Popen(

@@ -178,6 +178,7 @@ def _connected(client, options: CohortOptions, memory: int | None):
     """A Dask client: the caller's, one of a running scheduler, or of a new LocalCluster."""
     import logging
 
+    import dask
     from distributed import Client, LocalCluster
 
     if client is not None:
@@ -194,8 +195,13 @@ def _connected(client, options: CohortOptions, memory: int | None):
     env = _worker_env()
     if memory is not None:
         env["AORTAIGA_MAX_MEMORY"] = str(memory)
+    # Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also pins glibc's mmap
+    # threshold at 128 KiB: every array above it is mapped and unmapped afresh, and a study's
+    # NumPy stages run markedly slower than in `aortaiga reconstruct` (docs/performance.md).
+    spawn_env = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
+                 if k != "MALLOC_TRIM_THRESHOLD_"}
     # a free dashboard port: several cohorts (or test processes) may run on one machine
-    with LocalCluster(n_workers=options.workers, threads_per_worker=options.threads_per_worker, processes=True,
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env}), LocalCluster(n_workers=options.workers, threads_per_worker=options.threads_per_worker, processes=True,
                       memory_limit=options.worker_memory, dashboard_address=":0",
                       silence_logs=logging.ERROR, env=env) as cluster, Client(cluster) as c:
         yield c
@@ -374,7 +380,10 @@ def run_cohort(inputs, out, client=None, options: CohortOptions | None = None, *
     _check_out(out, inputs, options.resume)
     studies = discover_studies(inputs, seeds)
     _open_out(out)
-    roots = (str(Path(inputs)),) if isinstance(inputs, (str, Path)) else tuple(str(Path(p).parent) for p in inputs)
+    if isinstance(inputs, (str, Path)):  # the tree, or the manifest's folder (its paths are relative to it)
+        roots = (str(Path(inputs).parent if Path(inputs).is_file() else Path(inputs)),)
+    else:
+        roots = tuple(str(Path(p).parent) for p in inputs)
     job = StudyJob(reconstruct=kw, fingerprint=_fingerprint(kw), input_roots=roots,
                    time_limit_s=options.time_limit_s, memory_limit_bytes=memory)
     run = _Run(out, studies, job, options, progress)

@@ -143,26 +143,55 @@ def _killable() -> bool:
         return False
 
 
-_SET_UP = False
+_CACHE_ON = False
 
 
-def _set_up_worker() -> None:
-    """Once per worker process: the persistent compilation cache (and the fits' exported
-    programs), so that a worker compiles what an earlier run on this machine did not."""
-    global _SET_UP
-    if not _SET_UP:
+def _set_up_worker(nthreads: int | None = None) -> None:
+    """Each study, on its worker: the persistent compilation cache (and the fits' exported
+    programs) once, so that a worker compiles only what no earlier run on this machine did;
+    and where the report figures are drawn (:func:`_figures_in_child`)."""
+    global _CACHE_ON
+    from ..pipeline import draw_figures_in_child
+
+    if not _CACHE_ON:
         from .. import enable_compilation_cache
 
         enable_compilation_cache()
-        _SET_UP = True
+        _CACHE_ON = True
+    draw_figures_in_child(_figures_in_child(nthreads))
 
 
-def warm_worker() -> bool:
-    """Import the pipeline and switch on the compilation cache (run on each worker up front,
-    so the imports overlap the first studies' scheduling)."""
-    _set_up_worker()
-    from .. import pipeline  # noqa: F401
+def _figures_in_child(nthreads: int | None = None) -> bool:
+    """Whether this worker's studies draw their figures in a child process: only where the
+    worker runs several studies at once (pyplot is not thread-safe); a worker that runs one at
+    a time draws them itself, importing matplotlib once instead of once per study."""
+    if nthreads is None:
+        try:
+            from distributed import get_worker
 
+            nthreads = get_worker().state.nthreads
+        except (ImportError, ValueError, AttributeError):
+            return True
+    return nthreads > 1
+
+
+def warm_worker(dask_worker=None) -> bool:
+    """Switch on the compilation cache and import what a reconstruction imports (run on each
+    worker up front by ``client.run``, which passes the worker: otherwise the first study on
+    each worker pays ~1.4 s of imports, and matplotlib's on top where it draws the figures)."""
+    import importlib
+
+    nthreads = getattr(getattr(dask_worker, "state", None), "nthreads", None)
+    _set_up_worker(nthreads)
+    for name in ("pipeline", "fitting", "geometry", "iga.files", "imaging.formats", "imaging.reformat",
+                 "imaging.surface", "imaging.track", "splines.bezier", "batch._table"):
+        importlib.import_module(f"aortaiga.{name}")
+    if not _figures_in_child(nthreads):
+        from .._figure_worker import _warm_imports
+        from ..report import _pyplot
+
+        _warm_imports()  # the figures' imports: scikit-image's exposure module, ...
+        _pyplot()  # ... and matplotlib's
     return True
 
 
