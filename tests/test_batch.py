@@ -32,7 +32,7 @@ PHI = {"PatientName": "PHITEST^JANE", "PatientID": "PHITEST-0042", "PatientBirth
        "StudyDate": "20240229", "InstitutionName": "PHITEST HOSPITAL", "SeriesDescription": "CTA JANE PHITEST",
        "Manufacturer": "PHITEST SCANNERS"}
 #: folder names carry the patient's name too, as exports often do
-FOLDER = "DOE^JOHN-PHI"
+FOLDER = "DOE^JOHN Q-PHI"
 PLANTED = [*PHI.values(), "DOE^JOHN", "DOE_JOHN"]
 SMALL = dict(shape=(40, 64, 64), spacing=(3.0, 3.0, 3.0))
 CASES = [  # (modality, orientation, shape, spacing, seed): each reconstructs with an automatic seed
@@ -107,10 +107,8 @@ def _stamp(folder: Path) -> dict:
     return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.iterdir() if p.is_file()}
 
 
-@pytest.fixture(scope="module")
-def cohort(tmp_path_factory):
+def _run_cohort_cli(root: Path) -> dict:
     """The cohort run through the CLI: killed after 3 studies, then resumed."""
-    root = tmp_path_factory.mktemp("cohort")
     inputs = _write_cohort(root / "in")
     out = root / "out"
     cmd = _cli("batch", root / "in", "-o", out, "--workers", 2, "--no-figures", "-q")
@@ -121,7 +119,7 @@ def cohort(tmp_path_factory):
             "logs": first + second.stdout + second.stderr, "returncode": second.returncode}
 
 
-def test_every_study_has_a_record_and_a_row(cohort):
+def _every_study_has_a_record_and_a_row(cohort):
     out = cohort["out"]
     assert cohort["returncode"] == 0, cohort["logs"][-3000:]
     doc = json.loads((out / "cohort.json").read_text())
@@ -140,7 +138,7 @@ def test_every_study_has_a_record_and_a_row(cohort):
     assert "<svg" in page and "Failures by reason" in page and all(r["id"] in page for r in rows)
 
 
-def test_broken_inputs_fail_with_their_reason(cohort):
+def _broken_inputs_fail_with_their_reason(cohort):
     out = cohort["out"]
     by_id = {r["id"]: r for r in json.loads((out / "cohort.json").read_text())["studies"]}
     failed = [r for r in by_id.values() if r["status"] == "failed"]
@@ -153,7 +151,7 @@ def test_broken_inputs_fail_with_their_reason(cohort):
         assert not (out / r["id"]).exists()  # a failed study leaves nothing
 
 
-def test_studies_equal_single_reconstruct_runs(cohort, tmp_path):
+def _studies_equal_single_reconstruct_runs(cohort, tmp_path: Path):
     """Byte-identical to ``aortaiga reconstruct`` of the same series (two runs at a time)."""
     out = cohort["out"]
     jobs = []
@@ -178,7 +176,7 @@ def test_studies_equal_single_reconstruct_runs(cohort, tmp_path):
             assert (tmp_path / sid / name).read_bytes() == (out / sid / name).read_bytes(), (sid, name)
 
 
-def test_resume_redoes_nothing_that_was_complete(cohort):
+def _resume_redoes_nothing_that_was_complete(cohort):
     out, before = cohort["out"], cohort["done_before"]
     assert len(before) >= 3
     records = _records(out)
@@ -193,7 +191,7 @@ def test_resume_redoes_nothing_that_was_complete(cohort):
     assert not left, left  # the killed run's staging folders are gone
 
 
-def test_no_planted_identifier_anywhere_under_out(cohort):
+def _no_planted_identifier_anywhere_under_out(cohort):
     out = cohort["out"]
     for path in out.rglob("*"):
         if not path.is_file():
@@ -206,6 +204,17 @@ def test_no_planted_identifier_anywhere_under_out(cohort):
     for value in PLANTED:
         assert value not in cohort["logs"], value
     assert not any(part for p in out.rglob("*") for part in p.parts if "DOE" in part)
+
+
+def test_cohort_of_phantoms_killed_midway_and_resumed(tmp_path):
+    """One test, not five sharing a module fixture: under pytest-xdist each worker would run the
+    fixture's cohort again."""
+    cohort = _run_cohort_cli(tmp_path / "cohort")
+    _every_study_has_a_record_and_a_row(cohort)
+    _broken_inputs_fail_with_their_reason(cohort)
+    _resume_redoes_nothing_that_was_complete(cohort)
+    _no_planted_identifier_anywhere_under_out(cohort)
+    _studies_equal_single_reconstruct_runs(cohort, tmp_path / "single")
 
 
 def test_discovery_ids_carry_no_path(tmp_path):
@@ -229,7 +238,15 @@ def test_manifest_ids_series_and_seeds(tmp_path):
     assert studies[0].seed_lps == (1.0, 2.0, 3.0) and studies[0].source == tmp_path / "a.nii.gz"
     assert studies[1].problem and "empty" in studies[1].problem
     (tmp_path / "seeds.csv").write_text("id,seed_i,seed_j,seed_k\ncase-2,4,5,6\n")
-    assert discover_studies(tmp_path / "m.csv", tmp_path / "seeds.csv")[1].seed_voxel == (4, 5, 6)
+    seeded = discover_studies(tmp_path / "m.csv", tmp_path / "seeds.csv")
+    assert seeded[1].seed_voxel == (4, 5, 6)
+    from aortaiga.batch._study import StudyJob, study_fingerprint
+
+    job = StudyJob(reconstruct={}, fingerprint="f")
+    assert study_fingerprint(job, seeded[1]) != study_fingerprint(job, studies[1])  # resume reruns it
+    (tmp_path / "seeds.csv").write_text("id,seed_i,seed_j,seed_k\nnobody,4,5,6\n")
+    with pytest.raises(InputError, match="match no study"):
+        discover_studies(tmp_path / "m.csv", tmp_path / "seeds.csv")
     for text, phrase in [("input,id\na.nii.gz,x\na.nii.gz,x\n", "given twice"),
                          ("path\na.nii.gz\n", "no column 'input'"),
                          ("input,id\na.nii.gz,../up\n", "must be 1-64"),
@@ -291,10 +308,31 @@ def test_cli_refusals(tmp_path, capsys):
     np.save(tmp_path / "in" / "x.npy", np.zeros(3))
     assert cli.main(["batch", str(tmp_path / "in"), "-o", str(tmp_path / "in" / "out")]) == 2
     assert "inside the cohort's input" in capsys.readouterr().err
-    (tmp_path / "o" / ".batch").mkdir(parents=True)
+    (tmp_path / "o" / ".batch" / "records").mkdir(parents=True)
     vol, _ = make_phantom(modality="MR", seed=8, **SMALL)
     write_nifti(vol, tmp_path / "in" / "a.nii.gz")
     assert cli.main(["batch", str(tmp_path / "in"), "-o", str(tmp_path / "o")]) == 2
     assert "--resume" in capsys.readouterr().err
-    assert cli.main(["batch", str(tmp_path / "in"), "-o", str(tmp_path / "o2"), "--workers", "0"]) == 2
-    assert "at least 1" in capsys.readouterr().err
+    for extra, phrase in [(["--workers", "0"], "at least 1"), (["--time-limit", "inf"], "finite"),
+                          (["--worker-memory", "lots"], "not a size"), (["--memory-limit", "x"], "not a size")]:
+        assert cli.main(["batch", str(tmp_path / "in"), "-o", str(tmp_path / "o2"), *extra]) == 2
+        assert phrase in capsys.readouterr().err
+    import fcntl
+
+    (tmp_path / "o3" / ".batch").mkdir(parents=True)
+    with open(tmp_path / "o3" / ".batch" / "lock", "a") as held:  # another driver on the folder
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert cli.main(["batch", str(tmp_path / "in"), "-o", str(tmp_path / "o3")]) == 2
+        assert "another `aortaiga batch` is running" in capsys.readouterr().err
+
+
+def test_scrubber_takes_names_out_of_messages():
+    from aortaiga.batch._privacy import Scrubber
+
+    scrub = Scrubber(["/data/cohort"], ["Smith John", "Smith, John", "IM0001.dcm", "series", "a.txt", "b.txt"])
+    assert scrub("/data/cohort/Smith John/IM0001.dcm: truncated") == "<input>/<name>/<name>: truncated"
+    assert scrub("/data/cohort/Smith, John/x") == "<input>/<name>/x"
+    assert scrub("ignored 2 file(s) under /data/cohort: a.txt, b.txt") == "ignored 2 file(s) under <input>: <name>, <name>"
+    assert scrub("the series is uneven; spacing 1.5 mm") == "the series is uneven; spacing 1.5 mm"
+    assert scrub("cannot read 'IM0001.dcm' (bad)") == "cannot read '<name>' (bad)"
+    assert Scrubber(["."], ["x"])("spacing 1.5 mm") == "spacing 1.5 mm"  # a relative root is never matched

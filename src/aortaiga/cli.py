@@ -275,10 +275,12 @@ def _duration(seconds: float) -> str:
 def _run_batch(args) -> int:
     import os
 
-    from .batch import CohortOptions, dashboard_link, discover_studies, run_cohort
+    from pathlib import Path
 
-    if args.list:
-        for study in discover_studies(args.input, args.seeds):
+    from .batch import CohortOptions, cohort_salt, dashboard_link, discover_studies, run_cohort
+
+    if args.list:  # the ids this output folder gives (the salt of id-less studies is the folder's)
+        for study in discover_studies(args.input, args.seeds, salt=cohort_salt(Path(args.output))):
             extra = f" series {study.series}" if study.series else ""
             print(f"{study.id}\t{study.source}{extra}" + (f"\t({study.problem})" if study.problem else ""))
         return 0

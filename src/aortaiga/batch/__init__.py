@@ -11,9 +11,9 @@ or ids a manifest gives), and neither do the records, logs or task keys. The com
 All geometry in the records is in millimetres (diameters, lengths), as in the studies' files.
 """
 
-from ._cohort import CohortOptions, CohortProgress, CohortResult, dashboard_link, run_cohort
+from ._cohort import CohortOptions, CohortProgress, CohortResult, cohort_salt, dashboard_link, run_cohort
 from ._discover import Study, discover_studies, file_study_id, series_study_id
 from ._table import COLUMNS
 
 __all__ = ["run_cohort", "CohortOptions", "CohortProgress", "CohortResult", "Study", "discover_studies",
-           "series_study_id", "file_study_id", "COLUMNS", "dashboard_link"]
+           "series_study_id", "file_study_id", "COLUMNS", "dashboard_link", "cohort_salt"]

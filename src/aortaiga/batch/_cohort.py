@@ -15,7 +15,8 @@ from pathlib import Path
 
 from ..errors import InputError, OutputFolderError
 from ._discover import Study, discover_studies
-from ._study import BATCH_FOLDER, StudyJob, failed_record, limits_folder, read_record, run_study, warm_worker, write_record
+from ._study import (BATCH_FOLDER, StudyJob, failed_record, limits_folder, read_record, records_folder, run_study,
+                     staging_folder, study_fingerprint, warm_worker, write_record)
 from ._table import CohortTable, complete
 
 __all__ = ["CohortOptions", "CohortProgress", "CohortResult", "run_cohort"]
@@ -119,13 +120,25 @@ def _check_options(options: CohortOptions) -> tuple[dict, int | None]:
     if options.workers < 1 or options.threads_per_worker < 1:
         raise InputError(f"--workers and --threads-per-worker must be at least 1, got {options.workers} "
                          f"and {options.threads_per_worker}")
-    if options.time_limit_s is not None and not options.time_limit_s > 0:
-        raise InputError(f"--time-limit must be a positive number of seconds, got {options.time_limit_s}")
+    import math
+
+    from dask.utils import parse_bytes
+
+    if options.time_limit_s is not None and not (math.isfinite(options.time_limit_s) and options.time_limit_s > 0):
+        raise InputError(f"--time-limit must be a positive, finite number of seconds, got {options.time_limit_s}")
     memory = options.memory_limit
     if isinstance(memory, str):
-        memory = parse_size(memory)
+        try:
+            memory = parse_size(memory)
+        except InputError:
+            raise InputError(f"--memory-limit {options.memory_limit!r} is not a size; give e.g. 4G or 512M") from None
     if memory is not None and memory <= 0:
-        raise InputError(f"--study-memory-limit must be positive, got {options.memory_limit}")
+        raise InputError(f"--memory-limit must be positive, got {options.memory_limit}")
+    if options.worker_memory not in ("auto", None):
+        try:
+            parse_bytes(options.worker_memory)
+        except (ValueError, TypeError):
+            raise InputError(f"--worker-memory {options.worker_memory!r} is not a size; give e.g. 4GB, or auto") from None
     return kw, memory
 
 
@@ -149,16 +162,48 @@ def _check_out(out: Path, inputs, resume: bool) -> None:
             raise OutputFolderError("the output folder lies inside the cohort's input folder; give another folder with -o")
     if out.exists() and not out.is_dir():
         raise OutputFolderError(f"the output {str(out)!r} exists and is not a folder; give a folder with -o")
-    if (out / BATCH_FOLDER).exists() and not resume:
+    if records_folder(out).exists() and not resume:
         raise OutputFolderError(f"{str(out)!r} holds a cohort run already; pass --resume to go on with it, "
                                 "or give another folder with -o")
 
 
-def _open_out(out: Path) -> None:
+@contextlib.contextmanager
+def _claimed(out: Path):
+    """Hold ``OUT/.batch/lock`` for the run (a second driver on the same folder is refused) and
+    clear what a killed run left in ``OUT/.batch/staging``."""
+    import fcntl
+    import shutil
+
     try:
         (out / BATCH_FOLDER).mkdir(parents=True, exist_ok=True)
+        lock = open(out / BATCH_FOLDER / "lock", "a")
     except OSError as exc:
         raise OutputFolderError(f"cannot write the output folder {str(out)!r} ({exc.strerror or exc})") from None
+    with lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise OutputFolderError(f"another `aortaiga batch` is running on {str(out)!r}; wait for it, or give "
+                                    "another folder with -o") from None
+        shutil.rmtree(staging_folder(out), ignore_errors=True)
+        yield
+
+
+def cohort_salt(out: Path) -> str:
+    """The output folder's secret (``OUT/.batch/salt``, made on first use): it salts the ids of
+    studies that have neither a UID nor a file to hash, so that they cannot be traced back to
+    a folder's name by trying names."""
+    import secrets
+
+    from .._atomic import atomic_write_text
+
+    path = Path(out) / BATCH_FOLDER / "salt"
+    try:
+        return path.read_text().strip()
+    except OSError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, secrets.token_hex(16))
+        return path.read_text().strip()
 
 
 def _worker_env() -> dict:
@@ -187,7 +232,7 @@ def _connected(client, options: CohortOptions, memory: int | None):
     if options.scheduler not in ("", "local"):
         try:
             c = Client(options.scheduler, timeout="30s")
-        except (OSError, TimeoutError) as exc:
+        except (OSError, TimeoutError, ValueError) as exc:
             raise InputError(f"cannot connect to the Dask scheduler at {options.scheduler} ({exc})") from None
         with c:
             yield c
@@ -239,7 +284,7 @@ class _Run:
         todo = []
         for s in self.studies:
             record = read_record(self.out, s.id) if self.options.resume else None
-            if complete(record, self.out / s.id, self.job.fingerprint):
+            if complete(record, self.out / s.id, study_fingerprint(self.job, s)):
                 self.records[s.id] = {**record, "resumed": True}
                 self.skipped += 1
             else:
@@ -300,9 +345,11 @@ def _killed_record(study: Study, exc: BaseException) -> dict:
     if isinstance(exc, KilledWorker):
         reason = ("its worker died while reconstructing it, on every try (a crash, or the worker's "
                   "memory limit)")
+    elif exc is None:
+        reason = "the cluster lost or cancelled its task"
     else:
         reason = f"the task failed: {type(exc).__name__}"
-    return failed_record(study, reason, "unknown", error=type(exc).__name__)
+    return failed_record(study, reason, "unknown", error=type(exc).__name__ if exc is not None else "Cancelled")
 
 
 def _slots(client) -> int:
@@ -320,13 +367,17 @@ def _run_all(client, run: _Run, todo: list[Study], study_fn) -> None:
     assigned to a dead worker."""
     from distributed import wait
 
+    import secrets
+
     queue = list(reversed(todo))
     running: dict = {}
+    token = secrets.token_hex(4)  # keys of this run only: another cohort on a shared scheduler has its own
     slots, polled = _slots(client), time.perf_counter()
     while queue or running:
         while queue and len(running) < slots:
             study = queue.pop()
-            future = client.submit(study_fn, study, str(run.out), run.job, key=_KEY_PREFIX + study.id, pure=False)
+            future = client.submit(study_fn, study, str(run.out), run.job, key=f"{_KEY_PREFIX}{study.id}-{token}",
+                                   pure=False)
             running[future] = study
         try:
             done, _ = wait(list(running), timeout=1.0, return_when="FIRST_COMPLETED")
@@ -337,8 +388,8 @@ def _run_all(client, run: _Run, todo: list[Study], study_fn) -> None:
             if future.status == "finished":
                 record = future.result()
             else:
-                record = _killed_record(study, future.exception())
-                record["fingerprint"] = run.job.fingerprint
+                record = _killed_record(study, future.exception() if future.status == "error" else None)
+                record["fingerprint"] = study_fingerprint(run.job, study)
                 write_record(run.out, record)
             future.release()
             run.finish(record)
@@ -376,20 +427,26 @@ def run_cohort(inputs, out, client=None, options: CohortOptions | None = None, *
     """
     options = options or CohortOptions()
     kw, memory = _check_options(options)
-    out = Path(out)
+    out = Path(out).absolute()  # remote workers have other working folders
     _check_out(out, inputs, options.resume)
-    studies = discover_studies(inputs, seeds)
-    _open_out(out)
-    if isinstance(inputs, (str, Path)):  # the tree, or the manifest's folder (its paths are relative to it)
-        roots = (str(Path(inputs).parent if Path(inputs).is_file() else Path(inputs)),)
-    else:
-        roots = tuple(str(Path(p).parent) for p in inputs)
-    job = StudyJob(reconstruct=kw, fingerprint=_fingerprint(kw), input_roots=roots,
-                   time_limit_s=options.time_limit_s, memory_limit_bytes=memory)
-    run = _Run(out, studies, job, options, progress)
+    with _claimed(out):
+        studies = discover_studies(inputs, seeds, salt=cohort_salt(out))
+        if isinstance(inputs, (str, Path)):  # the tree, or the manifest's folder (its paths are relative to it)
+            root = Path(inputs).absolute()
+            roots = (str(root.parent if root.is_file() else root),)
+        else:
+            roots = tuple(sorted({str(Path(p).absolute().parent) for p in inputs}))
+        job = StudyJob(reconstruct=kw, fingerprint=_fingerprint(kw), input_roots=roots,
+                       time_limit_s=options.time_limit_s, memory_limit_bytes=memory)
+        return _run_cohort(_Run(out, studies, job, options, progress), client, memory, on_client, _study_fn)
+
+
+def _run_cohort(run: _Run, client, memory: int | None, on_client, study_fn) -> CohortResult:
+    """The studies of ``run`` on a cluster (made here unless ``client``), and the cohort's files."""
+    out, job, options = run.out, run.job, run.options
     todo = run.resume()
     for s in [s for s in todo if s.problem]:  # found unusable while discovering: no worker needed
-        run.finish(_study_fn(s, str(out), job))
+        run.finish(study_fn(s, str(out), job))
     todo = sorted((s for s in todo if not s.problem), key=lambda s: -s.size)  # largest first
     workers = 0
     try:
@@ -400,7 +457,7 @@ def run_cohort(inputs, out, client=None, options: CohortOptions | None = None, *
                     on_client(c)
                 with contextlib.suppress(Exception):
                     c.run(warm_worker)
-                _run_all(c, run, todo, _study_fn)
+                _run_all(c, run, todo, study_fn)
     finally:
         run.table.close()
         run.write_json(workers)

@@ -1,25 +1,32 @@
-"""One study of a cohort, run on a Dask worker: :func:`run_study` reconstructs it into
-``OUT/<id>/`` (the single-run contract: atomic, nothing partial), under a time and memory
+"""One study of a cohort, run on a Dask worker: :func:`run_study` reconstructs it into a
+staging folder ``OUT/.batch/staging/<id>-*`` and moves the finished folder to ``OUT/<id>/``
+in one rename (a study's folder is either complete or absent), under a time and memory
 watchdog, and writes its record ``OUT/.batch/records/<id>.json``.
 
 Nothing here may let a patient identifier out: error messages and warnings are scrubbed of the
-input's paths before they reach a record, and the task's key names only the study id.
+input's paths and file names (:mod:`aortaiga.batch._privacy`) before they reach a record, no
+exception leaves :func:`run_study` (Dask would log the task's arguments), and the task's key
+names only the study id.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
+import hashlib
 import json
 import os
+import shutil
 import threading
 import time
 import warnings
 from pathlib import Path
 
-from ._discover import Study, _scrub
+from ._discover import Study
 
-__all__ = ["StudyJob", "run_study", "records_folder", "limits_folder", "read_record", "write_record"]
+__all__ = ["StudyJob", "run_study", "records_folder", "limits_folder", "read_record", "write_record",
+           "study_fingerprint"]
 
 #: the cohort's own files under OUT (records of every study, markers of the limits' kills)
 BATCH_FOLDER = ".batch"
@@ -36,9 +43,10 @@ class StudyJob:
     Attributes:
         reconstruct: keyword arguments of :func:`aortaiga.pipeline.reconstruct` (no seed, series,
             progress or truth: those are the study's).
-        fingerprint: a hash of ``reconstruct`` and the aortaiga version; a study's outputs count
-            as complete on ``--resume`` only when made with the same fingerprint.
-        input_roots: folders whose paths are scrubbed from every message (``<input>``).
+        fingerprint: a hash of ``reconstruct`` and the aortaiga version (with the study's own
+            inputs: :func:`study_fingerprint`); a study's outputs count as complete on
+            ``--resume`` only when made with the same one.
+        input_roots: absolute folders whose paths are scrubbed from every message (``<input>``).
         time_limit_s: wall-clock limit of one study (``None``: none).
         memory_limit_bytes: limit of the worker's resident memory while a study runs (``None``:
             none); also the memory the study's up-front estimate may use (``AORTAIGA_MAX_MEMORY``).
@@ -51,12 +59,23 @@ class StudyJob:
     memory_limit_bytes: int | None = None
 
 
+def study_fingerprint(job: StudyJob, study: Study) -> str:
+    """The cohort's options and this study's own inputs (source, series, seed), hashed: a study
+    whose seed or source changed since its outputs were made is run again on ``--resume``."""
+    text = json.dumps([job.fingerprint, str(study.source), study.series, study.seed_lps, study.seed_voxel])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def records_folder(out) -> Path:
     return Path(out) / BATCH_FOLDER / "records"
 
 
 def limits_folder(out) -> Path:
     return Path(out) / BATCH_FOLDER / "limits"
+
+
+def staging_folder(out) -> Path:
+    return Path(out) / BATCH_FOLDER / "staging"
 
 
 def write_record(out, record: dict) -> Path:
@@ -197,71 +216,153 @@ def warm_worker(dask_worker=None) -> bool:
 
 def run_study(study: Study, out: str, job: StudyJob) -> dict:
     """Reconstruct ``study`` into ``OUT/<id>/`` and return its record (also written to
-    ``OUT/.batch/records/<id>.json``). Never raises for a bad study: its record says
-    ``"failed"``, the reason (paths scrubbed) and the stage it reached."""
+    ``OUT/.batch/records/<id>.json``). Never raises: a bad study's record says ``"failed"``,
+    the reason (paths scrubbed) and the stage it reached."""
     t0 = time.perf_counter()
+    out = Path(out)
     marker = limits_folder(out) / f"{study.id}.json"
-    if marker.exists():  # a watchdog ended an earlier attempt at this study
-        record = _killed(study, marker, Path(out) / study.id)
-    elif study.problem:
-        record = failed_record(study, study.problem, "discover", error="InputError")
-    else:
-        record = _reconstruct_study(study, out, job, marker)
-    record.setdefault("time_s", round(time.perf_counter() - t0, 3))
-    record["fingerprint"] = job.fingerprint
-    write_record(out, record)
+    try:
+        if marker.exists():  # a watchdog ended an earlier attempt at this study
+            record = _killed(study, marker, out / study.id)
+        elif study.problem:
+            record = failed_record(study, study.problem, "discover", error="InputError")
+        else:
+            (records_folder(out) / f"{study.id}.json").unlink(missing_ok=True)
+            record = _reconstruct_study(study, out, job, marker)
+        record.setdefault("time_s", round(time.perf_counter() - t0, 3))
+        record["fingerprint"] = study_fingerprint(job, study)
+        write_record(out, record)
+    except Exception as exc:  # the record itself could not be written (a full disk, ...)
+        record = failed_record(study, _scrubber(job, study)(f"could not write its record: {type(exc).__name__}: {exc}"),
+                               "record", error="OSError", time_s=round(time.perf_counter() - t0, 3))
     return record
 
 
 def _killed(study: Study, marker: Path, folder: Path) -> dict:
-    """The record of a study whose watchdog ended its worker; the staging folder that attempt
-    left in ``folder`` goes (and ``folder`` too when nothing else is in it)."""
-    from .._atomic import PHANTOM_PREFIX, STAGING_PREFIX, remove_abandoned
-
+    """The record of a study whose watchdog ended its worker; what that attempt left (its
+    staging folder) goes, and so does an older ``folder`` of the study (it is failed now)."""
     try:
         killed = json.loads(marker.read_text())
     except (OSError, ValueError):
         killed = {}
-    if folder.is_dir():
-        remove_abandoned(folder, (STAGING_PREFIX, PHANTOM_PREFIX))
-        with contextlib.suppress(OSError):
-            folder.rmdir()
+    shutil.rmtree(folder, ignore_errors=True)
     return failed_record(study, killed.get("reason", "exceeded a limit"), killed.get("stage", "unknown"),
                          error="LimitExceeded", time_s=killed.get("time_s"), peak_rss_mb=killed.get("peak_rss_mb"))
 
 
-def _reconstruct_study(study: Study, out: str, job: StudyJob, marker: Path) -> dict:
-    from ..errors import AortaigaError
+@functools.lru_cache(maxsize=16)
+def _root_names(root: str) -> frozenset:
+    """The names of a cohort root's entries (the patients' folders and files), read once per worker."""
+    try:
+        return frozenset(os.listdir(root))
+    except OSError:
+        return frozenset()
+
+
+def _scrubber(job: StudyJob, study: Study):
+    from ._privacy import Scrubber, names_under
+
+    names = set(names_under(study.source))
+    for root in job.input_roots:
+        names |= _root_names(root)
+    names |= {p.name for p in study.source.parents}
+    if not study.source.is_dir():
+        names |= {p.name for p in study.source.parent.iterdir()} if study.source.parent.is_dir() else set()
+    return Scrubber([*job.input_roots, study.source, study.source.parent], names)
+
+
+class _Warnings:
+    """Warnings of the studies running in this worker, each to its own study's record.
+
+    ``warnings.catch_warnings`` swaps process-wide state and is no use with several studies
+    running at once; this hook is installed once per worker and routes a warning to the study
+    of the thread that raised it, or, from another thread (reconstruct's helpers), to the one
+    study running, and otherwise drops it (a warning names files: never to the worker's stderr).
+    """
+
+    _lock = threading.Lock()
+    _running: dict[int, list] = {}
+    _installed = False
+
+    @classmethod
+    @contextlib.contextmanager
+    def collect(cls):
+        caught: list[str] = []
+        with cls._lock:
+            if not cls._installed:
+                warnings.simplefilter("always")
+                warnings.showwarning = cls._show
+                cls._installed = True
+            cls._running[threading.get_ident()] = caught
+        try:
+            yield caught
+        finally:
+            with cls._lock:
+                cls._running.pop(threading.get_ident(), None)
+
+    @classmethod
+    def _show(cls, message, category, filename, lineno, file=None, line=None):
+        with cls._lock:
+            caught = cls._running.get(threading.get_ident())
+            if caught is None and len(cls._running) == 1:
+                caught = next(iter(cls._running.values()))
+        if caught is not None:
+            caught.append(" ".join(str(message).split()))
+
+
+def _reconstruct_study(study: Study, out: Path, job: StudyJob, marker: Path) -> dict:
+    scrub = _scrubber(job, study)
+    watchdog = _Watchdog(marker, job, _killable())
+    with _Warnings.collect() as caught, watchdog:
+        try:
+            record = _reconstruct_into(study, out, job, watchdog)
+        except Exception as exc:
+            record = _failure(study, exc, watchdog.stage, scrub)
+    if watchdog.exceeded and record["status"] == "ok":
+        shutil.rmtree(out / study.id, ignore_errors=True)
+        record = failed_record(study, watchdog.exceeded, "done", error="LimitExceeded")
+    record["peak_rss_mb"] = round(watchdog.peak_rss / 2**20, 1)
+    record["warnings"] = sorted({scrub(w) for w in caught})
+    return record
+
+
+def _reconstruct_into(study: Study, out: Path, job: StudyJob, watchdog: _Watchdog) -> dict:
+    """The reconstruction, in a staging folder renamed to ``OUT/<id>`` once it is complete."""
+    import tempfile
+
     from ..pipeline import reconstruct
     from ._table import summarize
-
-    _set_up_worker()
-    roots = tuple(Path(r) for r in job.input_roots) + (study.source,)
-    watchdog = _Watchdog(marker, job, _killable())
 
     def progress(message: str) -> None:
         if message.endswith(" ..."):
             watchdog.stage = message[:-4]
 
-    with warnings.catch_warnings(record=True) as caught, watchdog:
-        warnings.simplefilter("always")
+    _set_up_worker()
+    staging_folder(out).mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f"{study.id}-", dir=staging_folder(out)))
+    try:
+        result = reconstruct(study.source, stage / "out", seed_lps=study.seed_lps, seed_voxel=study.seed_voxel,
+                             series=study.series, progress=progress, **job.reconstruct)
         try:
-            result = reconstruct(study.source, Path(out) / study.id, seed_lps=study.seed_lps,
-                                 seed_voxel=study.seed_voxel, series=study.series, progress=progress,
-                                 **job.reconstruct)
-            record = {"id": study.id, "status": "ok", "reason": "", "stage": "done",
-                      **summarize(result.report, result.files, Path(out) / study.id)}
-        except AortaigaError as exc:
-            record = failed_record(study, _scrub(str(exc), *roots), watchdog.stage, error=type(exc).__name__)
-        except MemoryError:
-            record = failed_record(study, "ran out of memory", watchdog.stage, error="MemoryError")
-        except OSError as exc:
-            record = failed_record(study, _scrub(f"{exc.strerror or exc}", *roots), watchdog.stage, error="OSError")
-        except Exception as exc:  # a bug: reported as such, the cohort goes on
-            record = failed_record(study, _scrub(f"internal error: {type(exc).__name__}: {exc}", *roots),
-                                   watchdog.stage, error="InternalError")
-    if watchdog.exceeded and record["status"] == "ok":
-        record = failed_record(study, watchdog.exceeded, "done", error="LimitExceeded")
-    record["peak_rss_mb"] = round(watchdog.peak_rss / 2**20, 1)
-    record["warnings"] = sorted({_scrub(" ".join(str(w.message).split()), *roots) for w in caught})
-    return record
+            summary = summarize(result.report, result.files, stage / "out")
+        except Exception as exc:  # the study is done; only its table figures are missing
+            summary = {"files": {}, "summary_error": type(exc).__name__}
+        final = out / study.id
+        shutil.rmtree(final, ignore_errors=True)  # an older, incomplete or outdated attempt
+        os.rename(stage / "out", final)
+        return {"id": study.id, "status": "ok", "reason": "", "stage": "done", **summary}
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _failure(study: Study, exc: Exception, stage: str, scrub) -> dict:
+    from ..errors import AortaigaError
+
+    if isinstance(exc, AortaigaError):
+        return failed_record(study, scrub(str(exc)), stage, error=type(exc).__name__)
+    if isinstance(exc, MemoryError):
+        return failed_record(study, "ran out of memory", stage, error="MemoryError")
+    if isinstance(exc, OSError):
+        return failed_record(study, scrub(f"{exc.strerror or exc}"), stage, error="OSError")
+    # a bug: reported as such, the cohort goes on
+    return failed_record(study, scrub(f"internal error: {type(exc).__name__}: {exc}"), stage, error="InternalError")

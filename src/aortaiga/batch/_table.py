@@ -132,7 +132,7 @@ class CohortTable:
         for record in records:
             writer.writerow(_cell(record.get(c)) for c in COLUMNS)
         atomic_write_text(self.csv_path, text.getvalue())
-        self._file = open(self.csv_path, "a", newline="")
+        self._file = open(self.csv_path, "a", newline="", encoding="utf-8")
         self._writer = csv.writer(self._file, lineterminator="\n")
 
     def add(self, record: dict) -> None:
