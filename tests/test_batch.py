@@ -283,6 +283,12 @@ def test_a_dead_worker_or_a_time_limit_fails_the_study_and_the_cohort_goes_on(tm
     by_kind = {r["id"][0]: r for r in result.records}
     assert by_kind["v"]["status"] == "failed" and "worker died" in by_kind["v"]["reason"]
     assert by_kind["s"]["status"] == "ok"  # on the worker that replaced the dead one
+    try:
+        frame = result.dataframe()
+    except ImportError as exc:  # pandas is optional
+        assert "pip install pandas" in str(exc)
+    else:
+        assert len(frame) == 2 and "descending_mid_d_mm" in frame.columns
 
     result = run_cohort(tmp_path / "in", tmp_path / "out2", options=CohortOptions(
         workers=1, time_limit_s=1.0, reconstruct={"figures": False}))
