@@ -33,3 +33,19 @@ def test_no_vessel_gives_seed_error():
     vol = Volume(rng.normal(100, 5, size=(20, 64, 64)).astype(np.float32), np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(SeedError, match="--seed"):
         find_descending_aorta_seed(vol)
+
+
+def test_automatic_seed_keeps_a_diameter_from_the_field_edge():
+    """A descending aorta that reaches the stack's lowest slices: the seed is not put on them
+    (from one slice above the edge both tracking passes ended at the field's edge at once, and
+    the MR phantom of seed 4 gave no reconstruction at all)."""
+    from aortaiga.imaging.track import track_aorta
+
+    vol, truth = make_phantom(modality="MR", orientation="axial", seed=4)
+    axial = to_axial(vol)
+    seed = find_descending_aorta_seed(axial)
+    assert truth.signed_distance(seed[None])[0] < -5.0  # well inside the aorta
+    height = seed[2] - axial.index_to_lps(np.zeros(3))[2]
+    assert height >= 15.0  # one diameter of the phantom's descending aorta (~20 mm), give or take a probe slice
+    track = track_aorta(axial, seed)
+    assert {st.end: st.natural for st in track.stops} == {"proximal": True, "distal": True}

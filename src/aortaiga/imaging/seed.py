@@ -98,9 +98,10 @@ def _regions(img, level, spacing_rc, d_range_mm) -> list:
 
 
 def _chain(cand, i0, order, per_slice, sp) -> list:
-    """The candidates linked to ``cand`` on the probe slices above it (``order[i0 + 1:]``),
-    following the tube; a missing slice is bridged, two end the chain."""
-    chain = [cand]
+    """``(slice, candidate)`` of ``cand`` and of the candidates linked to it on the probe slices
+    above it (``order[i0 + 1:]``), following the tube; a missing slice is bridged, two end the
+    chain."""
+    chain = [(order[i0], cand)]
     last_k, (r0, c0, d0, _) = order[i0], cand
     i, misses = i0 + 1, 0
     while i < len(order) and misses < 2:
@@ -111,7 +112,7 @@ def _chain(cand, i0, order, per_slice, sp) -> list:
                 and 0.6 < c[2] / d0 < 1.6]
         if near:
             nxt = min(near, key=lambda c: np.hypot((c[0] - r0) * sp[1], (c[1] - c0) * sp[2]))
-            chain.append(nxt)
+            chain.append((k, nxt))
             last_k, (r0, c0, d0, _) = k, nxt
             misses = 0
         else:
@@ -174,13 +175,17 @@ def _seed_on_low_slices(volume: Volume, arr: np.ndarray, lower_fraction: float, 
         for cand in per_slice[k0]:
             chain = _chain(cand, i0, order, per_slice, sp)
             support = len(chain) - 1
-            score = float(np.sum([c[3] for c in chain]))
+            score = float(np.sum([c[3] for _, c in chain]))
             # Left of the midline (+x = larger column index in an LPS axial stack) is favoured.
             lateral = (cand[1] - arr.shape[2] / 2.0) * sp[2]
             total = (support + 1) * score * (1.5 if lateral > 0 else 1.0)
             if support >= max(1, len(per_slice) // 3) and (best is None or total > best[0]):
-                best = (total, k0, cand[0], cand[1])
+                best = (total, chain)
     if best is None:
         return None
-    _, k, r, c = best
+    # The lowest point of the chain at least one diameter above the stack's lower edge: the
+    # tracker's first planes need the tube on both sides of the seed (from one slice above
+    # the edge both passes can end at the field's edge at once).
+    chain = best[1]
+    k, (r, c, _, _) = next(((k, cand) for k, cand in chain if k * sp[0] >= cand[2]), chain[-1])
     return volume.index_to_lps([float(k), r, c])
