@@ -35,17 +35,23 @@ def test_no_vessel_gives_seed_error():
         find_descending_aorta_seed(vol)
 
 
-def test_automatic_seed_keeps_a_diameter_from_the_field_edge():
-    """A descending aorta that reaches the stack's lowest slices: the seed is not put on them
-    (from one slice above the edge both tracking passes ended at the field's edge at once, and
-    the MR phantom of seed 4 gave no reconstruction at all)."""
-    from aortaiga.imaging.track import track_aorta
+def test_an_automatic_seed_on_the_field_edge_is_moved_up_when_it_gives_no_path(tmp_path):
+    """The MR phantom of seed 4: the tube's lowest point lies on the stack's second slice, where
+    both tracking passes end at the field's edge at once; the pipeline then seeds one diameter
+    higher (and where the lowest point works, nothing changes)."""
+    from aortaiga.pipeline import reconstruct
 
     vol, truth = make_phantom(modality="MR", orientation="axial", seed=4)
     axial = to_axial(vol)
-    seed = find_descending_aorta_seed(axial)
-    assert truth.signed_distance(seed[None])[0] < -5.0  # well inside the aorta
-    height = seed[2] - axial.index_to_lps(np.zeros(3))[2]
-    assert height >= 15.0  # one diameter of the phantom's descending aorta (~20 mm), give or take a probe slice
-    track = track_aorta(axial, seed)
-    assert {st.end: st.natural for st in track.stops} == {"proximal": True, "distal": True}
+    low, high = find_descending_aorta_seed(axial), find_descending_aorta_seed(axial, above_edge=True)
+    edge = axial.index_to_lps(np.zeros(3))[2]
+    assert low[2] - edge < 5.0 and high[2] - edge >= 15.0  # one diameter (~20 mm), give or take a probe step
+    for point in (low, high):
+        assert truth.signed_distance(point[None])[0] < -5.0  # both well inside the aorta
+    from aortaiga.imaging.dicom_write import write_dicom_series
+
+    write_dicom_series(vol, tmp_path / "dicom", modality="MR", seed=4)
+    res = reconstruct(tmp_path / "dicom", tmp_path / "out", figures=False)
+    assert res.report["parameters"]["seed_source"].startswith("automatic (one diameter above")
+    assert np.allclose(res.report["parameters"]["seed_lps"], high)
+    assert res.report["sizes"]["centerline_length_mm"] > 200

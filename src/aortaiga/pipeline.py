@@ -258,6 +258,20 @@ def _seed_from_args(volume, axial, seed_lps, seed_voxel):
     return find_descending_aorta_seed(axial), "automatic"
 
 
+def _higher_automatic_seed(axial, seed, seed_how: str):
+    """Where an automatic seed gave no path, the same tube one diameter above the field's lower
+    edge (:func:`aortaiga.imaging.seed.find_descending_aorta_seed`, ``above_edge``), or ``None``
+    (a given seed, or no other point)."""
+    import numpy as np
+
+    from .imaging.seed import find_descending_aorta_seed
+
+    if seed_how != "automatic":
+        return None
+    higher = find_descending_aorta_seed(axial, above_edge=True)
+    return None if np.allclose(higher, seed) else higher
+
+
 def _check_orientation(volume, source, trust: bool, say):
     """The header's orientation against the image, right after loading (before the seed and
     the tracking, which take the header's z as superior): ``(finding, the report's warning text
@@ -700,8 +714,17 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
 
     # Track on the series as given: the tracker reformats to axial itself and returns the mask
     # on the series' own grid, which is what segmentation.nii.gz must overlay.
-    track = track_aorta(volume, seed_lps=seed, first_slice=first_slice, last_slice=last_slice,
-                        progress=on_plane, axial=axial)
+    try:
+        track = track_aorta(volume, seed_lps=seed, first_slice=first_slice, last_slice=last_slice,
+                            progress=on_plane, axial=axial)
+    except TrackingError:
+        seed = _higher_automatic_seed(axial, seed, seed_how)
+        if seed is None:
+            raise
+        seed_how = "automatic (one diameter above the field's lower edge)"
+        say(f"no path from the seed; seed {np.round(seed, 1).tolist()} LPS mm ({seed_how})")
+        track = track_aorta(volume, seed_lps=seed, first_slice=first_slice, last_slice=last_slice,
+                            progress=on_plane, axial=axial)
     mask_ax = track.mask_axial
     done("tracking")
     say(f"tracked {len(track.records)} planes, arch slice {track.arch_slice}")

@@ -126,6 +126,8 @@ def find_descending_aorta_seed(
     lower_fraction: float = 0.45,
     n_probe_slices: int = 9,
     diameter_range_mm: tuple[float, float] = (12.0, 40.0),
+    *,
+    above_edge: bool = False,
 ) -> np.ndarray:
     """Return an LPS point (mm) inside the descending aorta on a low axial slice.
 
@@ -135,6 +137,10 @@ def find_descending_aorta_seed(
             and 0.75 of it where the lower part shows no persistent region).
         n_probe_slices: how many slices of that range to examine.
         diameter_range_mm: plausible diameters of the descending aorta.
+        above_edge: return the lowest point of the found tube at least one of its diameters above
+            the stack's lower edge, instead of its lowest point (which may lie on the stack's
+            second slice, where tracking can end at the field's edge both ways at once; the
+            pipeline asks for this point when the lowest one gave no path).
 
     Raises:
         SeedError: when no slice shows a persistent bright round region (give ``--seed``).
@@ -148,7 +154,7 @@ def find_descending_aorta_seed(
     # aorta in them: look higher, up to three quarters of the stack (still below the arch in a
     # thoracic field), only when the lower part finds nothing.
     for fraction in sorted({lower_fraction, max(lower_fraction, 0.6), max(lower_fraction, 0.75)}):
-        found = _seed_on_low_slices(volume, arr, fraction, n_probe_slices, diameter_range_mm)
+        found = _seed_on_low_slices(volume, arr, fraction, n_probe_slices, diameter_range_mm, above_edge)
         if found is not None:
             return found
     raise SeedError(
@@ -158,7 +164,7 @@ def find_descending_aorta_seed(
 
 
 def _seed_on_low_slices(volume: Volume, arr: np.ndarray, lower_fraction: float, n_probe_slices: int,
-                        diameter_range_mm) -> np.ndarray | None:
+                        diameter_range_mm, above_edge: bool) -> np.ndarray | None:
     """The best linked chain of candidates on probe slices of the lower ``lower_fraction`` of
     the stack: its lowest point (LPS mm), or None."""
     n = arr.shape[0]
@@ -183,9 +189,9 @@ def _seed_on_low_slices(volume: Volume, arr: np.ndarray, lower_fraction: float, 
                 best = (total, chain)
     if best is None:
         return None
-    # The lowest point of the chain at least one diameter above the stack's lower edge: the
-    # tracker's first planes need the tube on both sides of the seed (from one slice above
-    # the edge both passes can end at the field's edge at once).
     chain = best[1]
-    k, (r, c, _, _) = next(((k, cand) for k, cand in chain if k * sp[0] >= cand[2]), chain[-1])
+    if above_edge:  # the lowest point of the chain at least one diameter above the lower edge
+        k, (r, c, _, _) = next(((k, cand) for k, cand in chain if k * sp[0] >= cand[2]), chain[-1])
+    else:
+        k, (r, c, _, _) = chain[0]
     return volume.index_to_lps([float(k), r, c])
