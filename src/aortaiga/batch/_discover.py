@@ -16,11 +16,10 @@ import warnings
 from pathlib import Path
 
 from ..errors import AortaigaError, InputError
+from ..imaging.formats import VOLUME_SUFFIXES
 
 __all__ = ["Study", "discover_studies", "series_study_id", "file_study_id"]
 
-#: file name endings read as volume files (as :data:`aortaiga.imaging.formats.VOLUME_SUFFIXES`)
-_VOLUME_SUFFIXES = (".nii.gz", ".nii", ".mha", ".mhd", ".nrrd", ".nhdr")
 #: what a user-given study id may look like: it names a folder under OUT
 _ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 #: bytes hashed at each end of a volume file for its id (a full hash would read it twice)
@@ -111,7 +110,7 @@ def _place_id(kind: str, root: Path, path: Path, salt: str) -> str:
 
 
 def _is_volume_file(path: Path) -> bool:
-    return path.is_file() and path.name.lower().endswith(_VOLUME_SUFFIXES)
+    return path.is_file() and path.name.lower().endswith(VOLUME_SUFFIXES)
 
 
 def _volume_study(path: Path) -> Study:
