@@ -331,10 +331,11 @@ def test_non_dicom_files_are_ignored_with_a_warning_and_folders_searched_recursi
     write_dicom_series(vol, tmp_path / "a" / "b")
     (tmp_path / "README.txt").write_text("hello")
     (tmp_path / "a" / "DICOMDIR.bak").write_bytes(b"\0" * 10)
+    (tmp_path / "a" / ".DS_Store").write_bytes(b"\0" * 10)  # a hidden system file: skipped silently
     with pytest.warns(UserWarning, match="ignored 2 file"):
         back = load_series(tmp_path)
     np.testing.assert_array_equal(back.array, vol.array)
-    assert back.meta["n_ignored_files"] == 2
+    assert back.meta["n_ignored_files"] == 3  # the hidden one too
 
 
 def test_mixed_series_pick_largest_or_requested(tmp_path):

@@ -425,10 +425,13 @@ def _scan(path, *, warn: bool = True, keep_descriptions: bool = False) -> tuple[
         else:
             group.frames.extend(frames)
             group.files.append(file)
-    if warn and skipped:
-        shown = ", ".join(p.name for p, _ in skipped[:5]) + (" ..." if len(skipped) > 5 else "")
+    # Hidden files that are not DICOM (.DS_Store, AppleDouble ._* files, a run's own lock
+    # files) are system files: skipped without a word.
+    named = [(p, why) for p, why in skipped if not p.name.startswith(".")]
+    if warn and named:
+        shown = ", ".join(p.name for p, _ in named[:5]) + (" ..." if len(named) > 5 else "")
         warnings.warn(
-            f"ignored {len(skipped)} file(s) under {path} that are not DICOM images: {shown}",
+            f"ignored {len(named)} file(s) under {path} that are not DICOM images: {shown}",
             UserWarning,
             stacklevel=3,
         )
