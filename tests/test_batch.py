@@ -124,6 +124,7 @@ def _every_study_has_a_record_and_a_row(cohort):
     assert cohort["returncode"] == 0, cohort["logs"][-3000:]
     doc = json.loads((out / "cohort.json").read_text())
     assert doc["format"] == "aortaiga.cohort" and doc["counts"] == {"ok": 8, "failed": 2, "total": 10}
+    assert doc["timing"]["workers"] == 2 and doc["timing"]["sum_study_s"] > 0
     with open(out / "cohort.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert sorted(r["id"] for r in rows) == sorted(r["id"] for r in doc["studies"])  # once each
@@ -256,7 +257,7 @@ def test_manifest_ids_series_and_seeds(tmp_path):
             discover_studies(tmp_path / "bad.csv")
 
 
-def _exit_on_seed_8(study, out, job):
+def _exit_on_the_volume_file(study, out, job):
     """A study function whose worker dies on one study (a crash no handler sees)."""
     if study.id.startswith("v-"):
         os._exit(1)
@@ -277,7 +278,7 @@ def test_a_dead_worker_or_a_time_limit_fails_the_study_and_the_cohort_goes_on(tm
     try:
         with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
             result = run_cohort(tmp_path / "in", tmp_path / "out", options=CohortOptions(
-                workers=1, reconstruct={"figures": False}), _study_fn=_exit_on_seed_8)
+                workers=1, reconstruct={"figures": False}), _study_fn=_exit_on_the_volume_file)
     finally:
         cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
     by_kind = {r["id"][0]: r for r in result.records}

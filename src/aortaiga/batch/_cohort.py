@@ -278,6 +278,7 @@ class _Run:
         self.table = CohortTable(out)
         self._json_at = 0.0
         self._running = 0
+        self.workers = 0  # of the cluster, once connected
 
     def resume(self) -> list[Study]:
         """Keep the complete studies (``resume``); the rest are run (their old limit markers go)."""
@@ -318,22 +319,22 @@ class _Run:
     def ordered(self) -> list[dict]:
         return [self.records[s.id] for s in self.studies if s.id in self.records]
 
-    def timing(self, workers: int) -> dict:
+    def timing(self) -> dict:
         wall = time.perf_counter() - self.t0
         ran = [r for r in self.records.values() if not r.get("resumed")]
         total = sum(r.get("time_s") or 0.0 for r in ran)
         return {"wall_s": round(wall, 3), "sum_study_s": round(total, 3),
-                "ratio": round(wall / total, 4) if total > 0 else None, "workers": workers,
+                "ratio": round(wall / total, 4) if total > 0 else None, "workers": self.workers,
                 "studies_run": len(ran), "studies_resumed": self.skipped}
 
-    def write_json(self, workers: int = 0) -> None:
+    def write_json(self) -> None:
         records = self.ordered()
         counts = {"ok": sum(r["status"] == "ok" for r in records),
                   "failed": sum(r["status"] != "ok" for r in records), "total": len(self.studies)}
         self.table.write_json({"format": "aortaiga.cohort", "version": 1, "fingerprint": self.job.fingerprint,
                                "reconstruct_options": self.job.reconstruct, "counts": counts,
                                "limits": {"time_s": self.job.time_limit_s, "memory_bytes": self.job.memory_limit_bytes},
-                               "timing": self.timing(workers), "studies": records})
+                               "timing": self.timing(), "studies": records})
         self._json_at = time.perf_counter()
 
 
@@ -415,6 +416,8 @@ def run_cohort(inputs, out, client=None, options: CohortOptions | None = None, *
         progress: called with a :class:`CohortProgress` as studies finish and every second.
         on_client: called once with the client before the studies are submitted (the CLI prints
             the dashboard's address).
+        _study_fn: what a worker runs per study (:func:`aortaiga.batch._study.run_study`); the
+            tests put a function there that kills its worker.
 
     Returns:
         :class:`CohortResult`. A study that fails (bad input, a limit, a dead worker) is a
@@ -448,11 +451,10 @@ def _run_cohort(run: _Run, client, memory: int | None, on_client, study_fn) -> C
     for s in [s for s in todo if s.problem]:  # found unusable while discovering: no worker needed
         run.finish(study_fn(s, str(out), job))
     todo = sorted((s for s in todo if not s.problem), key=lambda s: -s.size)  # largest first
-    workers = 0
     try:
         if todo:
             with _connected(client, options, memory) as c:
-                workers = len(c.scheduler_info().get("workers", {}))
+                run.workers = len(c.scheduler_info().get("workers", {}))
                 if on_client is not None:
                     on_client(c)
                 with contextlib.suppress(Exception):
@@ -460,8 +462,8 @@ def _run_cohort(run: _Run, client, memory: int | None, on_client, study_fn) -> C
                 _run_all(c, run, todo, study_fn)
     finally:
         run.table.close()
-        run.write_json(workers)
+        run.write_json()
         from ._page import write_page
 
-        write_page(out, run.ordered(), run.timing(workers))
-    return CohortResult(records=run.ordered(), out=out, timing=run.timing(workers))
+        write_page(out, run.ordered(), run.timing())
+    return CohortResult(records=run.ordered(), out=out, timing=run.timing())

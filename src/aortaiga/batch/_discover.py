@@ -169,14 +169,10 @@ def _tree(root: Path, salt: str) -> list[Study]:
 
 
 def _looks_dicom(path: Path) -> bool:
-    """A ``.dcm`` name or the DICOM preamble (PS3.10 7.1: 128 bytes, then ``DICM``)."""
-    if path.name.lower().endswith(".dcm"):
-        return True
-    try:
-        with open(path, "rb") as f:
-            return f.read(132)[128:] == b"DICM"
-    except OSError:
-        return False
+    """A ``.dcm`` name or the DICOM preamble (the reader's own test)."""
+    from ..imaging.dicom import _has_preamble
+
+    return path.name.lower().endswith(".dcm") or _has_preamble(path)
 
 
 def _number(row: dict, name: str, line: int, kind=float):
