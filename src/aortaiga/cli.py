@@ -160,6 +160,9 @@ def _add_reconstruct_options(p) -> None:
                         "(e.g. coronal slices labelled axial; refused by default), in the header's frame as "
                         "it is, with a warning")
     p.add_argument("--no-figures", action="store_true", help="write no report figures and no report.html")
+    p.add_argument("--refine-to-image", action="store_true",
+                   help="after the loft, fit the surface's control points to the image's lumen edge "
+                        "(sub-voxel; aortaiga.fitting.refine_to_image; its solve goes to report.json)")
 
 
 def _reconstruct_options(args) -> dict:
@@ -179,6 +182,7 @@ def _reconstruct_options(args) -> dict:
         partial=args.partial,
         trust_orientation=args.trust_orientation,
         figures=not args.no_figures,
+        refine_image=args.refine_to_image,
     )
 
 

@@ -201,6 +201,10 @@ class ReconstructionResult:
                 f"  surface regular: {surf.get('regular')} (min |Su x Sv| / median {surf.get('min_jacobian_relative', 0):.3f}, "
                 f"normals {surf.get('normals_orientation')})"
             )
+        ref = self.report.get("refine_to_image")
+        if ref and ref.get("applied"):
+            lines.append(f"  refined to the image: edge offset {ref['edge_offset_before_mm']:.3f} -> "
+                         f"{ref['edge_offset_after_mm']:.3f} mm (median), {ref['seconds']:.1f} s")
         if self.report.get("input", {}).get("orientation_warning"):
             lines.append("  warning: the image contradicts the header's orientation; the results are in the "
                          "header's frame (report.json input.orientation_warning)")
@@ -470,6 +474,7 @@ def reconstruct(
     resample_uneven: bool = False,
     partial: bool = False,
     trust_orientation: bool = False,
+    refine_image: bool = False,
 ) -> ReconstructionResult:
     """DICOM series (or NIfTI/MetaImage/NRRD volume) -> NURBS lumen surface and solver files.
 
@@ -540,7 +545,8 @@ def reconstruct(
             last_slice=last_slice, n_sections=n_sections, points_per_section=points_per_section,
             degree=degree, series=series, convex_hull=convex_hull, start_angle_deg=start_angle_deg,
             figures=figures, progress=progress, truth=truth, keep_descriptions=keep_descriptions,
-            resample_uneven=resample_uneven, partial=partial, trust_orientation=trust_orientation)
+            resample_uneven=resample_uneven, partial=partial, trust_orientation=trust_orientation,
+            refine_image=refine_image)
     finally:
         outputs.discard()  # a no-op after a successful run: everything was published
 
@@ -641,7 +647,8 @@ def _dicom_output_problem(out, source, max_files: int = 256) -> str:
 
 def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_slice, n_sections,
                  points_per_section, degree, series, convex_hull, start_angle_deg, figures, progress,
-                 truth, keep_descriptions, resample_uneven, partial, trust_orientation=False) -> ReconstructionResult:
+                 truth, keep_descriptions, resample_uneven, partial, trust_orientation=False,
+                 refine_image=False) -> ReconstructionResult:
     """The body of :func:`reconstruct` once its options and output folder are checked: the
     stages, writing into the opened staging folder ``outputs``."""
     import json
@@ -805,8 +812,16 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
     fits = interpolate_closed(np.asarray(sections.points), degree=degree, parametrization="uniform",
                               bucket=True)
     surface = loft(fits, degree_v=degree, align="none", bucket=True)
-    extraction = bezier_extraction(surface)
     done("loft")
+    lofted, refinement = surface, None
+    if refine_image:
+        stage("refine_to_image")
+        surface, refinement = _refine_to_image(surface, volume)
+        done("refine_to_image")
+        if refinement["applied"]:
+            say(f"refined to the image: edge offset {refinement['edge_offset_before_mm']:.3f} -> "
+                f"{refinement['edge_offset_after_mm']:.3f} mm, {sum(refinement['steps'])} steps")
+    extraction = bezier_extraction(surface)
 
     stage("marching_cubes")  # the wait for the background triangulation
     (vertices, faces), timings["marching_cubes_concurrent"] = mesh_job.result()
@@ -874,12 +889,15 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
         },
         "partial": bool(early),
         "quality": quality,
+        "refine_to_image": refinement,
         "software": _software_versions() | {"aortaiga": __version__},
         "warnings": [str(w) for w in sections.warnings],
     }
     if truth is not None:
         stage("truth_metrics")
         report["truth"] = _truth_metrics(truth, samples, curves, valid, centerline, sections)
+        if refinement is not None and refinement["applied"]:
+            report["truth"]["lofted"] = _lofted_truth(truth, lofted)
         done("truth_metrics")
 
     out_dir = outputs.out_dir
@@ -1194,6 +1212,40 @@ def _truth_metrics(truth, samples, curves, valid, centerline, sections) -> dict:
     out["sections_vs_truth"] = _confusion_summary(counts, np.asarray(sections.segments)[sel]) if counts else {}
     if hasattr(truth, "wall_samples"):
         out["wall_within_1_5mm"] = _wall_coverage(truth, samples, 1.5)
+    return out
+
+
+def _refine_to_image(surface, volume):
+    """The lofted ``surface`` fitted to the lumen edge of ``volume`` (the series as acquired:
+    its own voxels, whose box the edge model assumes): ``(surface, report dict)``."""
+    import warnings
+
+    from .errors import FittingError, InputError
+    from .fitting.image import refine_to_image
+    from .imaging.image_field import lumen_image
+
+    try:
+        image = lumen_image(volume, _sample_surface(surface, n_u=48, per_element_v=2).points)
+        result = refine_to_image(surface, image)
+    except (FittingError, InputError) as exc:  # the lofted surface stands; the report says why
+        warnings.warn(f"refine-to-image left out: {exc}", UserWarning, stacklevel=3)
+        return surface, {"applied": False, "reason": str(exc)}
+    return result.surface, {"applied": True, **result.report.as_dict()}
+
+
+def _lofted_truth(truth, lofted) -> dict:
+    """The lofted surface's distances to the truth (before :func:`_refine_to_image`), overall
+    and per segment, on the same sample grid as the refined surface's."""
+    import numpy as np
+
+    d, s, code = truth.closest(_sample_surface(lofted).points)
+    on = truth.in_path(s)
+    dd = np.abs(d[on])
+    out = {"surface_median_mm": float(np.median(dd)) if dd.size else None,
+           "surface_p95_mm": float(np.percentile(dd, 95)) if dd.size else None, "surface_by_segment_mm": {}}
+    for name, m in _segment_masks(truth, s, code).items():
+        if np.any(on & m):
+            out["surface_by_segment_mm"][name] = _distance_stats(d[on & m])
     return out
 
 

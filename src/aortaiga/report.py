@@ -242,11 +242,47 @@ def write_html_report(path: str | Path, report: Mapping, figures: Mapping[str, P
     parts += [
         "<h2>Quality</h2><table>", table, "</table>",
     ]
+    if report.get("refine_to_image"):
+        parts.append(_refinement_section(report["refine_to_image"], report.get("truth")))
     for title, fig in figures.items():
         parts.append(f"<h2>{html.escape(title)}</h2>{_img_tag(fig)}")
     parts.append("<h2>report.json</h2><pre>" + html.escape(json.dumps(report, indent=1)[:20000]) + "</pre>")
     parts.append("</body></html>")
     return atomic_write_text(path, "\n".join(parts))
+
+
+def _refinement_section(refinement: Mapping, truth: Mapping | None) -> str:
+    """The fit to the image: its solve, and (with a phantom's truth) the surface's distance to
+    the truth before and after, per segment, as an inline SVG bar chart."""
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(_fmt(v))}</td></tr>"
+                   for k, v in refinement.items())
+    out = f"<h2>Refinement to the image</h2><table>{rows}</table>"
+    if not truth or "lofted" not in truth:
+        return out
+    before = truth["lofted"]["surface_by_segment_mm"]
+    after = truth.get("surface_by_segment_mm", {})
+    names = [n for n in before if n in after]
+    return out + _before_after_svg(names, [before[n] for n in names], [after[n] for n in names])
+
+
+def _before_after_svg(names, before, after, width: int = 640, height: int = 220) -> str:
+    """Bars of the median and p95 distance to the truth (mm) per segment, lofted vs refined."""
+    vals = [v for b, a in zip(before, after) for v in (b["median"], b["p95"], a["median"], a["p95"]) if v is not None]
+    top = max(vals + [1e-6]) * 1.1
+    group = (width - 60) / max(len(names), 1)
+    bar = group / 5.0
+    items = []
+    colours = ("#9ecae1", "#3182bd", "#fdae6b", "#e6550d")
+    for g, (name, b, a) in enumerate(zip(names, before, after)):
+        x0 = 50 + g * group
+        for k, v in enumerate((b["median"], a["median"], b["p95"], a["p95"])):
+            h = 0.0 if v is None else (height - 40) * v / top
+            items.append(f'<rect x="{x0 + k * bar:.1f}" y="{height - 20 - h:.1f}" width="{bar * 0.9:.1f}" '
+                         f'height="{h:.1f}" fill="{colours[(k % 2) * 2 + k // 2]}"><title>{_fmt(v)} mm</title></rect>')
+        items.append(f'<text x="{x0 + 2 * bar:.1f}" y="{height - 5}" text-anchor="middle" font-size="12">{html.escape(name)}</text>')
+    items.append(f'<text x="5" y="15" font-size="12">distance to the truth, mm (max {top / 1.1:.3g}): '
+                 'median lofted / refined, p95 lofted / refined</text>')
+    return f'<svg width="{width}" height="{height}" xmlns="http://www.w3.org/2000/svg">{"".join(items)}</svg>'
 
 
 def _fmt(v) -> str:

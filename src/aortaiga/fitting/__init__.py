@@ -9,6 +9,7 @@ optimistix implicit adjoint). Bad input raises :class:`aortaiga.errors.FittingEr
 
 from ._common import CurveFit, closed_parameters, open_parameters, project_points
 from .closed import approximate_closed, closed_breakpoints, closed_lsq_system, interpolate_closed
+from .image import RefineOptions, RefineProblem, RefineReport, RefineResult, refine_problem, refine_to_image
 from .loft import loft
 from .odf import fit_orthogonal_closed
 from .open import approximate_open, approximation_knots, averaging_knots, interpolate_open
@@ -21,6 +22,12 @@ __all__ = [
     "interpolate_open",
     "approximate_open",
     "loft",
+    "refine_to_image",
+    "refine_problem",
+    "RefineOptions",
+    "RefineProblem",
+    "RefineReport",
+    "RefineResult",
     "closed_parameters",
     "open_parameters",
     "closed_breakpoints",

@@ -22,3 +22,4 @@ from .segment import (
 from .track import SectionRecord, TrackingResult, track_aorta, track_aorta_reference
 from .branches import SUPRA_AORTIC_NAMES, BranchOstium, find_branch_ostia
 from .surface import estimate_lumen_level, lumen_surface, mesh_signed_volume, write_mesh
+from .image_field import BoundaryEstimate, ImageField, LumenImage, lumen_image, noise_sigma

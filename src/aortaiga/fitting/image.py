@@ -1,0 +1,558 @@
+"""Fitting a lofted lumen surface to the image itself: sub-voxel, differentiable refinement.
+
+:func:`refine_to_image` moves the control points of a surface that is periodic in ``u``
+(around the vessel) and open in ``v`` (along it) so that the surface sits on the lumen
+boundary of the image: the partial-volume 50 % level halfway between the lumen's intensity and
+its surroundings', both read locally along the surface normal (``image.boundary``). The fit is
+one nonlinear least-squares problem in the control-point displacements ``D`` ``(n_u, n_v, 3)``
+(mm, LPS), solved by Levenberg-Marquardt (optimistix) with a matrix-free normal-equations CG
+(lineax), jitted, with the Jacobian through the image sampling and the spline evaluation.
+Residuals (all dimensionless):
+
+* **data**: ``sqrt(w_k) (I(S(u_k, v_k)) - L_k) / sigma`` at ``n_g x n_g`` Gauss points per
+  element, ``I`` the trilinear image, ``L_k`` the local 50 % level, ``w_k`` the local contrast
+  weight (0 where the lumen borders something as bright: a touching vessel, a branch's mouth,
+  the ventricle), ``sigma`` the image's noise: each sample counts by its signal-to-noise;
+* **bending** of the displacement field (a thin-plate energy on the control net:
+  ``D_uu``, ``sqrt(2) D_uv``, ``D_vv`` by second differences), not of the surface, so the
+  vessel's own curvature is not penalised and the surface does not shrink;
+* **anchoring**: ``D`` itself, weakly, so the problem stays well posed where there is no data;
+* and, checked after each pass (the offsets along fixed normals are sub-millimetre, far below
+  the radius of curvature, so a fold is not expected; a hinge inside the objective cost a third
+  of every evaluation): ``min |S_u x S_v|`` must stay above ``min_jacobian`` times its median,
+  or the pass is redone with four times the bending, and at last left out.
+
+The bending and anchoring weights are relative to the data's own stiffness (the mean diagonal
+of the data term's Gauss-Newton matrix per unknown, from the start surface's contrast and ramp
+widths), so the same options serve CT and MR, any contrast, noise and resolution.
+
+``image`` is anything with the methods of :class:`aortaiga.imaging.image_field.LumenImage`
+(``field()`` -> a JAX callable pytree of LPS mm points, ``boundary(points, normals,
+inner_reach_mm)``, ``smoothed_noise_sigma``): this module does not import the imaging layer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from ..errors import FittingError
+from ..splines.host import design_matrix_host
+from ..splines.spline import NURBS
+from ._bucket import bucket_size
+
+__all__ = ["RefineOptions", "RefineReport", "RefineResult", "RefineProblem", "refine_to_image", "refine_problem"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineOptions:
+    """Settings of :func:`refine_to_image`.
+
+    Attributes:
+        samples_per_element: Gauss points per element and direction (``n_g``; ``n_g^2`` per element).
+        bending: weight of the displacement's thin-plate energy, relative to the data's stiffness.
+        anchoring: weight of the displacement itself, relative to the data's stiffness.
+        min_jacobian: ``min |S_u x S_v| / median`` is kept above this (or above half the
+            start surface's, where that is lower).
+        passes: fits, each with the boundary levels read again along the last surface's normals.
+        max_steps: Levenberg-Marquardt steps per pass.
+        cg_steps: conjugate-gradient steps per Levenberg-Marquardt step (inexact Newton).
+        rtol, atol: optimistix's step tolerances: a pass ends when the offsets change by less
+            than ``atol`` (mm, at the median control point's scale) ``+ rtol *`` their size.
+        method: ``"levenberg-marquardt"`` or ``"gauss-newton"`` (optimistix's, both with
+            matrix-free conjugate gradients on the normal equations).
+    """
+
+    samples_per_element: int = 3
+    bending: float = 0.05
+    anchoring: float = 1e-3
+    min_jacobian: float = 0.3
+    passes: int = 2
+    max_steps: int = 20
+    cg_steps: int = 500
+    rtol: float = 1e-3
+    atol: float = 1e-3
+    method: str = "levenberg-marquardt"
+
+    def __post_init__(self):
+        checks = [
+            (self.samples_per_element >= 1, "samples_per_element must be at least 1"),
+            (self.bending >= 0 and np.isfinite(self.bending), "bending must be a non-negative number"),
+            (self.anchoring > 0 and np.isfinite(self.anchoring), "anchoring must be a positive number"),
+            (0 <= self.min_jacobian < 1, "min_jacobian must lie in [0, 1)"),
+            (self.passes >= 1 and self.max_steps >= 1 and self.cg_steps >= 1,
+             "passes, max_steps and cg_steps must be at least 1"),
+            (self.method in ("levenberg-marquardt", "gauss-newton"),
+             "method must be 'levenberg-marquardt' or 'gauss-newton'"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise FittingError(f"RefineOptions: {message}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineReport:
+    """What the fit did (``as_dict()`` goes to report.json).
+
+    Attributes:
+        steps: Levenberg-Marquardt steps per pass.
+        converged: whether each pass met its tolerances within ``max_steps``.
+        results: optimistix's result message per pass.
+        data_rms_before, data_rms_after: RMS of the weighted data residuals (noise sigmas).
+        edge_offset_before_mm, edge_offset_after_mm: median ``|I - L| / slope`` over the
+            weighted samples: how far (mm, along the normal) the surface sits from the 50 % level.
+        weighted_fraction: share of samples with weight > 0.5 (the rest border low contrast).
+        displacement_median_mm, displacement_max_mm: of the surface samples, start to end.
+        min_jacobian_relative: ``min |S_u x S_v| / median`` of the result at the samples.
+        samples, unknowns: sizes of the problem.
+        seconds: wall time (the first call on a new bucket of sizes includes compiling).
+    """
+
+    steps: list
+    converged: list
+    results: list
+    data_rms_before: float
+    data_rms_after: float
+    edge_offset_before_mm: float
+    edge_offset_after_mm: float
+    weighted_fraction: float
+    displacement_median_mm: float
+    displacement_max_mm: float
+    min_jacobian_relative: float
+    samples: int
+    unknowns: int
+    seconds: float
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineResult:
+    """:func:`refine_to_image`'s output: the refined ``surface`` (same knots, degrees and
+    weights as the input; LPS mm) and its :class:`RefineReport`."""
+
+    surface: NURBS
+    report: RefineReport
+
+
+class RefineProblem(eqx.Module):
+    """The least-squares problem of one pass (a pytree; see the module docstring).
+
+    Shapes: ``n_su x n_sv`` samples (padded), ``n_u x n_v`` distinct control points (padded in v).
+    The unknowns are the control points' offsets ``a`` ``(n_u, n_v)`` (mm) along ``directions``,
+    the surface's outward normals at their Greville points: the image pulls a surface only
+    across itself, and a control point left free to slide along the surface (at the open
+    ends nothing holds it) would drift. Call :meth:`residuals` with ``a``.
+    """
+
+    field: eqx.Module
+    start: jax.Array      # (n_u, n_v, 3) control points the displacement is added to (mm)
+    directions: jax.Array  # (n_u, n_v, 3) unit outward normals the control points move along
+    weights: jax.Array    # (n_u, n_v) NURBS weights (1 for a B-spline)
+    Bu: jax.Array         # (2, n_su, n_u) basis values and u-derivatives, periodic
+    Bv: jax.Array         # (2, n_sv, p_v + 1) the non-zero v-basis values and v-derivatives (0 in padded rows)
+    Bv_index: jax.Array   # (n_sv, p_v + 1) their control columns
+    inset: jax.Array      # (n_su, n_sv, 3) where the image is read, relative to the surface (mm)
+    level: jax.Array      # (n_su, n_sv) local 50 % level
+    data_weight: jax.Array  # (n_su, n_sv) sqrt(w_k) / sigma (0 in padded samples)
+    bend: jax.Array       # () sqrt(bending * stiffness)
+    anchor: jax.Array     # () sqrt(anchoring * stiffness)
+    v_mask: jax.Array     # (n_v,) 1 for real control columns
+    scale: jax.Array      # (n_u, n_v) offsets per unit of the solver's variable (Jacobi scaling, mm)
+
+    def surface_points(self, a):
+        """Points, u- and v-derivatives at the samples, each ``(n_su, n_sv, 3)`` mm."""
+        Pw = (self.start + a[..., None] * self.directions) * self.weights[..., None]
+        # homogeneous net (n_u, n_v, 4); along v only the p_v + 1 non-zero functions of each
+        # sample are gathered (a dense v-basis made the contraction 10x the cost)
+        H = jnp.concatenate([Pw, self.weights[..., None]], axis=-1)
+        Q0, Q1 = (jnp.einsum("ai,ijk->ajk", self.Bu[d], H)[:, self.Bv_index] for d in (0, 1))  # (n_su, n_sv, p+1, 4)
+        T = jnp.einsum("ablk,bl->abk", Q0, self.Bv[0])
+        Tu = jnp.einsum("ablk,bl->abk", Q1, self.Bv[0])
+        Tv = jnp.einsum("ablk,bl->abk", Q0, self.Bv[1])
+        A, Au, Av = T[..., :3], Tu[..., :3], Tv[..., :3]
+        w, wu, wv = T[..., 3], Tu[..., 3], Tv[..., 3]
+        w = jnp.where(w > 0, w, 1.0)  # padded samples: no function, no division by zero
+        S = A / w[..., None]
+        Su = (Au - wu[..., None] * S) / w[..., None]
+        Sv = (Av - wv[..., None] * S) / w[..., None]
+        return S, Su, Sv
+
+    def points(self, a):
+        """The surface points at the samples, ``(n_su, n_sv, 3)`` mm (what the data term reads)."""
+        Pw = (self.start + a[..., None] * self.directions) * self.weights[..., None]
+        H = jnp.concatenate([Pw, self.weights[..., None]], axis=-1)
+        T = jnp.einsum("ablk,bl->abk", jnp.einsum("ai,ijk->ajk", self.Bu[0], H)[:, self.Bv_index], self.Bv[0])
+        return T[..., :3] / jnp.where(T[..., 3] > 0, T[..., 3], 1.0)[..., None]
+
+    def residuals(self, a, args=None):
+        """The residual pytree ``(data, bending, anchoring)`` at offsets ``a`` ``(n_u, n_v)`` mm."""
+        data = self.data_weight * (self.field(self.points(a) + self.inset) - self.level)
+        m = self.v_mask[None, :]
+        Dm = a * m
+        duu = jnp.roll(Dm, -1, 0) - 2.0 * Dm + jnp.roll(Dm, 1, 0)
+        inner = (self.v_mask[:-2] * self.v_mask[1:-1] * self.v_mask[2:])[None, :]
+        dvv = (Dm[:, 2:] - 2.0 * Dm[:, 1:-1] + Dm[:, :-2]) * inner
+        pair = (self.v_mask[:-1] * self.v_mask[1:])[None, :]
+        duv = (jnp.roll(Dm, -1, 0)[:, 1:] - jnp.roll(Dm, -1, 0)[:, :-1] - Dm[:, 1:] + Dm[:, :-1]) * pair
+        bending = (self.bend * duu, self.bend * dvv, self.bend * np.sqrt(2.0) * duv)
+        return data, bending, self.anchor * Dm
+
+    def loss(self, a):
+        """``0.5 * sum of squared residuals`` (what the solve minimises)."""
+        leaves = jax.tree_util.tree_leaves(self.residuals(a))
+        return 0.5 * sum(jnp.sum(x**2) for x in leaves)
+
+
+def _check_surface(surface) -> None:
+    if not isinstance(surface, NURBS) or surface.kind != "surface" or surface.control_points.shape[-1] != 3:
+        raise FittingError("refine_to_image needs a NURBS surface in 3D (aortaiga.splines.NURBS)")
+    if tuple(surface.periodic) != (True, False):
+        raise FittingError(
+            "refine_to_image needs a surface periodic in u (around the vessel) and open in v "
+            f"(along it), as aortaiga.fitting.loft makes; got periodic={tuple(surface.periodic)}"
+        )
+
+
+def _gauss_parameters(knots, degree: int, periodic: bool, n_g: int) -> np.ndarray:
+    """``n_g`` Gauss-Legendre points in every non-empty element of the domain."""
+    U = np.asarray(knots, dtype=np.float64)
+    n = U.size - degree - 1
+    breaks = np.unique(U[degree: n + 1])
+    x, _ = np.polynomial.legendre.leggauss(n_g)
+    a, b = breaks[:-1, None], breaks[1:, None]
+    return (0.5 * (a + b) + 0.5 * (b - a) * x[None]).reshape(-1)
+
+
+@dataclasses.dataclass
+class _Layout:
+    """The host-side pieces of a pass that do not change between passes."""
+
+    n_u: int
+    n_v: int
+    n_v_pad: int
+    n_sv: int
+    n_sv_pad: int
+    Bu: np.ndarray  # (3, n_su, n_u): values, first and second derivatives
+    Bv: np.ndarray  # (3, n_sv_pad, n_v_pad)
+    weights: np.ndarray
+    knots: tuple
+
+
+def _layout(surface: NURBS, n_g: int) -> _Layout:
+    (p_u, p_v) = surface.degrees
+    U, V = (np.asarray(k) for k in surface.knots)
+    uu = _gauss_parameters(U, p_u, True, n_g)
+    vv = _gauss_parameters(V, p_v, False, n_g)
+    Bu = design_matrix_host(U, p_u, uu, n_derivs=2, periodic=True)
+    Bv = design_matrix_host(V, p_v, vv, n_derivs=2)
+    n_u, n_v = Bu.shape[-1], Bv.shape[-1]
+    # bucketed sizes along the vessel (they change with every scan): one compiled solve per bucket
+    n_v_pad, n_sv_pad = bucket_size(n_v), bucket_size(vv.size)
+    Bv_pad = np.zeros((3, n_sv_pad, n_v_pad))
+    Bv_pad[:, : vv.size, :n_v] = Bv
+    w = np.ones((n_u, n_v_pad))
+    w[:, :n_v] = np.asarray(surface.weights)[:n_u]
+    return _Layout(n_u, n_v, n_v_pad, vv.size, n_sv_pad, Bu, Bv_pad, w, (U, V, p_u, p_v))
+
+
+def _sparse_rows(B: np.ndarray, p: int):
+    """The ``p + 1`` consecutive columns holding each row's non-zeros of the basis matrices
+    ``B`` ``(d, rows, n)`` (open, clamped: they are the span's): values ``(d, rows, p + 1)``
+    and column indices ``(rows, p + 1)``, as JAX arrays (zero rows keep columns 0..p)."""
+    nz = np.any(B != 0, axis=0)
+    first = np.where(nz.any(axis=1), nz.argmax(axis=1), 0)
+    start = np.clip(first, 0, B.shape[2] - (p + 1))
+    idx = start[:, None] + np.arange(p + 1)[None]
+    vals = np.take_along_axis(B, np.broadcast_to(idx, B.shape[:2] + (p + 1,)), axis=2)
+    return jnp.asarray(vals), jnp.asarray(idx.astype(np.int32))
+
+
+def _padded_net(surface: NURBS, lay: _Layout) -> np.ndarray:
+    P = np.zeros((lay.n_u, lay.n_v_pad, 3))
+    P[:, : lay.n_v] = np.asarray(surface.control_points)[: lay.n_u]
+    # padded columns repeat the last real one (their samples are masked; this keeps them finite)
+    P[:, lay.n_v:] = P[:, lay.n_v - 1: lay.n_v]
+    return P
+
+
+def _inner_reach(S: np.ndarray) -> np.ndarray:
+    """Half the distance of every sample to its ring's centroid (mm): how deep into the lumen
+    the inside intensity may be read."""
+    c = S.mean(axis=0, keepdims=True)
+    return 0.5 * np.linalg.norm(S - c, axis=-1)
+
+
+def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = RefineOptions(),
+                   _layout_cache=None) -> tuple[RefineProblem, dict]:
+    """The :class:`RefineProblem` of one pass, with the boundary levels read along the normals
+    of ``start`` (a surface with ``surface``'s knots; default ``surface``), anchored at
+    ``surface``. Returns the problem and host facts (``samples``, ``slope``, ``weight``)."""
+    _check_surface(surface)
+    lay = _layout_cache or _layout(surface, options.samples_per_element)
+    base = _padded_net(surface, lay)
+    current = base if start is None else _padded_net(start, lay)
+    S, Su, Sv = (x[:, : lay.n_sv] for x in _host_surface_points(current, lay))
+    normal = np.cross(Su, Sv)
+    jac = np.linalg.norm(normal, axis=-1)
+    if not np.all(jac > 0):
+        raise FittingError("the start surface is singular (|S_u x S_v| = 0 at a sample): it cannot be refined")
+    normal /= jac[..., None]
+    # outward: away from the ring's centroid on most samples
+    if np.mean(np.einsum("abk,abk->ab", normal, S - S.mean(axis=0, keepdims=True)) > 0) < 0.5:
+        normal = -normal
+    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+    est = image.boundary(flat(S), flat(normal), flat(_inner_reach(S)))
+    sigma = max(float(image.smoothed_noise_sigma), 1e-6 * float(np.max(np.abs(est.contrast)) or 1.0))
+    shape = S.shape[:2]
+    weight = est.weight * _relative_contrast_weight(est.contrast.reshape(shape)).reshape(-1)
+    level = np.zeros((S.shape[0], lay.n_sv_pad))
+    level[:, : lay.n_sv] = _smoothed_level(est.level.reshape(shape), weight.reshape(shape), options.samples_per_element)
+    dw = np.zeros_like(level)
+    dw[:, : lay.n_sv] = (np.sqrt(weight) / sigma).reshape(shape)
+    inset = np.zeros((S.shape[0], lay.n_sv_pad, 3))
+    inset[:, : lay.n_sv] = _curvature_inset(current, lay, S, Su, Sv, normal, image, est.half_width_mm.reshape(shape))
+    # ramp slope of a box-blurred step: contrast over its full width
+    slope = np.maximum(est.contrast, 0.0) / (2.0 * est.half_width_mm)
+    stiffness = _data_stiffness(lay, weight, slope, sigma)
+    jac_med = float(np.median(jac))
+    problem = RefineProblem(
+        image.field(), jnp.asarray(base), jnp.asarray(_control_normals(base, lay)), jnp.asarray(lay.weights),
+        jnp.asarray(lay.Bu[:2]), *_sparse_rows(lay.Bv[:2], lay.knots[3]), jnp.asarray(inset),
+        jnp.asarray(level), jnp.asarray(dw),
+        jnp.asarray(np.sqrt(options.bending * stiffness)), jnp.asarray(np.sqrt(options.anchoring * stiffness)),
+        jnp.asarray((np.arange(lay.n_v_pad) < lay.n_v).astype(np.float64)),
+        jnp.asarray(_jacobi_scale(lay, weight, slope, sigma, options, stiffness)))
+    facts = {"samples": flat(S), "slope": slope, "weight": weight, "sigma": sigma, "layout": lay,
+             "jac_median": jac_med}
+    return problem, facts
+
+
+def _smoothed_level(level: np.ndarray, weight: np.ndarray, n_g: int) -> np.ndarray:
+    """The local 50 % levels ``(n_su, n_sv)`` averaged over the weighted samples of about one
+    element on each side (periodic around): the tissue intensities vary over centimetres, the
+    noise of one profile's median from sample to sample."""
+    from scipy.ndimage import uniform_filter
+
+    size = 2 * n_g + 1
+    num = uniform_filter(level * weight, size=size, mode=("wrap", "nearest"))
+    den = uniform_filter(weight, size=size, mode=("wrap", "nearest"))
+    return np.where(den > 1e-6, num / np.maximum(den, 1e-12), level)
+
+
+def _relative_contrast_weight(contrast: np.ndarray, rings: int = 2) -> np.ndarray:
+    """``(n_su, n_sv)`` weights in [0, 1] from each sample's contrast against the median
+    contrast of its ring and the ``rings`` rings on each side: 0 below half of it, 1 above
+    three quarters. Where the lumen borders a touching vessel or the ventricle, the contrast
+    is a fraction of the lumen-to-wall contrast around it, though it may be many noise sigmas;
+    the local median follows an MR coil's sensitivity along the vessel."""
+    ring = np.median(contrast, axis=0)  # (n_sv,)
+    padded = np.pad(ring, rings, mode="edge")
+    ref = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * rings + 1), axis=-1)
+    rel = contrast / np.maximum(ref, 1e-12)[None, :]
+    return np.clip((rel - 0.5) / 0.25, 0.0, 1.0)
+
+
+def _host_surface_points(net: np.ndarray, lay: _Layout):
+    """:meth:`RefineProblem.surface_points` of the padded control net ``net`` in NumPy (no
+    compilation)."""
+    Bu, Bv, W = lay.Bu, lay.Bv, lay.weights
+    Pw = net * W[..., None]
+    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
+    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
+    w0 = np.where(w[0] > 0, w[0], 1.0)[..., None]
+    S = A[0] / w0
+    return S, (A[1] - w[1][..., None] * S) / w0, (A[2] - w[2][..., None] * S) / w0
+
+
+def _curvature_inset(net, lay: _Layout, S, Su, Sv, normal, image, half_width) -> np.ndarray:
+    """Where to read the image relative to each sample ``(n_su, n_sv, 3)`` mm: a blurred
+    curved edge's 50 % level lies inside the edge by ``(s_1^2 k_1 + s_2^2 k_2) / 2`` (``k`` the
+    normal curvatures along the surface's u and v, positive where the lumen is convex; ``s^2``
+    the blur's variance along them: the voxel box's and the smoothing's), so the level is read
+    that far inside. (Curvatures from the polynomial net; a NURBS's weights are left out of
+    this small correction.)"""
+    P = net * 1.0
+    Suu = np.einsum("ai,ijk,bj->abk", lay.Bu[2], P, lay.Bv[0])[:, : lay.n_sv]
+    Svv = np.einsum("ai,ijk,bj->abk", lay.Bu[0], P, lay.Bv[2])[:, : lay.n_sv]
+    nu2 = np.sum(Su**2, axis=-1)
+    nv2 = np.sum(Sv**2, axis=-1)
+    k_u = -np.einsum("abk,abk->ab", Suu, normal) / nu2
+    k_v = -np.einsum("abk,abk->ab", Svv, normal) / nv2
+    t_u = Su / np.sqrt(nu2)[..., None]
+    t_v = Sv / np.sqrt(nv2)[..., None]
+    delta = 0.5 * (image.blur_variance_mm2(t_u) * k_u + image.blur_variance_mm2(t_v) * k_v)
+    delta = np.clip(delta, -0.5 * half_width, 0.5 * half_width)
+    return -delta[..., None] * normal
+
+
+def _control_normals(net: np.ndarray, lay: _Layout) -> np.ndarray:
+    """Unit outward normals ``(n_u, n_v_pad, 3)`` of the surface with the padded control net
+    ``net`` at the Greville points of its control points (zero in padded columns)."""
+    U, V, p_u, p_v = lay.knots
+    n_v = lay.n_v
+    gu = np.array([U[i + 1: i + p_u + 1].mean() for i in range(lay.n_u)])
+    gv = np.array([V[j + 1: j + p_v + 1].mean() for j in range(n_v)])
+    Bu = design_matrix_host(U, p_u, gu, n_derivs=1, periodic=True)
+    Bv = design_matrix_host(V, p_v, gv, n_derivs=1)
+    W = lay.weights[:, :n_v]
+    Pw = net[:, :n_v] * W[..., None]
+    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
+    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
+    S = A[0] / w[0][..., None]
+    Su = (A[1] - w[1][..., None] * S) / w[0][..., None]
+    Sv = (A[2] - w[2][..., None] * S) / w[0][..., None]
+    n = np.cross(Su, Sv)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+    if np.mean(np.einsum("abk,abk->ab", n, S - S.mean(axis=0, keepdims=True)) > 0) < 0.5:
+        n = -n
+    out = np.zeros((lay.n_u, lay.n_v_pad, 3))
+    out[:, :n_v] = n
+    return out
+
+
+def _jacobi_scale(lay: _Layout, weight, slope, sigma, options: RefineOptions, stiffness: float) -> np.ndarray:
+    """``1 / sqrt(diag(J^T J))`` per unknown (data, bending and anchoring), ``(n_u, n_v_pad)``:
+    the solver works in these units, so that conjugate gradients converge in a few tens of
+    steps although the data's weight varies from sample to sample (Marquardt's scaling)."""
+    Bu2 = lay.Bu[0] ** 2
+    Bv2 = lay.Bv[0, : lay.n_sv] ** 2
+    g = (weight * (slope / sigma) ** 2).reshape(Bu2.shape[0], lay.n_sv)
+    diag = np.einsum("ai,ab,bj->ij", Bu2, g, Bv2)  # (n_u, n_v_pad)
+    diag = diag + stiffness * (options.bending * 20.0 + options.anchoring)
+    return 1.0 / np.sqrt(diag)
+
+
+def _data_stiffness(lay: _Layout, weight, slope, sigma) -> float:
+    """Mean diagonal of the data term's Gauss-Newton matrix per unknown (an offset along the
+    normal): ``sum_k w_k (slope_k / sigma)^2 sum_j R_kj^2 / (n_u n_v)``."""
+    Bu2 = lay.Bu[0] ** 2  # (n_su, n_u)
+    Bv2 = lay.Bv[0, : lay.n_sv, : lay.n_v] ** 2
+    g = (weight * (slope / sigma) ** 2).reshape(Bu2.shape[0], lay.n_sv)
+    total = float(np.einsum("ai,ab,bj->", Bu2, g, Bv2))
+    return max(total / (lay.n_u * lay.n_v), 1e-12)
+
+
+@eqx.filter_jit
+def _solve(problem: RefineProblem, D0, max_steps: int, cg_steps: int, rtol: float, atol: float,
+           method: str = "levenberg-marquardt"):
+    linear = lx.Normal(lx.CG(rtol=0.1, atol=1e-12, max_steps=cg_steps))
+    if method == "gauss-newton":
+        solver = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=linear)
+    else:
+        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=linear)
+    # the tolerances are given in mm; the solver's variable is the offset over its scale
+    sol = optx.least_squares(lambda b, _: problem.residuals(b * problem.scale), solver, D0 / problem.scale,
+                             max_steps=max_steps, throw=False)
+    return sol.value * problem.scale, sol.stats["num_steps"], sol.result
+
+
+def _host_net(problem: RefineProblem, a) -> np.ndarray:
+    """The padded control net ``(n_u, n_v_pad, 3)`` at offsets ``a``, on the host."""
+    return np.asarray(problem.start) + np.asarray(a)[..., None] * np.asarray(problem.directions)
+
+
+def _edge_offset(problem: RefineProblem, net, image, facts) -> tuple[float, float]:
+    """(RMS weighted data residual in sigmas, median |I - L| / slope in mm over weighted
+    samples) of the surface with padded control net ``net``, on the host."""
+    lay = facts["layout"]
+    S = _host_surface_points(net, lay)[0][:, : lay.n_sv]
+    I = image.sample(S + np.asarray(problem.inset)[:, : lay.n_sv])
+    level = np.asarray(problem.level)[:, : lay.n_sv]
+    r = np.asarray(problem.data_weight)[:, : lay.n_sv] * (I - level)
+    off = np.abs(I - level).reshape(-1) / np.maximum(facts["slope"], 1e-12)
+    sel = facts["weight"] > 0.5
+    return float(np.sqrt(np.mean(r**2))), float(np.median(off[sel])) if np.any(sel) else float("nan")
+
+
+def _min_jacobian(net, lay: _Layout) -> float:
+    """``min |S_u x S_v| / median`` at the samples of the surface with padded net ``net``."""
+    _, Su, Sv = (x[:, : lay.n_sv] for x in _host_surface_points(net, lay))
+    jac = np.linalg.norm(np.cross(Su, Sv), axis=-1)
+    return float(jac.min() / np.median(jac))
+
+
+def _solve_regular(problem: RefineProblem, a0, options: RefineOptions, lay: _Layout, floor: float):
+    """One pass's solve, redone with twice the bending (up to twice) while the result's
+    ``min |S_u x S_v| / median`` is below ``floor``; ``(a, steps, message)``, ``a`` = ``a0``
+    when no try kept the surface regular."""
+    for attempt in range(3):
+        atol = options.atol / float(np.median(np.asarray(problem.scale)[:, : lay.n_v]))
+        a, n, code = _solve(problem, a0, options.max_steps, options.cg_steps, options.rtol, atol, options.method)
+        ok = bool(code == optx.RESULTS.successful)
+        message = "successful" if ok else optx.RESULTS[code]
+        if _min_jacobian(_host_net(problem, a), lay) >= floor:
+            return a, int(n), message
+        problem = eqx.tree_at(lambda q: q.bend, problem, problem.bend * 2.0)
+        message = "not regular"
+    return a0, int(n), "left out: the fitted surface was not regular (min |S_u x S_v| / median below min_jacobian)"
+
+
+def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOptions()) -> RefineResult:
+    """Move ``surface``'s control points onto the image's lumen boundary (module docstring).
+
+    Args:
+        surface: a NURBS surface periodic in u, open in v (:func:`aortaiga.fitting.loft`), LPS mm.
+        image: the image around it (:class:`aortaiga.imaging.image_field.LumenImage`, or
+            anything with its ``field``, ``sample``, ``boundary``, ``blur_variance_mm2`` and
+            ``smoothed_noise_sigma``), LPS mm.
+        options: :class:`RefineOptions`.
+
+    Returns:
+        :class:`RefineResult`: the refined surface (same knots, degrees, weights) and the
+        report of the solve. Deterministic: the same input gives the same surface.
+
+    Raises:
+        FittingError: not such a surface, or a singular one.
+    """
+    t0 = time.perf_counter()
+    _check_surface(surface)
+    lay = _layout(surface, options.samples_per_element)
+    current, a = surface, None
+    steps, converged, results = [], [], []
+    # regularity kept: min_jacobian, or half the start's where that is already lower (a loft
+    # through a real root's sections may start near 0.05; sub-millimetre offsets move it a bit)
+    floor = min(options.min_jacobian, 0.5 * _min_jacobian(_padded_net(surface, lay), lay))
+    for k in range(options.passes):
+        problem, facts = refine_problem(surface, image, current, options, _layout_cache=lay)
+        a0 = jnp.zeros(problem.start.shape[:2]) if a is None else a
+        if k == 0:
+            first_facts = facts
+            before = _edge_offset(problem, _host_net(problem, a0), image, facts)
+        a, n, message = _solve_regular(problem, a0, options, lay, floor)
+        steps.append(n)
+        results.append(message)
+        converged.append(message == "successful")
+        current = _with_net(surface, _host_net(problem, a), lay)
+    net = _host_net(problem, a)
+    after = _edge_offset(problem, net, image, facts)
+    S0 = first_facts["samples"]
+    S1 = _host_surface_points(net, lay)[0][:, : lay.n_sv].reshape(-1, 3)
+    move = np.linalg.norm(S1 - S0, axis=-1)
+    report = RefineReport(
+        steps=steps, converged=converged, results=results,
+        data_rms_before=before[0], data_rms_after=after[0],
+        edge_offset_before_mm=before[1], edge_offset_after_mm=after[1],
+        weighted_fraction=float(np.mean(first_facts["weight"] > 0.5)),
+        displacement_median_mm=float(np.median(move)), displacement_max_mm=float(move.max()),
+        min_jacobian_relative=_min_jacobian(net, lay),
+        samples=int(S1.shape[0]), unknowns=int(lay.n_u * lay.n_v),
+        seconds=time.perf_counter() - t0)
+    return RefineResult(current, report)
+
+
+def _with_net(surface: NURBS, net: np.ndarray, lay: _Layout) -> NURBS:
+    """``surface`` with the distinct control points ``net`` ``(n_u, n_v_pad, 3)`` (wrapped)."""
+    p_u = surface.degrees[0]
+    P = net[:, : lay.n_v]
+    full = np.concatenate([P, P[:p_u]], axis=0)
+    return NURBS(surface.knots, full, surface.degrees, weights=np.asarray(surface.weights),
+                 periodic=surface.periodic, rational=surface.rational)
