@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import ndimage
 
 import aortaiga  # noqa: F401  (float64)
 from aortaiga.errors import FittingError, InputError

@@ -366,8 +366,8 @@ def _host_surface_points(net: np.ndarray, lay: _Layout):
     compilation)."""
     Bu, Bv, W = lay.Bu, lay.Bv, lay.weights
     Pw = net * W[..., None]
-    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
-    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
+    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
+    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
     w0 = np.where(w[0] > 0, w[0], 1.0)[..., None]
     S = A[0] / w0
     return S, (A[1] - w[1][..., None] * S) / w0, (A[2] - w[2][..., None] * S) / w0
@@ -381,8 +381,8 @@ def _curvature_inset(net, lay: _Layout, S, Su, Sv, normal, image, half_width) ->
     that far inside. (Curvatures from the polynomial net; a NURBS's weights are left out of
     this small correction.)"""
     P = net * 1.0
-    Suu = np.einsum("ai,ijk,bj->abk", lay.Bu[2], P, lay.Bv[0])[:, : lay.n_sv]
-    Svv = np.einsum("ai,ijk,bj->abk", lay.Bu[0], P, lay.Bv[2])[:, : lay.n_sv]
+    Suu = np.einsum("ai,ijk,bj->abk", lay.Bu[2], P, lay.Bv[0], optimize=True)[:, : lay.n_sv]
+    Svv = np.einsum("ai,ijk,bj->abk", lay.Bu[0], P, lay.Bv[2], optimize=True)[:, : lay.n_sv]
     nu2 = np.sum(Su**2, axis=-1)
     nv2 = np.sum(Sv**2, axis=-1)
     k_u = -np.einsum("abk,abk->ab", Suu, normal) / nu2
@@ -405,8 +405,8 @@ def _control_normals(net: np.ndarray, lay: _Layout) -> np.ndarray:
     Bv = design_matrix_host(V, p_v, gv, n_derivs=1)
     W = lay.weights[:, :n_v]
     Pw = net[:, :n_v] * W[..., None]
-    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
-    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b]) for a, b in ((0, 0), (1, 0), (0, 1))]
+    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
+    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
     S = A[0] / w[0][..., None]
     Su = (A[1] - w[1][..., None] * S) / w[0][..., None]
     Sv = (A[2] - w[2][..., None] * S) / w[0][..., None]
@@ -426,7 +426,7 @@ def _jacobi_scale(lay: _Layout, weight, slope, sigma, options: RefineOptions, st
     Bu2 = lay.Bu[0] ** 2
     Bv2 = lay.Bv[0, : lay.n_sv] ** 2
     g = (weight * (slope / sigma) ** 2).reshape(Bu2.shape[0], lay.n_sv)
-    diag = np.einsum("ai,ab,bj->ij", Bu2, g, Bv2)  # (n_u, n_v_pad)
+    diag = np.einsum("ai,ab,bj->ij", Bu2, g, Bv2, optimize=True)  # (n_u, n_v_pad)
     diag = diag + stiffness * (options.bending * 20.0 + options.anchoring)
     return 1.0 / np.sqrt(diag)
 
@@ -437,7 +437,7 @@ def _data_stiffness(lay: _Layout, weight, slope, sigma) -> float:
     Bu2 = lay.Bu[0] ** 2  # (n_su, n_u)
     Bv2 = lay.Bv[0, : lay.n_sv, : lay.n_v] ** 2
     g = (weight * (slope / sigma) ** 2).reshape(Bu2.shape[0], lay.n_sv)
-    total = float(np.einsum("ai,ab,bj->", Bu2, g, Bv2))
+    total = float(np.einsum("ai,ab,bj->", Bu2, g, Bv2, optimize=True))
     return max(total / (lay.n_u * lay.n_v), 1e-12)
 
 
@@ -485,7 +485,8 @@ def _solve_regular(problem: RefineProblem, a0, options: RefineOptions, lay: _Lay
     ``min |S_u x S_v| / median`` is below ``floor``; ``(a, steps, message)``, ``a`` = ``a0``
     when no try kept the surface regular."""
     for attempt in range(3):
-        atol = options.atol / float(np.median(np.asarray(problem.scale)[:, : lay.n_v]))
+        # (an array: a Python float would be a static argument, one compilation per value)
+        atol = jnp.asarray(options.atol / float(np.median(np.asarray(problem.scale)[:, : lay.n_v])))
         a, n, code = _solve(problem, a0, options.max_steps, options.cg_steps, options.rtol, atol, options.method)
         ok = bool(code == optx.RESULTS.successful)
         message = "successful" if ok else optx.RESULTS[code]
