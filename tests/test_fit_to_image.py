@@ -242,3 +242,29 @@ def test_reconstruct_refine_to_image_against_the_phantom_truth(tmp_path, modalit
     assert cli._reconstruct_options(args)["refine_image"] is True
     args = cli.build_parser().parse_args(["batch", "x", "-o", "y"])
     assert cli._reconstruct_options(args)["refine_image"] is False
+
+
+def test_stored_program_gives_the_plain_result(tube, tmp_path):
+    """With the compilation cache on (the CLI), the solve runs from a stored exported program
+    (:mod:`aortaiga._exported`): read back from disk, it gives the plain call's surface."""
+    from aortaiga import _exported
+
+    vol, axis, centre = tube
+    surface = _tube_surface(axis, centre, 9.2, wobble=0.1, seed=7)
+    img = lumen_image(vol, np.asarray(evaluate_host(surface, *np.meshgrid([0.0, 0.5], [0.0, 1.0]))).reshape(-1, 3), margin_mm=12.0)
+    plain = refine_to_image(surface, img)
+    before = _exported.directory()
+    try:
+        _exported.set_directory(tmp_path)
+        _exported._programs.clear()
+        first = refine_to_image(surface, img)  # exports
+        _exported._programs.clear()
+        loaded = _exported.stats["loaded"]
+        second = refine_to_image(surface, img)  # reads it back
+        assert _exported.stats["loaded"] > loaded and list(tmp_path.glob("*.jaxexport"))
+    finally:
+        _exported.set_directory(before)
+    for out in (first, second):
+        assert np.allclose(np.asarray(out.surface.control_points), np.asarray(plain.surface.control_points),
+                           rtol=0, atol=1e-9)
+        assert out.report.steps == plain.report.steps

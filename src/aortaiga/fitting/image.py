@@ -455,6 +455,23 @@ def _solve(problem: RefineProblem, D0, max_steps: int, cg_steps: int, rtol: floa
     return sol.value * problem.scale, sol.stats["num_steps"], sol.result
 
 
+def _solve_stored(problem: RefineProblem, a0, atol, options: RefineOptions):
+    """:func:`_solve` through the stored exported programs of :mod:`aortaiga._exported` when
+    the compilation cache is on (a new process then skips tracing the optimistix graph, which
+    is most of a cold start's cost), else a plain call."""
+    from .. import _exported
+
+    leaves, treedef = jax.tree_util.tree_flatten(problem)
+
+    def solve_flat(*args):
+        *arrays, a_start, tol, _structure, max_steps, cg_steps, rtol, method = args
+        return _solve(jax.tree_util.tree_unflatten(treedef, arrays), a_start, max_steps, cg_steps, rtol, tol, method)
+
+    # the pytree's structure (its types and static fields) is part of the stored program's key
+    args = (*leaves, a0, atol, str(treedef), options.max_steps, options.cg_steps, options.rtol, options.method)
+    return _exported.call(solve_flat, args, (0, 0, optx.RESULTS.successful))
+
+
 def _host_net(problem: RefineProblem, a) -> np.ndarray:
     """The padded control net ``(n_u, n_v_pad, 3)`` at offsets ``a``, on the host."""
     return np.asarray(problem.start) + np.asarray(a)[..., None] * np.asarray(problem.directions)
@@ -487,7 +504,7 @@ def _solve_regular(problem: RefineProblem, a0, options: RefineOptions, lay: _Lay
     for attempt in range(3):
         # (an array: a Python float would be a static argument, one compilation per value)
         atol = jnp.asarray(options.atol / float(np.median(np.asarray(problem.scale)[:, : lay.n_v])))
-        a, n, code = _solve(problem, a0, options.max_steps, options.cg_steps, options.rtol, atol, options.method)
+        a, n, code = _solve_stored(problem, a0, atol, options)
         ok = bool(code == optx.RESULTS.successful)
         message = "successful" if ok else optx.RESULTS[code]
         if _min_jacobian(_host_net(problem, a), lay) >= floor:
