@@ -202,6 +202,8 @@ def test_refine_refuses_what_it_cannot_fit(tube):
         RefineOptions(bending=-1.0)
     with pytest.raises(FittingError, match="method"):
         RefineOptions(method="newton")
+    with pytest.raises(FittingError, match="wall_mm"):
+        RefineOptions(wall_mm=0.0)
     with pytest.raises(InputError, match="outside the image"):
         lumen_image(vol, centre[None] + 1000.0, margin_mm=1.0)
 

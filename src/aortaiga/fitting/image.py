@@ -68,6 +68,8 @@ class RefineOptions:
             than ``atol`` (mm, at the median control point's scale) ``+ rtol *`` their size.
         method: ``"levenberg-marquardt"`` or ``"gauss-newton"`` (optimistix's, both with
             matrix-free conjugate gradients on the normal equations).
+        wall_mm: the vessel wall's thickness the edge model assumes (the lumen's edge is
+            halfway between lumen and wall; the thoracic aorta's wall is 1.5-2.5 mm).
     """
 
     samples_per_element: int = 3
@@ -80,6 +82,7 @@ class RefineOptions:
     rtol: float = 1e-3
     atol: float = 1e-3
     method: str = "levenberg-marquardt"
+    wall_mm: float = 2.0
 
     def __post_init__(self):
         checks = [
@@ -91,6 +94,7 @@ class RefineOptions:
              "passes, max_steps and cg_steps must be at least 1"),
             (self.method in ("levenberg-marquardt", "gauss-newton"),
              "method must be 'levenberg-marquardt' or 'gauss-newton'"),
+            (self.wall_mm > 0 and np.isfinite(self.wall_mm), "wall_mm must be a positive number of mm"),
         ]
         for ok, message in checks:
             if not ok:
@@ -310,7 +314,7 @@ def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = R
     if np.mean(np.einsum("abk,abk->ab", normal, S - S.mean(axis=0, keepdims=True)) > 0) < 0.5:
         normal = -normal
     flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
-    est = image.boundary(flat(S), flat(normal), flat(_inner_reach(S)))
+    est = image.boundary(flat(S), flat(normal), flat(_inner_reach(S)), wall_mm=options.wall_mm)
     sigma = max(float(image.smoothed_noise_sigma), 1e-6 * float(np.max(np.abs(est.contrast)) or 1.0))
     shape = S.shape[:2]
     weight = est.weight * _relative_contrast_weight(est.contrast.reshape(shape)).reshape(-1)
