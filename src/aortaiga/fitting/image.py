@@ -3,24 +3,25 @@
 :func:`refine_to_image` moves the control points of a surface that is periodic in ``u``
 (around the vessel) and open in ``v`` (along it) so that the surface sits on the lumen
 boundary of the image: the partial-volume 50 % level halfway between the lumen's intensity and
-its surroundings', both read locally along the surface normal (``image.boundary``). The fit is
-one nonlinear least-squares problem in the control-point displacements ``D`` ``(n_u, n_v, 3)``
-(mm, LPS), solved by Levenberg-Marquardt (optimistix) with a matrix-free normal-equations CG
-(lineax), jitted, with the Jacobian through the image sampling and the spline evaluation.
+its wall's, both read locally along the surface normal (``image.boundary``). The fit is one
+nonlinear least-squares problem in the control points' offsets ``a`` ``(n_u, n_v)`` (mm) along
+the surface's outward normals at their Greville points (LPS), solved by Levenberg-Marquardt
+(optimistix) with a matrix-free normal-equations CG (lineax), jitted, with the Jacobian through
+the image sampling and the spline evaluation.
 Residuals (all dimensionless):
 
 * **data**: ``sqrt(w_k) (I(S(u_k, v_k)) - L_k) / sigma`` at ``n_g x n_g`` Gauss points per
   element, ``I`` the trilinear image, ``L_k`` the local 50 % level, ``w_k`` the local contrast
   weight (0 where the lumen borders something as bright: a touching vessel, a branch's mouth,
   the ventricle), ``sigma`` the image's noise: each sample counts by its signal-to-noise;
-* **bending** of the displacement field (a thin-plate energy on the control net:
-  ``D_uu``, ``sqrt(2) D_uv``, ``D_vv`` by second differences), not of the surface, so the
-  vessel's own curvature is not penalised and the surface does not shrink;
-* **anchoring**: ``D`` itself, weakly, so the problem stays well posed where there is no data;
+* **bending** of the offsets (a thin-plate energy on the control net: ``a_uu``,
+  ``sqrt(2) a_uv``, ``a_vv`` by second differences), not of the surface, so the vessel's own
+  curvature is not penalised and the surface does not shrink;
+* **anchoring**: ``a`` itself, weakly, so the problem stays well posed where there is no data;
 * and, checked after each pass (the offsets along fixed normals are sub-millimetre, far below
   the radius of curvature, so a fold is not expected; a hinge inside the objective cost a third
   of every evaluation): ``min |S_u x S_v|`` must stay above ``min_jacobian`` times its median,
-  or the pass is redone with four times the bending, and at last left out.
+  or the pass is redone with twice the bending (up to twice), and at last left out.
 
 The bending and anchoring weights are relative to the data's own stiffness (the mean diagonal
 of the data term's Gauss-Newton matrix per unknown, from the start surface's contrast and ramp
@@ -44,7 +45,7 @@ import numpy as np
 import optimistix as optx
 
 from ..errors import FittingError
-from ..splines.host import design_matrix_host
+from ..splines.host import derivatives_host, design_matrix_host
 from ..splines.spline import NURBS
 from ._bucket import bucket_size
 
@@ -161,8 +162,8 @@ class RefineProblem(eqx.Module):
     start: jax.Array      # (n_u, n_v, 3) control points the displacement is added to (mm)
     directions: jax.Array  # (n_u, n_v, 3) unit outward normals the control points move along
     weights: jax.Array    # (n_u, n_v) NURBS weights (1 for a B-spline)
-    Bu: jax.Array         # (2, n_su, n_u) basis values and u-derivatives, periodic
-    Bv: jax.Array         # (2, n_sv, p_v + 1) the non-zero v-basis values and v-derivatives (0 in padded rows)
+    Bu: jax.Array         # (n_su, n_u) u-basis values at the samples, periodic
+    Bv: jax.Array         # (n_sv, p_v + 1) each v-sample's non-zero v-basis values (0 in padded rows)
     Bv_index: jax.Array   # (n_sv, p_v + 1) their control columns
     inset: jax.Array      # (n_su, n_sv, 3) where the image is read, relative to the surface (mm)
     level: jax.Array      # (n_su, n_sv) local 50 % level
@@ -172,29 +173,13 @@ class RefineProblem(eqx.Module):
     v_mask: jax.Array     # (n_v,) 1 for real control columns
     scale: jax.Array      # (n_u, n_v) offsets per unit of the solver's variable (Jacobi scaling, mm)
 
-    def surface_points(self, a):
-        """Points, u- and v-derivatives at the samples, each ``(n_su, n_sv, 3)`` mm."""
+    def points(self, a):
+        """The surface points at the samples, ``(n_su, n_sv, 3)`` mm (what the data term reads)."""
         Pw = (self.start + a[..., None] * self.directions) * self.weights[..., None]
         # homogeneous net (n_u, n_v, 4); along v only the p_v + 1 non-zero functions of each
         # sample are gathered (a dense v-basis made the contraction 10x the cost)
         H = jnp.concatenate([Pw, self.weights[..., None]], axis=-1)
-        Q0, Q1 = (jnp.einsum("ai,ijk->ajk", self.Bu[d], H)[:, self.Bv_index] for d in (0, 1))  # (n_su, n_sv, p+1, 4)
-        T = jnp.einsum("ablk,bl->abk", Q0, self.Bv[0])
-        Tu = jnp.einsum("ablk,bl->abk", Q1, self.Bv[0])
-        Tv = jnp.einsum("ablk,bl->abk", Q0, self.Bv[1])
-        A, Au, Av = T[..., :3], Tu[..., :3], Tv[..., :3]
-        w, wu, wv = T[..., 3], Tu[..., 3], Tv[..., 3]
-        w = jnp.where(w > 0, w, 1.0)  # padded samples: no function, no division by zero
-        S = A / w[..., None]
-        Su = (Au - wu[..., None] * S) / w[..., None]
-        Sv = (Av - wv[..., None] * S) / w[..., None]
-        return S, Su, Sv
-
-    def points(self, a):
-        """The surface points at the samples, ``(n_su, n_sv, 3)`` mm (what the data term reads)."""
-        Pw = (self.start + a[..., None] * self.directions) * self.weights[..., None]
-        H = jnp.concatenate([Pw, self.weights[..., None]], axis=-1)
-        T = jnp.einsum("ablk,bl->abk", jnp.einsum("ai,ijk->ajk", self.Bu[0], H)[:, self.Bv_index], self.Bv[0])
+        T = jnp.einsum("ablk,bl->abk", jnp.einsum("ai,ijk->ajk", self.Bu, H)[:, self.Bv_index], self.Bv)
         return T[..., :3] / jnp.where(T[..., 3] > 0, T[..., 3], 1.0)[..., None]
 
     def residuals(self, a, args=None):
@@ -226,7 +211,7 @@ def _check_surface(surface) -> None:
         )
 
 
-def _gauss_parameters(knots, degree: int, periodic: bool, n_g: int) -> np.ndarray:
+def _gauss_parameters(knots, degree: int, n_g: int) -> np.ndarray:
     """``n_g`` Gauss-Legendre points in every non-empty element of the domain."""
     U = np.asarray(knots, dtype=np.float64)
     n = U.size - degree - 1
@@ -245,39 +230,40 @@ class _Layout:
     n_v_pad: int
     n_sv: int
     n_sv_pad: int
-    Bu: np.ndarray  # (3, n_su, n_u): values, first and second derivatives
-    Bv: np.ndarray  # (3, n_sv_pad, n_v_pad)
-    weights: np.ndarray
+    u: np.ndarray   # (n_su,) sample parameters around
+    v: np.ndarray   # (n_sv,) sample parameters along
+    Bu: np.ndarray  # (n_su, n_u) basis values, periodic
+    Bv: np.ndarray  # (n_sv_pad, n_v_pad) basis values, zero-padded
+    weights: np.ndarray  # (n_u, n_v_pad)
     knots: tuple
 
 
 def _layout(surface: NURBS, n_g: int) -> _Layout:
     (p_u, p_v) = surface.degrees
     U, V = (np.asarray(k) for k in surface.knots)
-    uu = _gauss_parameters(U, p_u, True, n_g)
-    vv = _gauss_parameters(V, p_v, False, n_g)
-    Bu = design_matrix_host(U, p_u, uu, n_derivs=2, periodic=True)
-    Bv = design_matrix_host(V, p_v, vv, n_derivs=2)
+    uu = _gauss_parameters(U, p_u, n_g)
+    vv = _gauss_parameters(V, p_v, n_g)
+    Bu = design_matrix_host(U, p_u, uu, periodic=True)
+    Bv = design_matrix_host(V, p_v, vv)
     n_u, n_v = Bu.shape[-1], Bv.shape[-1]
     # bucketed sizes along the vessel (they change with every scan): one compiled solve per bucket
     n_v_pad, n_sv_pad = bucket_size(n_v), bucket_size(vv.size)
-    Bv_pad = np.zeros((3, n_sv_pad, n_v_pad))
-    Bv_pad[:, : vv.size, :n_v] = Bv
+    Bv_pad = np.zeros((n_sv_pad, n_v_pad))
+    Bv_pad[: vv.size, :n_v] = Bv
     w = np.ones((n_u, n_v_pad))
     w[:, :n_v] = np.asarray(surface.weights)[:n_u]
-    return _Layout(n_u, n_v, n_v_pad, vv.size, n_sv_pad, Bu, Bv_pad, w, (U, V, p_u, p_v))
+    return _Layout(n_u, n_v, n_v_pad, vv.size, n_sv_pad, uu, vv, Bu, Bv_pad, w, (U, V, p_u, p_v))
 
 
 def _sparse_rows(B: np.ndarray, p: int):
-    """The ``p + 1`` consecutive columns holding each row's non-zeros of the basis matrices
-    ``B`` ``(d, rows, n)`` (open, clamped: they are the span's): values ``(d, rows, p + 1)``
-    and column indices ``(rows, p + 1)``, as JAX arrays (zero rows keep columns 0..p)."""
-    nz = np.any(B != 0, axis=0)
+    """The ``p + 1`` consecutive columns holding each row's non-zeros of the basis matrix
+    ``B`` ``(rows, n)`` (open, clamped: they are the span's): values ``(rows, p + 1)`` and
+    column indices ``(rows, p + 1)``, as JAX arrays (zero rows keep columns 0..p)."""
+    nz = B != 0
     first = np.where(nz.any(axis=1), nz.argmax(axis=1), 0)
-    start = np.clip(first, 0, B.shape[2] - (p + 1))
+    start = np.clip(first, 0, B.shape[1] - (p + 1))
     idx = start[:, None] + np.arange(p + 1)[None]
-    vals = np.take_along_axis(B, np.broadcast_to(idx, B.shape[:2] + (p + 1,)), axis=2)
-    return jnp.asarray(vals), jnp.asarray(idx.astype(np.int32))
+    return jnp.asarray(np.take_along_axis(B, idx, axis=1)), jnp.asarray(idx.astype(np.int32))
 
 
 def _padded_net(surface: NURBS, lay: _Layout) -> np.ndarray:
@@ -288,6 +274,20 @@ def _padded_net(surface: NURBS, lay: _Layout) -> np.ndarray:
     return P
 
 
+def _derivatives(surface: NURBS, u, v, order: int) -> np.ndarray:
+    """``surface``'s derivatives on the grid ``u x v`` (host, :func:`derivatives_host`):
+    ``(len(u), len(v), order + 1, order + 1, 3)`` mm, rational quotient rule included."""
+    U, V = np.meshgrid(u, v, indexing="ij")
+    return np.asarray(derivatives_host(surface, U, V, order=order))
+
+
+def _outward(normal: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """``normal`` ``(n_a, n_b, 3)`` turned to point away from each ring's centroid on most of
+    the grid ``S`` (rings along the first axis)."""
+    away = np.einsum("abk,abk->ab", normal, S - S.mean(axis=0, keepdims=True)) > 0
+    return normal if np.mean(away) >= 0.5 else -normal
+
+
 def _inner_reach(S: np.ndarray) -> np.ndarray:
     """Half the distance of every sample to its ring's centroid (mm): how deep into the lumen
     the inside intensity may be read."""
@@ -295,24 +295,34 @@ def _inner_reach(S: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(S - c, axis=-1)
 
 
-def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = RefineOptions(),
-                   _layout_cache=None) -> tuple[RefineProblem, dict]:
+def _check_image(image) -> None:
+    missing = [m for m in ("field", "sample", "boundary", "blur_variance_mm2", "smoothed_noise_sigma")
+               if not hasattr(image, m)]
+    if missing:
+        raise FittingError(
+            f"refine_to_image needs an image like aortaiga.imaging.lumen_image(volume, points) makes; "
+            f"a {type(image).__name__} has no {', '.join(missing)}"
+        )
+
+
+def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = RefineOptions(), *,
+                   layout: _Layout | None = None) -> tuple[RefineProblem, dict]:
     """The :class:`RefineProblem` of one pass, with the boundary levels read along the normals
     of ``start`` (a surface with ``surface``'s knots; default ``surface``), anchored at
-    ``surface``. Returns the problem and host facts (``samples``, ``slope``, ``weight``)."""
+    ``surface``. Returns the problem and host facts (``samples`` ``(M, 3)`` mm, ``slope``
+    ``(M,)`` intensity per mm, ``weight`` ``(M,)``, ``sigma``, ``layout``); ``layout`` reuses
+    a previous pass's sample grid and basis matrices."""
     _check_surface(surface)
-    lay = _layout_cache or _layout(surface, options.samples_per_element)
+    _check_image(image)
+    lay = layout or _layout(surface, options.samples_per_element)
     base = _padded_net(surface, lay)
-    current = base if start is None else _padded_net(start, lay)
-    S, Su, Sv = (x[:, : lay.n_sv] for x in _host_surface_points(current, lay))
+    d = _derivatives(surface if start is None else start, lay.u, lay.v, 2)
+    S, Su, Sv = d[..., 0, 0, :], d[..., 1, 0, :], d[..., 0, 1, :]
     normal = np.cross(Su, Sv)
     jac = np.linalg.norm(normal, axis=-1)
     if not np.all(jac > 0):
         raise FittingError("the start surface is singular (|S_u x S_v| = 0 at a sample): it cannot be refined")
-    normal /= jac[..., None]
-    # outward: away from the ring's centroid on most samples
-    if np.mean(np.einsum("abk,abk->ab", normal, S - S.mean(axis=0, keepdims=True)) > 0) < 0.5:
-        normal = -normal
+    normal = _outward(normal / jac[..., None], S)
     flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
     est = image.boundary(flat(S), flat(normal), flat(_inner_reach(S)), wall_mm=options.wall_mm)
     sigma = max(float(image.smoothed_noise_sigma), 1e-6 * float(np.max(np.abs(est.contrast)) or 1.0))
@@ -323,20 +333,18 @@ def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = R
     dw = np.zeros_like(level)
     dw[:, : lay.n_sv] = (np.sqrt(weight) / sigma).reshape(shape)
     inset = np.zeros((S.shape[0], lay.n_sv_pad, 3))
-    inset[:, : lay.n_sv] = _curvature_inset(current, lay, S, Su, Sv, normal, image, est.half_width_mm.reshape(shape))
+    inset[:, : lay.n_sv] = _curvature_inset(d, normal, image, est.half_width_mm.reshape(shape))
     # ramp slope of a box-blurred step: contrast over its full width
     slope = np.maximum(est.contrast, 0.0) / (2.0 * est.half_width_mm)
     stiffness = _data_stiffness(lay, weight, slope, sigma)
-    jac_med = float(np.median(jac))
     problem = RefineProblem(
-        image.field(), jnp.asarray(base), jnp.asarray(_control_normals(base, lay)), jnp.asarray(lay.weights),
-        jnp.asarray(lay.Bu[:2]), *_sparse_rows(lay.Bv[:2], lay.knots[3]), jnp.asarray(inset),
+        image.field(), jnp.asarray(base), jnp.asarray(_control_normals(surface, lay)), jnp.asarray(lay.weights),
+        jnp.asarray(lay.Bu), *_sparse_rows(lay.Bv, lay.knots[3]), jnp.asarray(inset),
         jnp.asarray(level), jnp.asarray(dw),
         jnp.asarray(np.sqrt(options.bending * stiffness)), jnp.asarray(np.sqrt(options.anchoring * stiffness)),
         jnp.asarray((np.arange(lay.n_v_pad) < lay.n_v).astype(np.float64)),
         jnp.asarray(_jacobi_scale(lay, weight, slope, sigma, options, stiffness)))
-    facts = {"samples": flat(S), "slope": slope, "weight": weight, "sigma": sigma, "layout": lay,
-             "jac_median": jac_med}
+    facts = {"samples": flat(S), "slope": slope, "weight": weight, "sigma": sigma, "layout": lay}
     return problem, facts
 
 
@@ -365,28 +373,13 @@ def _relative_contrast_weight(contrast: np.ndarray, rings: int = 2) -> np.ndarra
     return np.clip((rel - 0.5) / 0.25, 0.0, 1.0)
 
 
-def _host_surface_points(net: np.ndarray, lay: _Layout):
-    """:meth:`RefineProblem.surface_points` of the padded control net ``net`` in NumPy (no
-    compilation)."""
-    Bu, Bv, W = lay.Bu, lay.Bv, lay.weights
-    Pw = net * W[..., None]
-    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
-    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
-    w0 = np.where(w[0] > 0, w[0], 1.0)[..., None]
-    S = A[0] / w0
-    return S, (A[1] - w[1][..., None] * S) / w0, (A[2] - w[2][..., None] * S) / w0
-
-
-def _curvature_inset(net, lay: _Layout, S, Su, Sv, normal, image, half_width) -> np.ndarray:
+def _curvature_inset(d, normal, image, half_width) -> np.ndarray:
     """Where to read the image relative to each sample ``(n_su, n_sv, 3)`` mm: a blurred
     curved edge's 50 % level lies inside the edge by ``(s_1^2 k_1 + s_2^2 k_2) / 2`` (``k`` the
     normal curvatures along the surface's u and v, positive where the lumen is convex; ``s^2``
     the blur's variance along them: the voxel box's and the smoothing's), so the level is read
-    that far inside. (Curvatures from the polynomial net; a NURBS's weights are left out of
-    this small correction.)"""
-    P = net * 1.0
-    Suu = np.einsum("ai,ijk,bj->abk", lay.Bu[2], P, lay.Bv[0], optimize=True)[:, : lay.n_sv]
-    Svv = np.einsum("ai,ijk,bj->abk", lay.Bu[0], P, lay.Bv[2], optimize=True)[:, : lay.n_sv]
+    that far inside. ``d``: the surface's derivatives to order 2 at the samples."""
+    Su, Sv, Suu, Svv = d[..., 1, 0, :], d[..., 0, 1, :], d[..., 2, 0, :], d[..., 0, 2, :]
     nu2 = np.sum(Su**2, axis=-1)
     nv2 = np.sum(Sv**2, axis=-1)
     k_u = -np.einsum("abk,abk->ab", Suu, normal) / nu2
@@ -398,28 +391,17 @@ def _curvature_inset(net, lay: _Layout, S, Su, Sv, normal, image, half_width) ->
     return -delta[..., None] * normal
 
 
-def _control_normals(net: np.ndarray, lay: _Layout) -> np.ndarray:
-    """Unit outward normals ``(n_u, n_v_pad, 3)`` of the surface with the padded control net
-    ``net`` at the Greville points of its control points (zero in padded columns)."""
+def _control_normals(surface: NURBS, lay: _Layout) -> np.ndarray:
+    """Unit outward normals ``(n_u, n_v_pad, 3)`` of ``surface`` at the Greville points of its
+    control points (zero in padded columns)."""
     U, V, p_u, p_v = lay.knots
-    n_v = lay.n_v
     gu = np.array([U[i + 1: i + p_u + 1].mean() for i in range(lay.n_u)])
-    gv = np.array([V[j + 1: j + p_v + 1].mean() for j in range(n_v)])
-    Bu = design_matrix_host(U, p_u, gu, n_derivs=1, periodic=True)
-    Bv = design_matrix_host(V, p_v, gv, n_derivs=1)
-    W = lay.weights[:, :n_v]
-    Pw = net[:, :n_v] * W[..., None]
-    A = [np.einsum("ai,ijk,bj->abk", Bu[a], Pw, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
-    w = [np.einsum("ai,ij,bj->ab", Bu[a], W, Bv[b], optimize=True) for a, b in ((0, 0), (1, 0), (0, 1))]
-    S = A[0] / w[0][..., None]
-    Su = (A[1] - w[1][..., None] * S) / w[0][..., None]
-    Sv = (A[2] - w[2][..., None] * S) / w[0][..., None]
-    n = np.cross(Su, Sv)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
-    if np.mean(np.einsum("abk,abk->ab", n, S - S.mean(axis=0, keepdims=True)) > 0) < 0.5:
-        n = -n
+    gv = np.array([V[j + 1: j + p_v + 1].mean() for j in range(lay.n_v)])
+    d = _derivatives(surface, gu, gv, 1)
+    n = np.cross(d[..., 1, 0, :], d[..., 0, 1, :])
+    n = _outward(n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300), d[..., 0, 0, :])
     out = np.zeros((lay.n_u, lay.n_v_pad, 3))
-    out[:, :n_v] = n
+    out[:, : lay.n_v] = n
     return out
 
 
@@ -427,8 +409,8 @@ def _jacobi_scale(lay: _Layout, weight, slope, sigma, options: RefineOptions, st
     """``1 / sqrt(diag(J^T J))`` per unknown (data, bending and anchoring), ``(n_u, n_v_pad)``:
     the solver works in these units, so that conjugate gradients converge in a few tens of
     steps although the data's weight varies from sample to sample (Marquardt's scaling)."""
-    Bu2 = lay.Bu[0] ** 2
-    Bv2 = lay.Bv[0, : lay.n_sv] ** 2
+    Bu2 = lay.Bu**2
+    Bv2 = lay.Bv[: lay.n_sv] ** 2
     g = (weight * (slope / sigma) ** 2).reshape(Bu2.shape[0], lay.n_sv)
     diag = np.einsum("ai,ab,bj->ij", Bu2, g, Bv2, optimize=True)  # (n_u, n_v_pad)
     diag = diag + stiffness * (options.bending * 20.0 + options.anchoring)
@@ -438,8 +420,8 @@ def _jacobi_scale(lay: _Layout, weight, slope, sigma, options: RefineOptions, st
 def _data_stiffness(lay: _Layout, weight, slope, sigma) -> float:
     """Mean diagonal of the data term's Gauss-Newton matrix per unknown (an offset along the
     normal): ``sum_k w_k (slope_k / sigma)^2 sum_j R_kj^2 / (n_u n_v)``."""
-    Bu2 = lay.Bu[0] ** 2  # (n_su, n_u)
-    Bv2 = lay.Bv[0, : lay.n_sv, : lay.n_v] ** 2
+    Bu2 = lay.Bu**2  # (n_su, n_u)
+    Bv2 = lay.Bv[: lay.n_sv, : lay.n_v] ** 2
     g = (weight * (slope / sigma) ** 2).reshape(Bu2.shape[0], lay.n_sv)
     total = float(np.einsum("ai,ab,bj->", Bu2, g, Bv2, optimize=True))
     return max(total / (lay.n_u * lay.n_v), 1e-12)
@@ -476,16 +458,17 @@ def _solve_stored(problem: RefineProblem, a0, atol, options: RefineOptions):
     return _exported.call(solve_flat, args, (0, 0, optx.RESULTS.successful))
 
 
-def _host_net(problem: RefineProblem, a) -> np.ndarray:
-    """The padded control net ``(n_u, n_v_pad, 3)`` at offsets ``a``, on the host."""
-    return np.asarray(problem.start) + np.asarray(a)[..., None] * np.asarray(problem.directions)
+def _candidate(surface: NURBS, problem: RefineProblem, a, lay: _Layout) -> NURBS:
+    """``surface`` with its control points moved by the offsets ``a`` ``(n_u, n_v_pad)`` mm."""
+    net = np.asarray(problem.start) + np.asarray(a)[..., None] * np.asarray(problem.directions)
+    return _with_net(surface, net, lay)
 
 
-def _edge_offset(problem: RefineProblem, net, image, facts) -> tuple[float, float]:
+def _edge_offset(problem: RefineProblem, surface: NURBS, image, facts) -> tuple[float, float]:
     """(RMS weighted data residual in sigmas, median |I - L| / slope in mm over weighted
-    samples) of the surface with padded control net ``net``, on the host."""
+    samples) of ``surface`` on the problem's samples, on the host."""
     lay = facts["layout"]
-    S = _host_surface_points(net, lay)[0][:, : lay.n_sv]
+    S = _derivatives(surface, lay.u, lay.v, 0)[..., 0, 0, :]
     I = image.sample(S + np.asarray(problem.inset)[:, : lay.n_sv])
     level = np.asarray(problem.level)[:, : lay.n_sv]
     r = np.asarray(problem.data_weight)[:, : lay.n_sv] * (I - level)
@@ -494,27 +477,25 @@ def _edge_offset(problem: RefineProblem, net, image, facts) -> tuple[float, floa
     return float(np.sqrt(np.mean(r**2))), float(np.median(off[sel])) if np.any(sel) else float("nan")
 
 
-def _min_jacobian(net, lay: _Layout) -> float:
-    """``min |S_u x S_v| / median`` at the samples of the surface with padded net ``net``."""
-    _, Su, Sv = (x[:, : lay.n_sv] for x in _host_surface_points(net, lay))
-    jac = np.linalg.norm(np.cross(Su, Sv), axis=-1)
+def _min_jacobian(surface: NURBS, lay: _Layout) -> float:
+    """``min |S_u x S_v| / median`` of ``surface`` at the samples."""
+    d = _derivatives(surface, lay.u, lay.v, 1)
+    jac = np.linalg.norm(np.cross(d[..., 1, 0, :], d[..., 0, 1, :]), axis=-1)
     return float(jac.min() / np.median(jac))
 
 
-def _solve_regular(problem: RefineProblem, a0, options: RefineOptions, lay: _Layout, floor: float):
+def _solve_regular(surface: NURBS, problem: RefineProblem, a0, options: RefineOptions, lay: _Layout,
+                   floor: float):
     """One pass's solve, redone with twice the bending (up to twice) while the result's
     ``min |S_u x S_v| / median`` is below ``floor``; ``(a, steps, message)``, ``a`` = ``a0``
     when no try kept the surface regular."""
-    for attempt in range(3):
-        # (an array: a Python float would be a static argument, one compilation per value)
-        atol = jnp.asarray(options.atol / float(np.median(np.asarray(problem.scale)[:, : lay.n_v])))
+    # (an array: a Python float would be a static argument, one compilation per value)
+    atol = jnp.asarray(options.atol / float(np.median(np.asarray(problem.scale)[:, : lay.n_v])))
+    for _ in range(3):
         a, n, code = _solve_stored(problem, a0, atol, options)
-        ok = bool(code == optx.RESULTS.successful)
-        message = "successful" if ok else optx.RESULTS[code]
-        if _min_jacobian(_host_net(problem, a), lay) >= floor:
-            return a, int(n), message
+        if _min_jacobian(_candidate(surface, problem, a, lay), lay) >= floor:
+            return a, int(n), "successful" if bool(code == optx.RESULTS.successful) else optx.RESULTS[code]
         problem = eqx.tree_at(lambda q: q.bend, problem, problem.bend * 2.0)
-        message = "not regular"
     return a0, int(n), "left out: the fitted surface was not regular (min |S_u x S_v| / median below min_jacobian)"
 
 
@@ -533,39 +514,38 @@ def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOption
         report of the solve. Deterministic: the same input gives the same surface.
 
     Raises:
-        FittingError: not such a surface, or a singular one.
+        FittingError: not such a surface, a singular one, or not such an image.
     """
     t0 = time.perf_counter()
     _check_surface(surface)
+    _check_image(image)
     lay = _layout(surface, options.samples_per_element)
     current, a = surface, None
     steps, converged, results = [], [], []
     # regularity kept: min_jacobian, or half the start's where that is already lower (a loft
     # through a real root's sections may start near 0.05; sub-millimetre offsets move it a bit)
-    floor = min(options.min_jacobian, 0.5 * _min_jacobian(_padded_net(surface, lay), lay))
+    floor = min(options.min_jacobian, 0.5 * _min_jacobian(surface, lay))
     for k in range(options.passes):
-        problem, facts = refine_problem(surface, image, current, options, _layout_cache=lay)
+        problem, facts = refine_problem(surface, image, current, options, layout=lay)
         a0 = jnp.zeros(problem.start.shape[:2]) if a is None else a
         if k == 0:
             first_facts = facts
-            before = _edge_offset(problem, _host_net(problem, a0), image, facts)
-        a, n, message = _solve_regular(problem, a0, options, lay, floor)
+            before = _edge_offset(problem, surface, image, facts)
+        a, n, message = _solve_regular(surface, problem, a0, options, lay, floor)
         steps.append(n)
         results.append(message)
         converged.append(message == "successful")
-        current = _with_net(surface, _host_net(problem, a), lay)
-    net = _host_net(problem, a)
-    after = _edge_offset(problem, net, image, facts)
-    S0 = first_facts["samples"]
-    S1 = _host_surface_points(net, lay)[0][:, : lay.n_sv].reshape(-1, 3)
-    move = np.linalg.norm(S1 - S0, axis=-1)
+        current = _candidate(surface, problem, a, lay)
+    after = _edge_offset(problem, current, image, facts)
+    S1 = _derivatives(current, lay.u, lay.v, 0)[..., 0, 0, :].reshape(-1, 3)
+    move = np.linalg.norm(S1 - first_facts["samples"], axis=-1)
     report = RefineReport(
         steps=steps, converged=converged, results=results,
         data_rms_before=before[0], data_rms_after=after[0],
         edge_offset_before_mm=before[1], edge_offset_after_mm=after[1],
         weighted_fraction=float(np.mean(first_facts["weight"] > 0.5)),
         displacement_median_mm=float(np.median(move)), displacement_max_mm=float(move.max()),
-        min_jacobian_relative=_min_jacobian(net, lay),
+        min_jacobian_relative=_min_jacobian(current, lay),
         samples=int(S1.shape[0]), unknowns=int(lay.n_u * lay.n_v),
         seconds=time.perf_counter() - t0)
     return RefineResult(current, report)

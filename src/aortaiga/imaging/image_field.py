@@ -238,7 +238,7 @@ class LumenImage:
 
     def half_width_mm(self, normals) -> np.ndarray:
         """The edge ramp's half width along unit ``normals`` (2.5 blur sigmas: 99 % of the step)."""
-        return 2.5 * self.blur_sigma_mm(normals)
+        return 2.5 * np.maximum(self.blur_sigma_mm(normals), 1e-3)
 
     def blur_variance_mm2(self, directions) -> np.ndarray:
         """The image's blur variance (mm^2) along unit ``directions`` ``(..., 3)``: the voxel
@@ -267,7 +267,7 @@ class LumenImage:
         p = np.asarray(points, dtype=np.float64)
         n = np.asarray(normals, dtype=np.float64)
         sig = np.maximum(self.blur_sigma_mm(n), 1e-3)
-        hw = 2.5 * sig
+        hw = self.half_width_mm(n)
         depth = np.clip(np.asarray(inner_reach_mm, dtype=np.float64), 0.5 * hw, 2.5 * hw)
         u = np.linspace(-1.0, 1.0, 24)  # profile positions: inside [-depth, 0], outside [0, W + 4 hw]
         t = np.where(u[None] < 0, u[None] * depth[:, None], u[None] * (wall_mm + 2.0 * hw[:, None]))
