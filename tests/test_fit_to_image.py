@@ -204,6 +204,8 @@ def test_refine_refuses_what_it_cannot_fit(tube):
         RefineOptions(method="newton")
     with pytest.raises(FittingError, match="wall_mm"):
         RefineOptions(wall_mm=0.0)
+    with pytest.raises(FittingError, match="needs an image"):
+        refine_to_image(_tube_surface(axis, centre, 9.0), vol)  # the Volume, not lumen_image(volume, ...)
     with pytest.raises(InputError, match="outside the image"):
         lumen_image(vol, centre[None] + 1000.0, margin_mm=1.0)
 
