@@ -6,7 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -93,6 +93,9 @@ def test_oblique_resampling_is_exact_for_linear_images_and_covers_the_volume(ang
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
     c, d = np.array(coef[:3]), coef[3]
     vol = Volume(idx @ (aff[:3, :3].T @ c) + (aff[:3, 3] @ c + d), aff)
+    # whole right angles (hypothesis found 0, 0, 90) make a signed permutation of the axes,
+    # which to_axial permutes instead of resampling (tested above)
+    assume(lps_permutation(vol) is None)
     ax = to_axial(vol, order=1, fill=np.nan)
     assert ax.meta["axial_reformat"] == "resampled"
     np.testing.assert_array_equal(ax.directions, [[0, 0, 1], [0, 1, 0], [1, 0, 0]])
