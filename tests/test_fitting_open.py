@@ -98,3 +98,49 @@ def test_bad_input():
     # a straight centerline is fine for an open curve
     line = np.c_[np.linspace(0, 100, 8), np.zeros(8), np.zeros(8)]
     assert float(interpolate_open(line, 3).residual_max) < 1e-10
+
+
+@pytest.mark.parametrize("order", [2, 3])
+@pytest.mark.parametrize("bucket", [False, True])
+def test_smoothing_energy_matches_scipy_normal_equations(order, bucket):
+    """The energy lambda int |C^(k)|^2 against normal equations built independently: scipy's
+    B-spline derivatives, integrated exactly by Gauss-Legendre (numpy) on every span."""
+    rng = np.random.default_rng(11 + order)
+    pts = _centerline(rng, m=2 * M)
+    n, lam = 10, 3e-7 if order == 3 else 1e-4
+    fit = approximate_open(pts, n, 3, fix_ends=False, smoothing=lam, smoothing_order=order, bucket=bucket)
+    t, U = np.asarray(fit.parameters), np.asarray(fit.knots)
+    A = BSpline.design_matrix(t, U, 3).toarray()
+    x, w = np.polynomial.legendre.leggauss(3)
+    br = np.unique(U)
+    q = ((br[:-1, None] + br[1:, None]) / 2 + (br[1:, None] - br[:-1, None]) / 2 * x).ravel()
+    wq = ((br[1:, None] - br[:-1, None]) / 2 * w).ravel()
+    Bk = np.stack([BSpline(U, np.eye(n)[j], 3)(q, nu=order) for j in range(n)], axis=1)
+    m = len(t)
+    K = A.T @ A / m + lam * Bk.T @ (wq[:, None] * Bk)
+    ref = np.linalg.solve(K, A.T @ pts / m)
+    np.testing.assert_allclose(fit.control_points, ref, rtol=0, atol=1e-8 * np.abs(ref).max())
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.floats(1e-6, 1e-2))
+def test_third_derivative_energy_leaves_quadratics_unbiased(seed, lam):
+    """C''' of a quadratic is 0: whatever lambda, order 3 returns the quadratic (order 2 would
+    flatten it); a cubic's fit moves towards lower jerk as lambda grows."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(np.r_[0.0, rng.uniform(0, 1, 30), 1.0])
+    coef = rng.normal(scale=20.0, size=(3, 3))
+    pts = coef[0] + t[:, None] * coef[1] + t[:, None] ** 2 * coef[2]
+    fit = approximate_open(pts, 8, 3, parameters=t, fix_ends=False, smoothing=lam, smoothing_order=3)
+    ref = BSpline(np.asarray(fit.knots), np.asarray(fit.control_points), 3)(t)
+    np.testing.assert_allclose(ref, pts, rtol=0, atol=1e-8 * (1 + np.abs(pts).max()))
+    bent = approximate_open(pts, 8, 3, parameters=t, fix_ends=False, smoothing=lam, smoothing_order=2)
+    assert float(bent.residual_max) > float(fit.residual_max)
+
+
+def test_smoothing_order_checked():
+    pts = _centerline(np.random.default_rng(6))
+    with pytest.raises(FittingError, match="smoothing_order"):
+        approximate_open(pts, 6, 3, smoothing=1.0, smoothing_order=4)
+    with pytest.raises(FittingError, match="smoothing_order"):
+        approximate_open(pts, 6, 3, smoothing=1.0, smoothing_order=0)

@@ -122,7 +122,9 @@ def test_fit_averages_noisy_centroids(noisy_helix_fit):
 
 def test_arclength_tables_match_the_exact_helix():
     s = np.linspace(0.0, 120.0, 241)
-    cl = fit_centerline(helix(s), knot_spacing_mm=5.0)
+    # exact data, plain least squares: the tables, not the fit, are under test (the default
+    # change-of-curvature energy would trade ~0.1 mm of the helix for a lower third derivative)
+    cl = fit_centerline(helix(s), knot_spacing_mm=5.0, smoothing=0.0)
     assert abs(cl.length_mm - 120.0) < 1e-3
     st_ = np.linspace(0, cl.length_mm, 40)
     assert np.abs(cl.points(st_) - helix(st_)).max() < 2e-3
@@ -159,7 +161,7 @@ def test_arclength_inversion_against_scipy_quad(seed, n):
 
 def test_closest_point_and_distance():
     s = np.linspace(0.0, 120.0, 241)
-    cl = fit_centerline(helix(s), knot_spacing_mm=5.0)
+    cl = fit_centerline(helix(s), knot_spacing_mm=5.0, smoothing=0.0)  # the exact helix's arclength
     st_ = np.array([10.0, 50.0, 90.0])
     n, _ = helix_frenet(st_)
     off = cl.points(st_) - 2.5 * n  # 2.5 mm outward, along the principal normal
@@ -187,3 +189,47 @@ def test_bad_input_raises_geometry_error():
         cl.points([cl.length_mm + 1.0])
     with pytest.raises(GeometryError):
         double_reflection_frames(np.zeros((3, 3)), np.zeros((3, 3)))
+
+
+def _straight_path(seed: int, hook_mm: float = 0.0) -> np.ndarray:
+    """Centroids every 2.5 mm along a straight 200 mm vessel (LPS z down), 0.3 mm noise; the
+    last three drift sideways by up to ``hook_mm`` (a tracker's last, cut planes)."""
+    rng = np.random.default_rng(seed)
+    s = np.arange(0.0, 200.0, 2.5)
+    path = np.c_[np.zeros_like(s), np.zeros_like(s), -s] + rng.normal(scale=0.3, size=(s.size, 3))
+    path[-3:, 0] += hook_mm * np.array([1 / 3, 2 / 3, 1.0])
+    return path
+
+
+def _end_tilt_deg(cl) -> np.ndarray:
+    t = cl.tangents(np.array([0.0, cl.length_mm]))
+    return np.degrees(np.arccos(np.abs(t[:, 2])))
+
+
+def test_smoothing_keeps_the_free_ends_from_hooking():
+    """A least-squares cubic with free ends follows the last few noisy centroids (the end span
+    has the highest leverage): 6-35 degrees of end tilt on a straight vessel with 0.3 mm noise.
+    The change-of-curvature energy keeps it within a few degrees; unsmoothed is worse."""
+    tilt = {sm: np.array([_end_tilt_deg(fit_centerline(_straight_path(k), radius_mm=12.0, smoothing=sm))
+                          for k in range(6)]) for sm in (0.0, 1.0)}
+    assert tilt[1.0].max() < 10.0 and np.median(tilt[1.0]) < 3.0, tilt[1.0]
+    assert tilt[0.0].max() > 2 * tilt[1.0].max(), (tilt[0.0], tilt[1.0])
+    hooked = [_end_tilt_deg(fit_centerline(_straight_path(k, hook_mm=1.5), radius_mm=12.0))[1] for k in range(3)]
+    plain = [_end_tilt_deg(fit_centerline(_straight_path(k, hook_mm=1.5), radius_mm=12.0, smoothing=0.0))[1]
+             for k in range(3)]
+    assert max(hooked) < 0.6 * max(plain), (hooked, plain)
+
+
+def test_smoothing_does_not_flatten_an_arch():
+    """Third derivative, not curvature: a half circle of 35 mm radius between straight limbs
+    (the arch's shape, 12 mm vessel radius) is followed within 0.05 mm of the fit without the
+    energy (0.24 against 0.20 mm at most, with 0.2 mm noise)."""
+    R = 35.0
+    a = np.linspace(0.0, np.pi, 45)
+    pts = np.vstack([np.c_[np.full(30, R), np.zeros(30), np.linspace(-75.0, -2.5, 30)],
+                     np.c_[R * np.cos(a), np.zeros_like(a), R * np.sin(a)],
+                     np.c_[np.full(30, -R), np.zeros(30), np.linspace(-2.5, -75.0, 30)]])
+    noisy = pts + np.random.default_rng(1).normal(scale=0.2, size=pts.shape)
+    dev = {sm: fit_centerline(noisy, radius_mm=12.0, smoothing=sm).distance_to(pts) for sm in (0.0, 1.0)}
+    assert dev[1.0].max() < 0.35 and np.median(dev[1.0]) < 0.15, dev[1.0].max()
+    assert dev[1.0].max() < dev[0.0].max() + 0.08

@@ -241,8 +241,8 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
     return raise_if_failed(unflatten_batch(fit, batch), "interpolate_open")
 
 
-def _approx_one(D, w, prm, count, n_valid, smoothing, n, p, parametrization, fix_ends, solver,
-                linear_solver, n_project):
+def _approx_one(D, w, prm, count, n_valid, smoothing, order, n, p, parametrization, fix_ends,
+                solver, linear_solver, n_project):
     # Padded shapes (aortaiga.fitting._bucket): the first ``count`` points are data (the rest
     # have weight 0) and the first ``n_valid`` of the ``n`` unknowns are wanted; the others'
     # basis functions vanish on [0, 1] and identity rows fix them at 0, so the data's solution
@@ -254,9 +254,10 @@ def _approx_one(D, w, prm, count, n_valid, smoothing, n, p, parametrization, fix
     sw = jnp.sqrt(w / jnp.sum(w))[:, None]
     rows, rhs = [sw * A], [sw * D]
     if smoothing is not None:
-        q, wq = span_quadrature(U[p:n + 1], max(p - 1, 1))
-        B2 = design_matrix(U, p, q, n_derivs=2)[2]
-        rows.append(jnp.sqrt(smoothing * wq)[:, None] * B2)
+        # Gauss with p - order + 1 points per span integrates (C^(order))^2 exactly
+        q, wq = span_quadrature(U[p:n + 1], max(p - order + 1, 1))
+        Bk = design_matrix(U, p, q, n_derivs=order)[order]
+        rows.append(jnp.sqrt(smoothing * wq)[:, None] * Bk)
         rhs.append(jnp.zeros((q.shape[0], D.shape[-1]), D.dtype))
     M = jnp.concatenate(rows, axis=0)
     R = jnp.concatenate(rhs, axis=0)
@@ -293,9 +294,9 @@ def _approx_one(D, w, prm, count, n_valid, smoothing, n, p, parametrization, fix
 
 
 @eqx.filter_jit
-def _approx_batch(D, w, prm, count, n_valid, smoothing, n, p, parametrization, fix_ends, solver,
-                  linear_solver, n_project):
-    args = (count, n_valid, smoothing, n, p, parametrization, fix_ends, solver, linear_solver,
+def _approx_batch(D, w, prm, count, n_valid, smoothing, order, n, p, parametrization, fix_ends,
+                  solver, linear_solver, n_project):
+    args = (count, n_valid, smoothing, order, n, p, parametrization, fix_ends, solver, linear_solver,
             n_project)
     if prm is None:
         return jax.vmap(lambda d, ww: _approx_one(d, ww, None, *args))(D, w)
@@ -303,19 +304,23 @@ def _approx_batch(D, w, prm, count, n_valid, smoothing, n, p, parametrization, f
 
 
 def approximate_open(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
-                     parameters=None, smoothing: float | None = None, weights=None,
-                     fix_ends: bool = True, solver=None, linear_solver=None,
+                     parameters=None, smoothing: float | None = None, smoothing_order: int = 2,
+                     weights=None, fix_ends: bool = True, solver=None, linear_solver=None,
                      n_project: int = 0, bucket: bool = False) -> CurveFit:
     """Open (clamped) least-squares B-spline with ``n_control`` control points.
 
-    Minimises ``sum_k w_k |C(t_k) - D_k|^2 / sum_k w_k + lambda int_0^1 |C''(u)|^2 du``
-    (the bending energy in mm^2, integrated exactly by Gauss quadrature per span).
+    Minimises ``sum_k w_k |C(t_k) - D_k|^2 / sum_k w_k + lambda int_0^1 |C^(k)(u)|^2 du``
+    with ``k = smoothing_order``: ``k = 2`` the bending energy (in mm^2, per unit parameter),
+    ``k = 3`` the energy of the change of curvature, which leaves a curve of slowly varying
+    curvature (an arc) nearly unbiased and damps a short hook (P-splines, Eilers & Marx 1996,
+    in their continuous form); integrated exactly by Gauss quadrature per span.
 
     Args:
         points: ``B + (m, dim)`` in mm.
         n_control: ``n`` with ``p + 1 <= n <= m`` (``n >= 3`` with ``fix_ends``).
         degree, parametrization, parameters: as :func:`interpolate_open`.
         smoothing: ``lambda >= 0`` or ``None`` (no energy term).
+        smoothing_order: ``k`` of the energy, ``1 <= k <= degree``.
         weights: optional per-point weights ``B + (m,)`` ``>= 0``.
         fix_ends: the curve starts at the first and ends at the last point exactly (The NURBS
             Book A9.7); otherwise they are fitted like the others.
@@ -351,6 +356,10 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         )
     w = np.ones(flat.shape[:2]) if weights is None else prepare_weights(weights, flat, batch, what)
     lam = prepare_smoothing(smoothing, what)
+    order = int(smoothing_order)
+    if not 1 <= order <= p:
+        raise FittingError(f"{what}: smoothing_order must be between 1 and the degree {p}, got "
+                           f"{smoothing_order!r}")
     b, m = flat.shape[:2]
     if bucket and is_concrete(flat) and is_concrete(w) and (prm is None or is_concrete(prm)):
         # Bucketed batch, point and control-point counts (aortaiga.fitting._bucket), exact (see
@@ -362,12 +371,12 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         D, w_p = device_array(pad_batch(D, B)), device_array(pad_batch(w_p, B))
         prm_p = None if prm_p is None else device_array(pad_batch(prm_p, B))
         fit = run_batch(_approx_batch, (D, w_p, prm_p, np.asarray(m, dtype=np.int32),
-                                        np.asarray(n, dtype=np.int32), lam, N, p,
+                                        np.asarray(n, dtype=np.int32), lam, order, N, p,
                                         parametrization_index(parametrization), bool(fix_ends),
                                         solver, linear_solver, int(n_project)), p, False)
         fit = _unpad(fit, b, m, n, p)
     else:
-        fit = run_batch(_approx_batch, (flat, w, prm, None, None, lam, n, p,
+        fit = run_batch(_approx_batch, (flat, w, prm, None, None, lam, order, n, p,
                                         parametrization_index(parametrization), bool(fix_ends),
                                         solver, linear_solver, int(n_project)), p, False)
     return raise_if_failed(unflatten_batch(fit, batch), what)

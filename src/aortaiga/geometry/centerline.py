@@ -284,16 +284,27 @@ def default_knot_spacing(radius_mm: float | None, path_length_mm: float, n_point
     return float(path_length_mm) * 4.0 / max(1, n_points - 1)
 
 
-def _least_squares_open(points, params, n_control, degree):
+#: Default weight of the centerline's change-of-curvature energy (:func:`fit_centerline`).
+DEFAULT_SMOOTHING = 1.0
+
+
+def _least_squares_open(points, params, n_control, degree, smoothing):
     """Open least-squares B-spline fit (:func:`aortaiga.fitting.approximate_open`, knots by
-    The NURBS Book eqs. 9.68-9.69). The ends are fitted like every other centroid
-    (``fix_ends=False``): pinning the curve to the first and last noisy centroid would carry
-    their noise into the end sections."""
+    The NURBS Book eqs. 9.68-9.69) with the third-derivative energy of :func:`fit_centerline`.
+    The ends are fitted like every other centroid (``fix_ends=False``): pinning the curve to
+    the first and last noisy centroid would carry their noise into the end sections."""
     from ..fitting.open import approximate_open
 
+    p, spans = int(degree), int(n_control) - int(degree)
+    # On u in [0, 1] with ~uniform knots, C''' = p (p-1) (p-2) spans^3 (third difference of
+    # the control points) per span: this lambda makes the energy term smoothing times the mean
+    # over the spans of |third difference|^2, against the mean squared residual.
+    lam = None if not smoothing or p < 3 else (
+        float(smoothing) / (p * (p - 1) * (p - 2)) ** 2 / float(spans) ** 6)
     try:
-        fit = approximate_open(np.asarray(points), int(n_control), degree=int(degree),
+        fit = approximate_open(np.asarray(points), int(n_control), degree=p,
                                parameters=np.asarray(params), fix_ends=False, n_project=0,
+                               smoothing=lam, smoothing_order=3,
                                bucket=True)  # centroid counts vary per scan
     except FittingError as exc:
         raise GeometryError(f"centerline fit failed: {exc}") from None
@@ -308,8 +319,21 @@ def fit_centerline(
     n_control: int | None = None,
     degree: int = 3,
     parameter_corrections: int = 3,
+    smoothing: float = DEFAULT_SMOOTHING,
 ) -> Centerline:
     """Fit a smooth open B-spline centerline to ordered lumen centroids by least squares.
+
+    The fit minimizes the mean squared distance of the centroids plus ``smoothing`` times the
+    mean, over the knot spans, of the squared third difference of the control points: the
+    continuous form of a P-spline penalty (Eilers & Marx 1996), the third-derivative energy of
+    :func:`aortaiga.fitting.approximate_open` with ``smoothing_order=3``. The third
+    derivative and not the second, so that the arch's curvature is not flattened; what it
+    damps is curvature that changes within one span: the hook a free end makes after the last
+    few centroids (the tracker's last planes, biased by its stop), which tilted the end
+    sections 15-20 degrees against their neighbours and creased the loft there, and the
+    wobble of the tangent through the arch, which tilted neighbouring sections against each
+    other. ``smoothing`` is dimensionless: 1 weighs a third difference of ``d`` mm in every
+    span like a residual of ``d`` mm at every centroid.
 
     Args:
         path_lps: centroids ordered from the aortic root (ascending end) to the distal
@@ -320,6 +344,8 @@ def fit_centerline(
         n_control: number of control points overriding both (``degree < n_control <= P``).
         degree: polynomial degree (3 = cubic).
         parameter_corrections: rounds of projecting the centroids onto the fit and refitting.
+        smoothing: weight of the change-of-curvature energy (``>= 0``; 0 is plain least
+            squares; ignored below degree 3).
 
     Returns:
         The :class:`Centerline`, oriented like ``path_lps`` (root first), with
@@ -373,7 +399,7 @@ def fit_centerline(
         c = chord
     params = np.concatenate([[0.0], np.cumsum(c)]) / np.sum(c)
     params[-1] = 1.0  # exactly, whatever the rounding of the sum
-    spline = _least_squares_open(x, params, n_control, p)
+    spline = _least_squares_open(x, params, n_control, p, smoothing)
     cl = centerline_from_spline(spline)
     for _ in range(int(parameter_corrections)):
         u = cl._closest_parameter(x)
@@ -382,7 +408,7 @@ def fit_centerline(
         u[0], u[-1] = 0.0, 1.0
         if np.any(np.diff(u) <= 0):
             break  # projections out of order (a hairpin in the noise): keep the previous fit
-        spline = _least_squares_open(x, u, n_control, p)
+        spline = _least_squares_open(x, u, n_control, p, smoothing)
         cl = centerline_from_spline(spline)
     res = cl.distance_to(x)
     return centerline_from_spline(spline, residuals_mm=res, knot_spacing_mm=h)
