@@ -135,9 +135,14 @@ def _poisson_coefficients():
     return exact, rhs, grad
 
 
-def solve_neumann_poisson(mesh, p: int, coefficients):
+def solve_neumann_poisson(mesh, p: int, coefficients, solver: str = "direct"):
     """-Lap u + u = f with du/dn = grad(u_exact) . n on the whole boundary, NURBS space of
-    degree p, solved directly (scipy); returns (L2 error, H1-seminorm error, dofs)."""
+    degree p; returns (L2 error, H1-seminorm error, dofs).
+
+    ``solver="direct"``: scipy's sparse LU. ``"cg"``: MFEM's conjugate gradients with Jacobi
+    (the system is SPD; the mass term keeps it to a few hundred iterations), to a residual
+    1e-13 of the right-hand side's, far below the discretization error; for p = 3 and the
+    larger meshes, where the LU's fill-in takes minutes and gigabytes."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
 
@@ -158,15 +163,28 @@ def solve_neumann_poisson(mesh, p: int, coefficients):
     a.Assemble()
     a.Finalize()
     K = a.SpMat()
-    n = K.Height()
-    M = sp.csr_matrix((K.GetDataArray().copy(), K.GetJArray().copy(), K.GetIArray().copy()), shape=(n, n))
     x = mfem.GridFunction(fes)
-    x.Assign(sla.spsolve(M.tocsc(), b.GetDataArray().copy()))
+    if solver == "cg":
+        x.Assign(0.0)
+        jacobi = mfem.DSmoother(K)
+        cg = mfem.CGSolver()
+        cg.SetRelTol(1e-13)
+        cg.SetAbsTol(0.0)
+        cg.SetMaxIter(20000)
+        cg.SetPreconditioner(jacobi)
+        cg.SetOperator(K)
+        cg.Mult(b, x)
+        if not cg.GetConverged():
+            raise RuntimeError(f"CG did not converge in {cg.GetNumIterations()} iterations")
+    else:
+        n = K.Height()
+        M = sp.csr_matrix((K.GetDataArray().copy(), K.GetJArray().copy(), K.GetIArray().copy()), shape=(n, n))
+        x.Assign(sla.spsolve(M.tocsc(), b.GetDataArray().copy()))
     irs = [mfem.IntRules.Get(i, q) for i in range(mfem.Geometry.NumGeom)]
     return x.ComputeL2Error(exact, irs), x.ComputeGradError(grad, irs), fes.GetTrueVSize()
 
 
-def poisson_rates(solid, p: int, levels: int, folder):
+def poisson_rates(solid, p: int, levels: int, folder, solver: str = "direct"):
     """L2 and H1 rates of :func:`solve_neumann_poisson` on a solid exported by us to MFEM and
     refined uniformly by MFEM (degree elevated by MFEM to p first)."""
     from aortaiga.iga.export import export
@@ -180,6 +198,39 @@ def poisson_rates(solid, p: int, levels: int, folder):
     for level in range(levels):
         if level:
             mesh.UniformRefinement()
-        errors.append(solve_neumann_poisson(mesh, p, coefficients)[:2])
+        errors.append(solve_neumann_poisson(mesh, p, coefficients, solver)[:2])
     E = np.asarray(errors)
     return np.log2(E[:-1, 0] / E[1:, 0]), np.log2(E[:-1, 1] / E[1:, 1])
+
+
+def coarse_refit(surface, p: int, n_u: int, n_v: int) -> NURBS:
+    """The surface approximated in a coarse space (n_u periodic x n_v open functions, degree p)
+    by least squares on a dense grid: the same shape with few elements, so that a convergence
+    study on its solid starts coarse enough to be refined four times."""
+    from aortaiga.splines.host import design_matrix_host, evaluate_host
+    from aortaiga.splines.knots import open_uniform_knot_vector, uniform_periodic_knot_vector
+
+    (u0, u1), (v0, v1) = surface.domain
+    us, vs = np.linspace(u0, u1, 6 * n_u, endpoint=False), np.linspace(v0, v1, 6 * n_v)
+    X = evaluate_host(surface, *np.meshgrid(us, vs, indexing="ij"))
+    U, V = uniform_periodic_knot_vector(n_u, p), open_uniform_knot_vector(n_v, p)
+    a = (us - u0) / (u1 - u0) * (U[-p - 1] - U[p]) + U[p]
+    Bu = design_matrix_host(U, p, a, periodic=True)
+    Bv = design_matrix_host(V, p, (vs - v0) / (v1 - v0))
+    C = np.einsum("ia,abk->ibk", np.linalg.pinv(Bu), X)
+    C = np.einsum("jb,ibk->ijk", np.linalg.pinv(Bv), C)
+    return NURBS((U, V), np.concatenate([C, C[:p]], 0), (p, p), periodic=(True, False))
+
+
+def phantom_aorta_solid(folder):
+    """The demo's phantom aorta (MR, axial) written as DICOM under ``folder``, reconstructed,
+    its surface refitted coarsely (quadratic, 8 x 8 functions: the arch kept, the branches'
+    bumps smoothed) and built as an O-grid with one radial element: 72 elements for the whole
+    thoracic aorta, coarse enough to be refined four or five times."""
+    from aortaiga.iga.solid import SolidOptions, solid_lumen
+    from aortaiga.imaging.phantom import write_phantom_series
+    from aortaiga.pipeline import reconstruct
+
+    write_phantom_series(folder / "dicom", modality="MR", orientation="axial", seed=0)
+    surface = reconstruct(folder / "dicom", folder / "out", figures=False).surface
+    return solid_lumen(coarse_refit(surface, 2, 8, 8), SolidOptions(radial_elements=1))

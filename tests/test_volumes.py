@@ -243,7 +243,7 @@ def test_mfem_loads_lumen_and_wall_with_our_volume(tmp_path):
     assert set(mesh.bdr_attributes.ToList()) == {1, 2, 3, 4}
 
 
-@pytest.mark.parametrize("p, levels", [(2, 4), pytest.param(3, 4, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("p, levels", [(2, 4), pytest.param(3, 5, marks=pytest.mark.slow)])
 def test_poisson_on_the_solid_bent_tube_converges_at_optimal_rates(tmp_path, p, levels):
     """-Lap u + u = f, du/dn = g (pure Neumann data from the exact solution, so no boundary
     projection enters), on the O-grid of an exact torus sector, uniform h-refinement by MFEM."""
@@ -252,12 +252,11 @@ def test_poisson_on_the_solid_bent_tube_converges_at_optimal_rates(tmp_path, p, 
 
     tube = construct.torus_sector(40.0, 10.0, np.pi / 2, periodic=True, n_arcs=4, n_arcs_axis=2)
     mp = solid_lumen(tube, SolidOptions(radial_elements=1))
-    l2, h1 = poisson_rates(mp, p, levels, tmp_path)
+    # p = 3 at five levels (61 309 dofs): CG, where the direct solve took 15 minutes
+    l2, h1 = poisson_rates(mp, p, levels, tmp_path, solver="direct" if p == 2 else "cg")
     print(f"p = {p}: L2 rates {np.round(l2, 3)}, H1 rates {np.round(h1, 3)}")
-    if p == 2:  # measured 3.08 / 2.08 from 1496 to 8056 dofs
-        assert abs(l2[-1] - (p + 1)) < 0.15 and abs(h1[-1] - p) < 0.15
-    else:  # still pre-asymptotic at 10941 dofs (measured 4.35 / 3.23): at least optimal
-        assert l2[-1] > p + 1 - 0.15 and h1[-1] > p - 0.15
+    # measured: p = 2 3.08 / 2.08 (1496 -> 8056 dofs), p = 3 4.09 / 3.04 (10 941 -> 61 309)
+    assert abs(l2[-1] - (p + 1)) < 0.15 and abs(h1[-1] - p) < 0.15
 
 
 def test_reconstruct_volumes_refuses_a_folded_lumen_and_says_where():
@@ -282,40 +281,23 @@ def test_reconstruct_volumes_refuses_a_folded_lumen_and_says_where():
     assert good.lumen is not None and good.wall is not None and good.warnings() == []
 
 
-def _coarse_refit(surface, p: int, n_u: int, n_v: int) -> NURBS:
-    """The surface approximated in a coarse space (n_u periodic x n_v open functions, degree p)
-    by least squares on a dense grid: the same shape with few elements, so that a convergence
-    study on its solid starts coarse enough to be refined four times."""
-    from aortaiga.splines.host import design_matrix_host
-
-    (u0, u1), (v0, v1) = surface.domain
-    us, vs = np.linspace(u0, u1, 6 * n_u, endpoint=False), np.linspace(v0, v1, 6 * n_v)
-    X = evaluate_host(surface, *np.meshgrid(us, vs, indexing="ij"))
-    U, V = uniform_periodic_knot_vector(n_u, p), open_uniform_knot_vector(n_v, p)
-    a = (us - u0) / (u1 - u0) * (U[-p - 1] - U[p]) + U[p]
-    Bu = design_matrix_host(U, p, a, periodic=True)
-    Bv = design_matrix_host(V, p, (vs - v0) / (v1 - v0))
-    C = np.einsum("ia,abk->ibk", np.linalg.pinv(Bu), X)
-    C = np.einsum("jb,ibk->ijk", np.linalg.pinv(Bv), C)
-    return NURBS((U, V), np.concatenate([C, C[:p]], 0), (p, p), periodic=(True, False))
-
-
 @pytest.mark.slow
-def test_poisson_on_the_solid_of_a_reconstructed_phantom_aorta(tmp_path):
+@pytest.mark.parametrize("p, levels", [(2, 5), (3, 4)])
+def test_poisson_on_the_solid_of_a_reconstructed_phantom_aorta(tmp_path, p, levels):
     """The phantom aorta reconstructed from its DICOM series, its surface refitted coarsely
-    (quadratic, 8 x 8 functions: arch, branches' bumps smoothed), its O-grid in MFEM: Poisson
-    converges, at least at the optimal rates (measured L2 2.78, 3.51, 3.37; H1 2.18, 2.47, 2.24
-    up to 46 800 dofs: still above p + 1 and p, the pre-asymptotic range of 72 elements for
-    the whole thoracic aorta)."""
+    (quadratic, 8 x 8 functions: arch, branches' bumps smoothed), its O-grid (72 elements for the
+    whole thoracic aorta) in MFEM, solved by CG. p = 3 reaches the optimal rates from 13 056
+    dofs on; p = 2 converges from above and is still 0.21 over p + 1 in L2 at 333 200 dofs
+    (measured L2 2.78, 3.52, 3.38, 3.21; H1 2.18, 2.48, 2.24, 2.09)."""
     pytest.importorskip("mfem.ser")
-    from aortaiga.imaging.phantom import write_phantom_series
-    from aortaiga.pipeline import reconstruct
-    from mfem_support import poisson_rates
+    from mfem_support import phantom_aorta_solid, poisson_rates
 
-    _, truth = write_phantom_series(tmp_path / "dicom", modality="MR", orientation="axial", seed=0)
-    surface = reconstruct(tmp_path / "dicom", tmp_path / "out", figures=False).surface
-    mp = solid_lumen(_coarse_refit(surface, 2, 8, 8), SolidOptions(radial_elements=1))
+    mp = phantom_aorta_solid(tmp_path)
     assert jacobian_report(mp).negative == 0
-    l2, h1 = poisson_rates(mp, 2, 4, tmp_path)
-    print(f"phantom aorta, p = 2: L2 rates {np.round(l2, 3)}, H1 rates {np.round(h1, 3)}")
-    assert l2[-1] > 3 - 0.15 and h1[-1] > 2 - 0.15
+    l2, h1 = poisson_rates(mp, p, levels, tmp_path, solver="cg")
+    print(f"phantom aorta, p = {p}: L2 rates {np.round(l2, 3)}, H1 rates {np.round(h1, 3)}")
+    assert abs(h1[-1] - p) < 0.15
+    if p == 3:
+        assert abs(l2[-1] - (p + 1)) < 0.15
+    else:  # pre-asymptotic: above optimal and falling towards it level by level
+        assert p + 1 - 0.15 < l2[-1] < l2[-2] < l2[-3]
