@@ -218,6 +218,8 @@ def test_smoothing_keeps_the_free_ends_from_hooking():
     plain = [_end_tilt_deg(fit_centerline(_straight_path(k, hook_mm=1.5), radius_mm=12.0, smoothing=0.0))[1]
              for k in range(3)]
     assert max(hooked) < 0.6 * max(plain), (hooked, plain)
+    with pytest.raises(GeometryError, match="smoothing"):
+        fit_centerline(_straight_path(0), smoothing=-1.0)
 
 
 def test_smoothing_does_not_flatten_an_arch():

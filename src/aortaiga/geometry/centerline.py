@@ -329,10 +329,10 @@ def fit_centerline(
     :func:`aortaiga.fitting.approximate_open` with ``smoothing_order=3``. The third
     derivative and not the second, so that the arch's curvature is not flattened; what it
     damps is curvature that changes within one span: the hook a free end makes after the last
-    few centroids (the tracker's last planes, biased by its stop), which tilted the end
-    sections 15-20 degrees against their neighbours and creased the loft there, and the
-    wobble of the tangent through the arch, which tilted neighbouring sections against each
-    other. ``smoothing`` is dimensionless: 1 weighs a third difference of ``d`` mm in every
+    few centroids (the tracker's last planes, biased by its stop), which tilts the end
+    sections against their neighbours and creases the loft there, and the wobble of the
+    tangent through the arch, which tilts neighbouring sections against each other (measured
+    in docs/architecture.md and docs/volumes.md). ``smoothing`` is dimensionless: 1 weighs a third difference of ``d`` mm in every
     span like a residual of ``d`` mm at every centroid.
 
     Args:
@@ -355,6 +355,8 @@ def fit_centerline(
         GeometryError: fewer than ``degree + 2`` distinct centroids, non-finite values, a path
             with no extent, or a failed fit.
     """
+    if not (math.isfinite(float(smoothing)) and float(smoothing) >= 0):
+        raise GeometryError(f"smoothing must be a finite number >= 0, got {smoothing!r}")
     x = np.asarray(path_lps, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3:
         raise GeometryError(f"centroids must have shape (P, 3) (LPS mm), got {x.shape}")
