@@ -220,6 +220,9 @@ def test_smoothing_keeps_the_free_ends_from_hooking():
     assert max(hooked) < 0.6 * max(plain), (hooked, plain)
     with pytest.raises(GeometryError, match="smoothing"):
         fit_centerline(_straight_path(0), smoothing=-1.0)
+    # below degree 3 the energy has nothing to act on: ignored, and the fit still runs
+    quad = fit_centerline(_straight_path(0), radius_mm=12.0, degree=2)
+    assert abs(quad.length_mm - 197.5) < 2.0
 
 
 def test_smoothing_does_not_flatten_an_arch():

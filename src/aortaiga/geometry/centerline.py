@@ -304,7 +304,7 @@ def _least_squares_open(points, params, n_control, degree, smoothing):
     try:
         fit = approximate_open(np.asarray(points), int(n_control), degree=p,
                                parameters=np.asarray(params), fix_ends=False, n_project=0,
-                               smoothing=lam, smoothing_order=3,
+                               smoothing=lam, smoothing_order=2 if lam is None else 3,
                                bucket=True)  # centroid counts vary per scan
     except FittingError as exc:
         raise GeometryError(f"centerline fit failed: {exc}") from None
