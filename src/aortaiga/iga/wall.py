@@ -308,12 +308,16 @@ def thickness_along_normal(wall: NURBS, u, v, iterations: int = 30) -> np.ndarra
     a, b = u.copy(), v.copy()
     s = np.linalg.norm(derivatives_host(outer, a, b, order=0)[:, 0, 0] - x, axis=-1)
     (v0, v1) = outer.domain[1]
+    todo = np.arange(u.size)  # Newton on the points not yet converged only
     for _ in range(iterations):
-        Do = derivatives_host(outer, a, b, order=1)
-        r = Do[:, 0, 0] - x - s[:, None] * n
-        J = np.stack([Do[:, 1, 0], Do[:, 0, 1], -n], axis=-1)
+        Do = derivatives_host(outer, a[todo], b[todo], order=1)
+        r = Do[:, 0, 0] - x[todo] - s[todo, None] * n[todo]
+        J = np.stack([Do[:, 1, 0], Do[:, 0, 1], -n[todo]], axis=-1)
         step = np.linalg.solve(J, -r[..., None])[..., 0]
-        a, b, s = a + step[:, 0], np.clip(b + step[:, 1], v0, v1), s + step[:, 2]
-        if np.max(np.abs(step)) < 1e-13:
+        a[todo] += step[:, 0]
+        b[todo] = np.clip(b[todo] + step[:, 1], v0, v1)
+        s[todo] += step[:, 2]
+        todo = todo[np.max(np.abs(step), axis=1) >= 1e-13]
+        if todo.size == 0:
             break
     return s
