@@ -11,10 +11,10 @@ printed.
 
     python examples/poisson_on_solid_lumen.py --degree 2 --levels 4                  # ~15 s
     python examples/poisson_on_solid_lumen.py --degree 3 --levels 5 --solver cg      # 61 309 dofs
-    python examples/poisson_on_solid_lumen.py --shape phantom --degree 2 --levels 5 --solver cg
+    python examples/poisson_on_solid_lumen.py --shape phantom --degree 3 --levels 4 --solver cg
 
 Measured (docs/volumes.md): bent tube p = 2, last rates 3.08 / 2.08; p = 3, 4.09 / 3.04;
-phantom aorta p = 3 (four levels) 4.0 / 3.0; p = 2 (five levels, 333 200 dofs) 3.21 / 2.09.
+phantom aorta p = 3 (four levels) 4.01 / 3.02; p = 2 (six levels, 2 509 584 dofs, 13 GB) 3.11 / 2.04.
 """
 
 from __future__ import annotations

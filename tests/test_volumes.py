@@ -282,13 +282,14 @@ def test_reconstruct_volumes_refuses_a_folded_lumen_and_says_where():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("p, levels", [(2, 5), (3, 4)])
+@pytest.mark.parametrize("p, levels", [(2, 6), (3, 4)])
 def test_poisson_on_the_solid_of_a_reconstructed_phantom_aorta(tmp_path, p, levels):
     """The phantom aorta reconstructed from its DICOM series, its surface refitted coarsely
     (quadratic, 8 x 8 functions: arch, branches' bumps smoothed), its O-grid (72 elements for the
-    whole thoracic aorta) in MFEM, solved by CG. p = 3 reaches the optimal rates from 13 056
-    dofs on; p = 2 converges from above and is still 0.21 over p + 1 in L2 at 333 200 dofs
-    (measured L2 2.78, 3.52, 3.38, 3.21; H1 2.18, 2.48, 2.24, 2.09)."""
+    whole thoracic aorta) in MFEM, solved by CG: the optimal rates within 0.15. p = 3 reaches
+    them from 13 056 dofs on (L2 2.64, 3.91, 4.01; H1 2.08, 3.09, 3.02). p = 2 comes down to
+    them from above and needs six levels, 2 509 584 dofs at the last: 13 GB of memory and
+    20-35 minutes on two cores (L2 2.78, 3.52, 3.38, 3.21, 3.11; H1 2.18, 2.48, 2.24, 2.09, 2.04)."""
     pytest.importorskip("mfem.ser")
     from mfem_support import phantom_aorta_solid, poisson_rates
 
@@ -296,8 +297,4 @@ def test_poisson_on_the_solid_of_a_reconstructed_phantom_aorta(tmp_path, p, leve
     assert jacobian_report(mp).negative == 0
     l2, h1 = poisson_rates(mp, p, levels, tmp_path, solver="cg")
     print(f"phantom aorta, p = {p}: L2 rates {np.round(l2, 3)}, H1 rates {np.round(h1, 3)}")
-    assert abs(h1[-1] - p) < 0.15
-    if p == 3:
-        assert abs(l2[-1] - (p + 1)) < 0.15
-    else:  # pre-asymptotic: above optimal and falling towards it level by level
-        assert p + 1 - 0.15 < l2[-1] < l2[-2] < l2[-3]
+    assert abs(l2[-1] - (p + 1)) < 0.15 and abs(h1[-1] - p) < 0.15
