@@ -311,6 +311,64 @@ def _least_squares_open(points, params, n_control, degree, smoothing):
     return fit.curve()
 
 
+def _distinct_centroids(path_lps, degree: int) -> np.ndarray:
+    """The centroids ``(P, 3)`` as float64 without consecutive duplicates; at least
+    ``degree + 2`` of them, finite."""
+    x = np.asarray(path_lps, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise GeometryError(f"centroids must have shape (P, 3) (LPS mm), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise GeometryError("centroids contain NaN or infinite values; drop failed slices first")
+    if x.shape[0]:
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(x, axis=0), axis=1) > 1e-9])
+        x = x[keep]
+    p = degree
+    if x.shape[0] < p + 2:
+        raise GeometryError(
+            f"a centerline needs at least {p + 2} distinct centroids for a degree-{p} fit, got "
+            f"{x.shape[0]}; track more slices"
+        )
+    return x
+
+
+def _control_count(n_centroids: int, length: float, degree: int, radius_mm, knot_spacing_mm,
+                   n_control) -> tuple[int, float]:
+    """``(n_control, knot spacing mm)`` of the fit: the given count (spacing NaN), or one
+    control point per knot spacing along the path plus the degree, at most half the
+    centroids."""
+    p = degree
+    if n_control is None:
+        h = knot_spacing_mm if knot_spacing_mm is not None else default_knot_spacing(
+            radius_mm, length, n_centroids)
+        if not (h > 0 and math.isfinite(h)):
+            raise GeometryError(f"knot_spacing_mm must be a positive number, got {h!r}")
+        n_control = int(math.ceil(length / h)) + p
+        n_control = max(p + 1, min(n_control, n_centroids // 2 if n_centroids >= 2 * (p + 1) else p + 1))
+        return n_control, h
+    n_control = int(n_control)
+    if not (p < n_control <= n_centroids):
+        raise GeometryError(
+            f"n_control must satisfy {p} < n_control <= {n_centroids} (the number of centroids)"
+        )
+    return n_control, float("nan")
+
+
+def _smoothed_chord_parameters(x: np.ndarray, chord: np.ndarray) -> np.ndarray:
+    """Chord-length parameters in ``[0, 1]`` of a lightly smoothed path ``(P,)``: the raw
+    chords ``chord`` ``(P - 1,)`` of noisy centroids zig-zag."""
+    if x.shape[0] >= 5:
+        sm = x.copy()
+        sm[1:-1] = 0.25 * x[:-2] + 0.5 * x[1:-1] + 0.25 * x[2:]
+        c = np.linalg.norm(np.diff(sm, axis=0), axis=1)
+        if np.min(c) <= 0:
+            c = chord
+    else:
+        c = chord
+    params = np.concatenate([[0.0], np.cumsum(c)]) / np.sum(c)
+    params[-1] = 1.0  # exactly, whatever the rounding of the sum
+    return params
+
+
 def fit_centerline(
     path_lps,
     *,
@@ -357,50 +415,15 @@ def fit_centerline(
     """
     if not (math.isfinite(float(smoothing)) and float(smoothing) >= 0):
         raise GeometryError(f"smoothing must be a finite number >= 0, got {smoothing!r}")
-    x = np.asarray(path_lps, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise GeometryError(f"centroids must have shape (P, 3) (LPS mm), got {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise GeometryError("centroids contain NaN or infinite values; drop failed slices first")
-    if x.shape[0]:
-        keep = np.concatenate([[True], np.linalg.norm(np.diff(x, axis=0), axis=1) > 1e-9])
-        x = x[keep]
     p = int(degree)
-    if x.shape[0] < p + 2:
-        raise GeometryError(
-            f"a centerline needs at least {p + 2} distinct centroids for a degree-{p} fit, got "
-            f"{x.shape[0]}; track more slices"
-        )
+    x = _distinct_centroids(path_lps, p)
     chord = np.linalg.norm(np.diff(x, axis=0), axis=1)
     length = float(np.sum(chord))
     extent = float(np.max(np.linalg.norm(x - x.mean(axis=0), axis=1)))
     if extent < 1e-6 or length < 1e-6:
         raise GeometryError("the centroids all coincide; the path is degenerate")
-    if n_control is None:
-        h = knot_spacing_mm if knot_spacing_mm is not None else default_knot_spacing(
-            radius_mm, length, x.shape[0])
-        if not (h > 0 and math.isfinite(h)):
-            raise GeometryError(f"knot_spacing_mm must be a positive number, got {h!r}")
-        n_control = int(math.ceil(length / h)) + p
-        n_control = max(p + 1, min(n_control, x.shape[0] // 2 if x.shape[0] >= 2 * (p + 1) else p + 1))
-    else:
-        n_control = int(n_control)
-        if not (p < n_control <= x.shape[0]):
-            raise GeometryError(
-                f"n_control must satisfy {p} < n_control <= {x.shape[0]} (the number of centroids)"
-            )
-        h = float("nan")
-    # Chord-length parameters of a lightly smoothed path: raw chords of noisy centroids zig-zag.
-    if x.shape[0] >= 5:
-        sm = x.copy()
-        sm[1:-1] = 0.25 * x[:-2] + 0.5 * x[1:-1] + 0.25 * x[2:]
-        c = np.linalg.norm(np.diff(sm, axis=0), axis=1)
-        if np.min(c) <= 0:
-            c = chord
-    else:
-        c = chord
-    params = np.concatenate([[0.0], np.cumsum(c)]) / np.sum(c)
-    params[-1] = 1.0  # exactly, whatever the rounding of the sum
+    n_control, h = _control_count(x.shape[0], length, p, radius_mm, knot_spacing_mm, n_control)
+    params = _smoothed_chord_parameters(x, chord)
     spline = _least_squares_open(x, params, n_control, p, smoothing)
     cl = centerline_from_spline(spline)
     for _ in range(int(parameter_corrections)):

@@ -96,17 +96,7 @@ def sagittal_check(
     Raises:
         GeometryError: bad shapes, an empty mask, or no station that could be compared.
     """
-    if hasattr(mask, "array") and hasattr(mask, "affine"):
-        affine = mask.affine if affine is None else affine
-        mask = mask.array
-    m = np.asarray(mask, dtype=bool)
-    if m.ndim != 3:
-        raise GeometryError(f"the mask must be 3D, got shape {m.shape}")
-    if affine is None:
-        raise GeometryError("sagittal_check needs the 4 x 4 affine (index -> LPS mm)")
-    aff = np.asarray(affine, dtype=np.float64)
-    if not m.any():
-        raise GeometryError("the mask is empty; no sagittal centerline to compare with")
+    m, aff = _mask_and_affine(mask, affine)
     cols = aff[:3, :3]
     spacing = np.linalg.norm(cols, axis=0)
     unit = cols / spacing
@@ -114,16 +104,7 @@ def sagittal_check(
     if k not in (0, 1, 2):
         raise GeometryError(f"axis must be 0, 1 or 2, got {axis!r}")
     others = [a for a in range(3) if a != k]
-    # In-plane orthonormal basis: the two remaining axes, made orthogonal to the projection
-    # direction (exact for the usual orthogonal grids).
-    d = unit[:, k]
-    basis = []
-    for a in others:
-        v = unit[:, a] - np.dot(unit[:, a], d) * d
-        for b in basis:
-            v = v - np.dot(v, b) * b
-        basis.append(v / np.linalg.norm(v))
-    basis = np.stack(basis, 1)  # (3, 2)
+    basis = _projection_basis(unit, k)
     mip = m.max(axis=k).astype(np.float64)
     # 2D index (others) -> in-plane mm: columns of the affine projected on the basis.
     to_mm = basis.T @ cols[:, others]  # (2, 2)
@@ -145,20 +126,11 @@ def sagittal_check(
         line = q[i] + r[:, None] * n2
         idx = line @ from_mm.T
         v = _ndi.map_coordinates(mip, idx.T, order=1, mode="constant", cval=0.0)
-        c = r.size // 2
-        if not v[c] >= 0.5:
+        mid = _silhouette_midpoint(v, r)
+        if mid is None:
             continue
-        out = v < 0.5
-        lo = np.flatnonzero(out[:c])
-        hi = np.flatnonzero(out[c:])
-        if lo.size == 0 or hi.size == 0:
-            continue
-        j0, j1 = lo[-1], c + hi[0]
-        # sub-sample crossings by linear interpolation of the profile
-        a = r[j0] + (0.5 - v[j0]) / (v[j0 + 1] - v[j0]) * (r[j0 + 1] - r[j0])
-        b = r[j1 - 1] + (0.5 - v[j1 - 1]) / (v[j1] - v[j1 - 1]) * (r[j1] - r[j1 - 1])
         keep.append(i)
-        mids.append(0.5 * (a + b) * n2)
+        mids.append(mid * n2)
     if not keep:
         raise GeometryError(
             "no station could be compared with the sagittal projection (the vessel runs along "
@@ -169,3 +141,53 @@ def sagittal_check(
     sag = p[keep] + off @ basis.T
     return ReformatCheck(s[keep], p[keep], sag, np.linalg.norm(off, axis=1),
                          keep.size / s.size, k)
+
+
+def _mask_and_affine(mask, affine) -> tuple[np.ndarray, np.ndarray]:
+    """The boolean 3D mask and its float64 4 x 4 affine (taken from a ``.array``/``.affine``
+    object when ``affine`` is omitted)."""
+    if hasattr(mask, "array") and hasattr(mask, "affine"):
+        affine = mask.affine if affine is None else affine
+        mask = mask.array
+    m = np.asarray(mask, dtype=bool)
+    if m.ndim != 3:
+        raise GeometryError(f"the mask must be 3D, got shape {m.shape}")
+    if affine is None:
+        raise GeometryError("sagittal_check needs the 4 x 4 affine (index -> LPS mm)")
+    aff = np.asarray(affine, dtype=np.float64)
+    if not m.any():
+        raise GeometryError("the mask is empty; no sagittal centerline to compare with")
+    return m, aff
+
+
+def _projection_basis(unit: np.ndarray, k: int) -> np.ndarray:
+    """In-plane orthonormal basis ``(3, 2)`` of the projection along array axis ``k``: the two
+    remaining axes (unit columns of the affine, ``unit``) made orthogonal to the projection
+    direction (exact for the usual orthogonal grids)."""
+    d = unit[:, k]
+    basis = []
+    for a in [a for a in range(3) if a != k]:
+        v = unit[:, a] - np.dot(unit[:, a], d) * d
+        for b in basis:
+            v = v - np.dot(v, b) * b
+        basis.append(v / np.linalg.norm(v))
+    return np.stack(basis, 1)
+
+
+def _silhouette_midpoint(v: np.ndarray, r: np.ndarray) -> float | None:
+    """Midpoint (mm along the chord) of the silhouette's crossing of the profile ``v`` sampled
+    at chord positions ``r`` (both ``(R,)``, the centre at ``R // 2``); ``None`` when the
+    centre lies outside the silhouette or the chord does not leave it on both sides."""
+    c = r.size // 2
+    if not v[c] >= 0.5:
+        return None
+    out = v < 0.5
+    lo = np.flatnonzero(out[:c])
+    hi = np.flatnonzero(out[c:])
+    if lo.size == 0 or hi.size == 0:
+        return None
+    j0, j1 = lo[-1], c + hi[0]
+    # sub-sample crossings by linear interpolation of the profile
+    a = r[j0] + (0.5 - v[j0]) / (v[j0 + 1] - v[j0]) * (r[j0 + 1] - r[j0])
+    b = r[j1 - 1] + (0.5 - v[j1 - 1]) / (v[j1] - v[j1 - 1]) * (r[j1] - r[j1 - 1])
+    return 0.5 * (a + b)
