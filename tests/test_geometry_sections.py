@@ -21,7 +21,8 @@ from aortaiga.geometry import (
     refine_centerline,
     sample_sections,
     sections_from_mesh,
-    estimate_lumen_level,
+    wall_level_from_mask,
+    SectionOptions,
 )
 from aortaiga.imaging.phantom import box_fraction
 
@@ -114,7 +115,7 @@ def test_refined_centerline_on_torus_is_within_a_tenth_of_a_millimetre(torus_cas
 
 def test_sections_lie_on_the_true_wall_with_true_diameters(torus_case):
     torus, img, aff, _, cl, _ = torus_case
-    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=24)
+    sec = sample_sections(cl, img, aff, level=LEVEL, options=SectionOptions(n_sections=24))
     assert len(sec) == 24 and sec.points.shape == (24, 20, 3)
     assert np.all(sec.flags == 0), sec.warnings
     err = _wall_error_torus(torus, sec.points)
@@ -136,8 +137,8 @@ def test_sections_lie_on_the_true_wall_with_true_diameters(torus_case):
 
 def test_point_k_sits_at_the_same_polar_angle_in_the_rotation_minimizing_frame(torus_case):
     torus, img, aff, _, cl, _ = torus_case
-    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=12, n_points=16,
-                          start_angle_deg=10.0)
+    sec = sample_sections(cl, img, aff, level=LEVEL,
+                          options=SectionOptions(n_sections=12, n_points=16, start_angle_deg=10.0))
     rel = sec.points - sec.centroids[:, None, :]
     a = np.einsum("skj,sj->sk", rel, sec.frames[:, :, 0])
     b = np.einsum("skj,sj->sk", rel, sec.frames[:, :, 1])
@@ -208,8 +209,8 @@ def test_convex_hull_is_wrong_for_a_non_convex_section():
     cl = _straight_centerline()
     out = {}
     for hull in (False, True):
-        sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=4, convex_hull=hull,
-                              n_points=36)
+        sec = sample_sections(cl, img, aff, level=LEVEL,
+                              options=SectionOptions(n_sections=4, convex_hull=hull, n_points=36))
         d = np.abs(kidney_sdf(sec.points[..., 0], sec.points[..., 1]))
         out[hull] = (round(float(d.mean()), 3), round(float(d.max()), 3),
                      round(float(np.abs(sec.areas_mm2 / kidney_area() - 1).max()), 4))
@@ -254,13 +255,14 @@ def test_touching_neighbour_is_kept_out_by_the_mask_and_flagged_without_it():
     img = np.where(np.array([nb_at(zz) for zz in z])[:, None, None], img_both, img_main)
     mask = img_main > LEVEL  # the tracker's aorta mask: the neighbour is not in it
     cl = _straight_centerline()
-    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=12, contour_control_points=16)
+    sec = sample_sections(cl, img, aff, level=LEVEL,
+                          options=SectionOptions(n_sections=12, contour_control_points=16))
     hit = (sec.centres[:, 2] > 9.5) & (sec.centres[:, 2] < 14.5)
     print("without mask, flags:", sec.flags.tolist())
     assert np.all(sec.flags[hit] & 4)  # FLAG_NEIGHBOUR
     assert np.all(sec.flags[~hit & (np.abs(sec.centres[:, 2] - 12) > 6)] == 0)
-    sec_m = sample_sections(cl, img, aff, level=LEVEL, mask=mask, n_sections=12,
-                            contour_control_points=16)
+    sec_m = sample_sections(cl, img, aff, level=LEVEL, mask=mask,
+                            options=SectionOptions(n_sections=12, contour_control_points=16))
     assert np.all(sec_m.flags == 0), sec_m.warnings
     err = np.abs(np.linalg.norm(sec_m.points[..., :2], axis=-1) - r_main)
     dd = np.abs(np.concatenate([sec_m.d_min_mm, sec_m.d_max_mm]) - 2 * r_main)
@@ -275,16 +277,17 @@ def test_mask_only_sections_and_level_estimate():
 
     img, aff = _extruded_volume(main)
     mask = img > LEVEL
-    assert abs(estimate_lumen_level(img, mask) - LEVEL) < 1.0
+    assert abs(wall_level_from_mask(img, mask) - LEVEL) < 1.0
     cl = _straight_centerline()
-    sec = sample_sections(cl, None, aff, mask=mask, n_sections=5, contour_control_points=16)
+    sec = sample_sections(cl, None, aff, mask=mask,
+                          options=SectionOptions(n_sections=5, contour_control_points=16))
     dd = np.concatenate([sec.d_min_mm, sec.d_max_mm]) - 18.0
     print(f"mask-only diameters error {np.abs(dd).max():.3f} mm (binary staircase)")
     assert np.abs(dd).max() < 0.8
     with pytest.raises(GeometryError, match="lumen level"):
-        sample_sections(cl, img, aff, n_sections=5)
+        sample_sections(cl, img, aff, options=SectionOptions(n_sections=5))
     with pytest.raises(GeometryError, match="image or a mask"):
-        sample_sections(cl, None, aff, n_sections=5)
+        sample_sections(cl, None, aff, options=SectionOptions(n_sections=5))
 
 
 def test_station_outside_the_lumen_is_dropped_or_raises():
@@ -296,11 +299,13 @@ def test_station_outside_the_lumen_is_dropped_or_raises():
     # a centerline that leaves the lumen sideways in its second half
     x = np.where(z > 14.0, (z - 14.0) * 2.0, 0.0)
     cl = fit_centerline(np.stack([x, np.zeros_like(z), z], 1), knot_spacing_mm=4.0)
-    sec = sample_sections(cl, img, aff, level=LEVEL, n_sections=10, contour_control_points=16)
+    sec = sample_sections(cl, img, aff, level=LEVEL,
+                          options=SectionOptions(n_sections=10, contour_control_points=16))
     assert len(sec) < 10 and any("dropped" in w for w in sec.warnings)
     with pytest.raises(GeometryError, match="station s ="):
-        sample_sections(cl, img, aff, level=LEVEL, n_sections=10, on_failure="raise",
-                        contour_control_points=16)
+        sample_sections(cl, img, aff, level=LEVEL,
+                        options=SectionOptions(n_sections=10, on_failure="raise",
+                                               contour_control_points=16))
 
 
 # --- mesh source, intersection flag, segment labels --------------------------------------------
@@ -329,14 +334,14 @@ def test_mesh_sections_of_a_torus_tube():
     tan = np.stack([-np.sin(th), np.zeros_like(th), np.cos(th)], 1)
     v, f = tube_mesh(pts, tan, 8.0, n_around=96)
     cl = fit_centerline(torus.centre(np.linspace(0.3, 2.7, 60)), knot_spacing_mm=8.0)
-    sec = sections_from_mesh(cl, v, f, n_sections=10, contour_control_points=16)
+    sec = sections_from_mesh(cl, v, f, options=SectionOptions(n_sections=10, contour_control_points=16))
     assert len(sec) == 10 and np.all(sec.flags == 0), sec.warnings
     err = np.abs(torus.signed_distance(sec.points.reshape(-1, 3))[0])
     # the mesh's chords sit inside the circle by at most r (1 - cos(pi / 96)) = 4e-3 mm
     assert err.max() < 0.01
     assert np.abs(sec.d_max_mm - 16.0).max() < 0.02
     with pytest.raises(GeometryError, match="vertices"):
-        sections_from_mesh(cl, v[:, :2], f, n_sections=4)
+        sections_from_mesh(cl, v[:, :2], f, options=SectionOptions(n_sections=4))
 
 
 def test_sections_crossing_each_other_are_flagged():
@@ -347,10 +352,11 @@ def test_sections_crossing_each_other_are_flagged():
     zc = np.linspace(5.0, 35.0, 150)
     wig = np.stack([4.0 * np.sin(2 * np.pi * zc / 12.0), np.zeros_like(zc), zc], 1)
     cl = fit_centerline(wig, knot_spacing_mm=2.0)
-    sec = sections_from_mesh(cl, v, f, spacing_mm=2.0, contour_control_points=16)
+    sec = sections_from_mesh(cl, v, f, options=SectionOptions(spacing_mm=2.0, contour_control_points=16))
     assert np.any(sec.flags & 8)  # FLAG_INTERSECTS
     straight = fit_centerline(np.stack([np.zeros_like(zc), np.zeros_like(zc), zc], 1), knot_spacing_mm=10.0)
-    sec2 = sections_from_mesh(straight, v, f, spacing_mm=5.0, contour_control_points=16)
+    sec2 = sections_from_mesh(straight, v, f,
+                              options=SectionOptions(spacing_mm=5.0, contour_control_points=16))
     assert np.all(sec2.flags == 0)
 
 

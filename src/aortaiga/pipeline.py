@@ -740,8 +740,8 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
     from ._budget import check_reconstruct
     from .errors import InputError, SeedError, TrackingError
     from .fitting import interpolate_closed, loft
+    from .geometry import FLAG_BORDER, FLAG_NOT_STAR, FLAG_OUTSIDE, SectionOptions
     from .geometry import fit_centerline, label_segments, sample_sections
-    from .geometry.sections import FLAG_BORDER, FLAG_NOT_STAR, FLAG_OUTSIDE
     from .iga.files import write_bezier, write_nurbs
     from .imaging.formats import load_volume, write_nifti
     from .imaging.reformat import to_axial
@@ -853,11 +853,11 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
     margin = np.minimum(0.25 * centerline.length_mm,
                         (radius or 10.0) * np.tan(np.minimum(tilt, np.radians(60.0))) + float(axial.spacing.max()))
     stations = centerline.stations(count=n_sections, margin_mm=margin)
-    section_options = dict(level=_local_levels(track, centerline), mask=mask_ax, stations=stations,
-                           n_points=points_per_section, convex_hull=convex_hull,
-                           start_angle_deg=start_angle_deg,
-                           segments=_segment_labels(centerline, track, radius or 10.0))
-    sections = sample_sections(centerline, axial, **section_options)
+    levels = _local_levels(track, centerline)
+    section_options = SectionOptions(stations=stations, n_points=points_per_section,
+                                     convex_hull=convex_hull, start_angle_deg=start_angle_deg,
+                                     segments=_segment_labels(centerline, track, radius or 10.0))
+    sections = sample_sections(centerline, axial, level=levels, mask=mask_ax, options=section_options)
     # Where two neighbouring planes cut each other's section (the curved, wide ascending aorta:
     # a loft through them folds, and leaving one out leaves a gap the loft bridges with a
     # crease), the interior one is tilted towards its neighbours' mean normal and every
@@ -868,7 +868,8 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
         frames = _untangled_frames(centerline, stations, sections, hard, frames)
         if frames is None:
             break
-        sections = sample_sections(centerline, axial, frames=frames, **section_options)
+        sections = sample_sections(centerline, axial, level=levels, mask=mask_ax, frames=frames,
+                                   options=section_options)
     # Interior sections that failed (the contour reached the plane's border or left the
     # volume, or is not star-shaped about its centre) are left out of the loft; the surface
     # bridges them smoothly. The two end sections are kept so the path stays covered. The

@@ -15,6 +15,7 @@ import os
 import numpy as np
 from scipy import ndimage
 
+from .. import _levels
 from .._atomic import atomic_path
 from ..errors import InputError, SegmentationError
 from .volume import Volume
@@ -25,16 +26,17 @@ __all__ = ["lumen_surface", "estimate_lumen_level", "write_mesh", "mesh_signed_v
 def estimate_lumen_level(image: np.ndarray, mask: np.ndarray) -> float:
     """Lumen/background iso-level from the image: the midpoint between the median intensity of
     the mask eroded by one voxel (lumen) and that of a shell 2-3 voxels outside it (background).
+    (:func:`aortaiga.geometry.wall_level_from_mask` takes its shell 3-4 voxels out.)
 
     Raises:
         SegmentationError: the mask is too thin to have an interior, or has no surroundings.
     """
     m = np.asarray(mask, bool)
-    core = ndimage.binary_erosion(m)
-    shell = ndimage.binary_dilation(m, iterations=3) & ~ndimage.binary_dilation(m, iterations=1)
+    core = _levels.interior(m)
+    shell = _levels.shell(m, 1, 3)
     if not core.any() or not shell.any():
         raise SegmentationError("the mask has no interior or no surroundings; cannot estimate the lumen level")
-    return 0.5 * (float(np.median(image[core])) + float(np.median(image[shell])))
+    return _levels.midpoint_level(image, core, shell)
 
 
 def mesh_signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
