@@ -381,3 +381,19 @@ def test_segment_labels_of_a_candy_cane():
     expect_arch = (p[:, 2] > 0) & (np.abs(p[:, 0]) < r)
     mismatch = np.flatnonzero(expect_arch != (lab == "arch"))
     assert mismatch.size <= 2  # at the boundary stations only
+
+
+def test_section_options_validate_and_flags_keep_their_values():
+    import json
+
+    from aortaiga.geometry import FLAG_NAMES, SectionFlag
+
+    for bad in (dict(on_failure="skip"), dict(order=7), dict(ordering="polar"), dict(n_points=2),
+                dict(pixel_mm=0.0), dict(spacing_mm=-1.0), dict(mask_margin_mm=-0.5)):
+        with pytest.raises(GeometryError):
+            SectionOptions(**bad)
+    assert [int(f) for f in SectionFlag] == [1, 2, 4, 8, 16, 32]
+    assert list(FLAG_NAMES.values()) == ["border", "curvature", "neighbour", "intersects",
+                                         "not_star_shaped", "outside_volume"]
+    both = SectionFlag.BORDER | SectionFlag.NOT_STAR
+    assert json.dumps({"flags": both}) == json.dumps({"flags": 17})

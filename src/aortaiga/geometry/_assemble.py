@@ -17,7 +17,14 @@ from .centerline import Centerline
 from .flags import FLAG_INTERSECTS, FLAG_NEIGHBOUR, FLAG_NOT_STAR, SectionFlag, flag_names
 from .options import SectionOptions
 
-__all__ = ["SectionCandidate", "StationPlanes", "resolve_stations", "station_planes", "finish_sections"]
+__all__ = [
+    "SectionCandidate",
+    "StationPlanes",
+    "resolve_stations",
+    "station_planes",
+    "drop_station",
+    "finish_sections",
+]
 
 
 class StationPlanes(NamedTuple):
@@ -65,6 +72,14 @@ def station_planes(centerline: Centerline, options: SectionOptions, frames=None)
         if frames.shape != (len(s), 3, 3):
             raise GeometryError(f"frames must have shape ({len(s)}, 3, 3), got {frames.shape}")
     return StationPlanes(s, centres, frames)
+
+
+def drop_station(options: SectionOptions, warns: list, message: str, hint: str) -> None:
+    """A station without a contour: raise :class:`GeometryError` (``message`` and ``hint``)
+    when ``options.on_failure`` is ``"raise"``, else note ``message`` in ``warns`` as dropped."""
+    if options.on_failure == "raise":
+        raise GeometryError(message + hint)
+    warns.append(message + " (dropped)")
 
 
 def finish_sections(planes: StationPlanes, candidates: list, warns: list, options: SectionOptions,

@@ -16,17 +16,28 @@ from ..errors import GeometryError
 __all__ = ["CropSampler", "make_crop_sampler"]
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
 class CropSampler:
-    """Crop of the image (and mask) around the centerline, indexed in LPS mm."""
+    """Crop of the image (and mask) around the centerline, indexed in LPS mm.
 
-    image: np.ndarray | None  # crop (a view at order <= 1; spline coefficients above) or None
-    mask: np.ndarray | None  # uint8 crop (a view of the boolean mask) or None
-    inv: np.ndarray  # 4x4: LPS -> crop index
+    Attributes:
+        image: the intensity crop (a view at ``order <= 1``; its spline coefficients above),
+            or ``None``.
+        mask: the mask crop as ``uint8`` (a view of the boolean mask), or ``None``.
+        inv: ``(4, 4)`` LPS mm -> crop index.
+        order: interpolation order of ``image``.
+        shape: the crop's shape.
+    """
+
+    image: np.ndarray | None
+    mask: np.ndarray | None
+    inv: np.ndarray
     order: int
     shape: tuple
 
     def sample(self, arr, pts, order):
+        """``arr`` (``image`` or ``mask``) at the LPS mm points ``pts`` ``(..., 3)`` with
+        interpolation ``order``; NaN outside the crop. Shape ``pts.shape[:-1]``, float64."""
         idx = pts @ self.inv[:3, :3].T + self.inv[:3, 3]
         # ndimage interpolates in double whatever the input type: asking for float64 output
         # gives the same values as a float64 copy of the crop would, without the copy.
@@ -36,7 +47,8 @@ class CropSampler:
 
 
 def make_crop_sampler(image, mask, affine, centres, radius_bound, order) -> CropSampler:
-    """Crop around the centres. At ``order <= 1`` the image and mask are sampled in place
+    """Crop of ``image`` and/or ``mask`` (3D arrays on the grid of the ``(4, 4)`` ``affine``)
+    around the ``centres`` ``(S, 3)`` LPS mm, ``radius_bound`` mm plus 4 voxels wide. At ``order <= 1`` the image and mask are sampled in place
     (views of the crop: no copy of ~10^7 voxels); higher orders need the spline coefficients."""
     ref = image if image is not None else mask
     inv_full = np.linalg.inv(affine)

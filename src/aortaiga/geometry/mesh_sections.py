@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import GeometryError
-from ._assemble import SectionCandidate, finish_sections, station_planes
+from ._assemble import SectionCandidate, drop_station, finish_sections, station_planes
 from ._contour import point_in_polygon, polygon_area_centroid
 from ._result import Sections
 from .centerline import Centerline
@@ -133,10 +133,9 @@ def sections_from_mesh(
     for i in range(len(s)):
         best = _enclosing_loop(v, f, planes.centres[i], planes.frames[i])
         if best is None:
-            msg = f"station s = {s[i]:.2f} mm: no closed mesh loop encloses the centerline point"
-            if options.on_failure == "raise":
-                raise GeometryError(msg + "; is the mesh closed and the centerline inside it?")
-            warns.append(msg + " (dropped)")
+            drop_station(options, warns,
+                         f"station s = {s[i]:.2f} mm: no closed mesh loop encloses the centerline point",
+                         "; is the mesh closed and the centerline inside it?")
             continue
         candidates.append(SectionCandidate(i, best, SectionFlag(0)))
     return finish_sections(planes, candidates, warns, options, knot_len)

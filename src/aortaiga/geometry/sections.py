@@ -39,7 +39,7 @@ from scipy import ndimage as _ndi
 
 from .. import _levels
 from ..errors import GeometryError
-from ._assemble import SectionCandidate, StationPlanes, finish_sections, station_planes
+from ._assemble import SectionCandidate, StationPlanes, drop_station, finish_sections, station_planes
 from ._contour import point_in_polygon, polygon_area_centroid
 from ._plane import CropSampler, make_crop_sampler
 from ._result import Sections
@@ -329,10 +329,8 @@ def _find_contours(sampler: CropSampler, planes: StationPlanes, guard: _Curvatur
                        margin)
         poly, fl, why = _station_contour(sampler, plane, half, cap, pixel, level_i)
         if poly is None:
-            msg = f"station s = {s[i]:.2f} mm: {why}"
-            if options.on_failure == "raise":
-                raise GeometryError(msg + "; check the centerline and the lumen level")
-            warns.append(msg + " (dropped)")
+            drop_station(options, warns, f"station s = {s[i]:.2f} mm: {why}",
+                         "; check the centerline and the lumen level")
             continue
         r_prev = float(np.max(np.linalg.norm(poly, axis=1)))
         candidates.append(SectionCandidate(i, poly, fl))
