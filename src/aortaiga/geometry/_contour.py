@@ -28,7 +28,7 @@ __all__ = [
     "default_contour_control_points",
     "prepare_contour",
     "polygon_area_centroid",
-    "point_in_polygon",
+    "encloses_origin",
 ]
 
 
@@ -298,17 +298,13 @@ def process_contour(points2d, **kwargs) -> ContourResult:
     return process_contours([points2d], **kwargs)[0]
 
 
+def encloses_origin(poly: np.ndarray) -> bool:
+    """Whether the closed polygon ``poly`` ``(K, 2)`` encloses the plane origin (the
+    centerline point): :func:`skimage.measure.points_in_poly`, even-odd rule, a point on the
+    boundary counts as inside."""
+    from skimage.measure import points_in_poly
 
-def point_in_polygon(pt, poly) -> bool:
-    """Whether the point ``pt`` ``(x, y)`` lies inside the closed polygon ``poly`` ``(K, 2)``
-    (even-odd crossing rule). Kept rather than ``skimage.measure.points_in_poly``, whose
-    edge-crossing arithmetic is rounded differently and which counts boundary points as inside,
-    so that the contour chosen for a section cannot change."""
-    x, y = pt
-    xs, ys = poly[:, 0], poly[:, 1]
-    xn, yn = np.roll(xs, -1), np.roll(ys, -1)
-    cond = (ys > y) != (yn > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xint = xs + (y - ys) * (xn - xs) / (yn - ys)
-    return bool(np.count_nonzero(cond & (x < xint)) % 2)
+    return bool(points_in_poly(_ORIGIN, poly)[0])
 
+
+_ORIGIN = np.zeros((1, 2))

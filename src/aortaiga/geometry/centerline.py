@@ -229,7 +229,7 @@ def centerline_from_spline(spline, residuals_mm=None, knot_spacing_mm: float = f
     knots, cp, p = _spline_parts(spline)
     bspl = _si.BSpline(knots, cp, p, extrapolate=False)
     n = cp.shape[0]
-    lo, hi = knots[p], knots[n]
+    hi = knots[n]
     spans = np.unique(knots[p:n + 1])
     # Table nodes: every knot, each span split so that pieces are ~<= 1 mm long.
     pieces = []

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import GeometryError
 from ._assemble import SectionCandidate, drop_station, finish_sections, station_planes
-from ._contour import point_in_polygon, polygon_area_centroid
+from ._contour import encloses_origin, polygon_area_centroid
 from ._result import Sections
 from .centerline import Centerline
 from .flags import SectionFlag
@@ -89,7 +89,7 @@ def _enclosing_loop(v, f, centre, frame):
     best, best_area = None, np.inf
     for loop in _mesh_plane_loops(v, f, centre, frame[:, 2]):
         poly = (loop - centre) @ frame[:, :2]
-        if not point_in_polygon((0.0, 0.0), poly):
+        if not encloses_origin(poly):
             continue
         a = abs(polygon_area_centroid(poly)[0])
         if a < best_area:

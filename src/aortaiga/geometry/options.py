@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
 
 from ..errors import GeometryError
 
@@ -29,7 +32,7 @@ class SectionOptions:
         spacing_mm: their spacing (mm); one of the three is required.
         n_points: points per section ``N`` (default 20, i.e. every 18 degrees; at least 3).
         start_angle_deg: polar angle of point 0 in the frame (degrees).
-        reference: root reference direction of the frames (see
+        reference: root reference direction ``(3,)`` of the frames (see
             :meth:`aortaiga.geometry.Centerline.frames`).
         plane_radius_mm: half-width of the sampling plane; default twice a ray-cast estimate
             of the local radius, doubled while the contour touches the plane's edge.
@@ -67,12 +70,12 @@ class SectionOptions:
         GeometryError: a value out of its range.
     """
 
-    stations: object = None
+    stations: Sequence[float] | np.ndarray | None = None
     n_sections: int | None = None
     spacing_mm: float | None = None
     n_points: int = 20
     start_angle_deg: float = 0.0
-    reference: object = None
+    reference: np.ndarray | None = None
     plane_radius_mm: float | None = None
     max_plane_radius_mm: float | None = None
     pixel_mm: float | None = None
@@ -83,7 +86,7 @@ class SectionOptions:
     contour_knot_spacing_mm: float | None = None
     contour_control_points: int | None = None
     neighbour_tolerance: float = 0.35
-    segments: object = None
+    segments: Sequence[str] | Callable[[np.ndarray], Sequence[str]] | None = None
     on_failure: str = "drop"
 
     def __post_init__(self):

@@ -40,7 +40,7 @@ from scipy import ndimage as _ndi
 from .. import _levels
 from ..errors import GeometryError
 from ._assemble import SectionCandidate, StationPlanes, drop_station, finish_sections, station_planes
-from ._contour import point_in_polygon, polygon_area_centroid
+from ._contour import encloses_origin, polygon_area_centroid
 from ._plane import CropSampler, make_crop_sampler
 from ._result import Sections
 from .centerline import Centerline, fit_centerline
@@ -265,7 +265,7 @@ def _plane_contour(sampler: CropSampler, plane: _Plane, half_mm: float, pixel_mm
         if c.shape[0] < 4 or not np.allclose(c[0], c[-1]):
             continue
         poly = (c - (n + 1)) * pixel_mm  # (row -> a, col -> b)
-        if not point_in_polygon((0.0, 0.0), poly):
+        if not encloses_origin(poly):
             continue
         area = abs(polygon_area_centroid(poly)[0])
         if area < best_area:
