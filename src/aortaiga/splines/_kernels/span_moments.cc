@@ -425,4 +425,18 @@ static PyModuleDef kModule = {
     "CPU kernels of aortaiga.splines as XLA FFI handlers (see span_moments.cc).", -1, kMethods,
 };
 
-PyMODINIT_FUNC PyInit__span_kernels(void) { return PyModule_Create(&kModule); }
+// The jaxlib whose XLA FFI headers this was compiled against (setup.py passes it): an FFI
+// handler may register with that jaxlib or a newer one, not an older one.
+#ifndef AORTAIGA_JAXLIB_VERSION
+#define AORTAIGA_JAXLIB_VERSION "unknown"
+#endif
+
+PyMODINIT_FUNC PyInit__span_kernels(void) {
+  PyObject* module = PyModule_Create(&kModule);
+  if (module != nullptr &&
+      PyModule_AddStringConstant(module, "built_with_jaxlib", AORTAIGA_JAXLIB_VERSION) < 0) {
+    Py_DECREF(module);
+    return nullptr;
+  }
+  return module;
+}
