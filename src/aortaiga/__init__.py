@@ -5,7 +5,8 @@ All geometry is in millimetres in DICOM patient coordinates (LPS) unless a name 
 """
 
 from . import _config  # noqa: F401  (enables float64 before anything else touches JAX)
-from ._config import enable_compilation_cache, require_x64
+from ._cache import enable_compilation_cache
+from ._config import require_x64
 from . import errors
 
 __version__ = "0.1.0"

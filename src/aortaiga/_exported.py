@@ -2,13 +2,13 @@
 
 JAX's persistent compilation cache saves the XLA compilation, but every new process still
 traces the Python function and lowers it to StableHLO before it can look the compiled code
-up: for the command line's four fits that is ~1.5 s of every run (measured: a bucketed
-``approximate_open`` batch takes 0.66-0.77 s in a fresh process with a warm compilation
-cache, 0.24-0.27 s from its exported program). :func:`call` keeps the exported program of a
-call next to the compilation cache and, in later processes, runs it from there.
+up, which for the command line's fits is a large part of a warm start (docs/performance.md).
+:func:`call` keeps the exported program of a call next to the compilation cache and, in later
+processes, runs it from there.
 
 It is switched on together with the compilation cache
-(:func:`aortaiga.enable_compilation_cache`, which the CLI calls) and off otherwise, so plain
+(:func:`aortaiga.enable_compilation_cache` in :mod:`aortaiga._cache`, which the CLI calls)
+and off otherwise, so plain
 library calls are untouched. A stored program is found again only for the same function,
 argument shapes and dtypes, the same static arguments, the same aortaiga source files and the
 same jax/jaxlib/equinox/lineax/optimistix versions; any change gives a new key. An unreadable
@@ -25,6 +25,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from ._config import device_array, is_traced
 
 __all__ = ["call", "set_directory", "directory"]
 
@@ -47,8 +49,9 @@ def directory() -> Path | None:
 
 def _kernel_calls():
     # our own custom calls (aortaiga.splines.span_ops), which jax.export does not know as
-    # stable; the key below ties a stored program to this build of them
-    from .splines.span_ops import FFI_TARGETS
+    # stable; the key below ties a stored program to this build of them (imported here, not
+    # on import of aortaiga, which does not need the splines)
+    from .splines._ffi import FFI_TARGETS
 
     return [jax.export.DisabledSafetyCheck.custom_call(t) for t in FFI_TARGETS]
 
@@ -62,7 +65,7 @@ def _source_digest() -> str:
         import lineax
         import optimistix
 
-        from .splines import span_ops
+        from .splines._ffi import KERNEL
 
         h = hashlib.sha256()
         root = Path(__file__).resolve().parent
@@ -71,7 +74,7 @@ def _source_digest() -> str:
             h.update(f.read_bytes())
         # a program lowered with the C++ kernels calls them: it is only for processes that
         # have them too
-        h.update(f"kernels={span_ops.KERNEL['available']};".encode())
+        h.update(f"kernels={KERNEL['available']};".encode())
         for mod in (jax, jaxlib, equinox, lineax, optimistix):
             h.update(f"{mod.__name__}={getattr(mod, '__version__', '?')};".encode())
         h.update(f"x64={jax.config.read('jax_enable_x64')};backend={jax.default_backend()}".encode())
@@ -93,14 +96,13 @@ def call(fn, args: tuple, template):
             bools, ints, floats, strings; static, part of the key).
         template: a pytree with the output's structure (its leaves are not used).
     """
-    if (_dir is None or any(isinstance(a, jax.core.Tracer) for a in args)
+    if (_dir is None or any(is_traced(a) for a in args)
             or not all(_is_array(a) or isinstance(a, _SIMPLE) for a in args)):
         return fn(*args)  # off, under a transformation (jit/grad/vmap), or unkeyable statics
     try:
-        from jax._src.export import serialization  # noqa: F401  (needs flatbuffers)
+        import flatbuffers  # noqa: F401  (what jax.export's serialization needs)
     except ImportError:
         return fn(*args)
-    from ._config import device_array
 
     dyn_at = [i for i, a in enumerate(args) if _is_array(a)]
     dyn = [device_array(args[i]) for i in dyn_at]

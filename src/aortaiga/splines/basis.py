@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import require_x64
+from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
 
 __all__ = [
@@ -445,10 +445,6 @@ def design_matrix_csr(knots, degree: int, u, derivative: int = 0, periodic: bool
 
 
 # --- fast path: the basis as per-span polynomials ------------------------------------------
-def _is_traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
 class SpanLookup(eqx.Module):
     """O(1) span lookup for *fixed* breakpoints (a bucketed table plus a few comparisons).
 
@@ -576,7 +572,7 @@ class PiecewiseBasis(eqx.Module):
 
     def __init__(self, knots, degree: int, periodic: bool = False):
         p = _check_degree(degree)
-        if _is_traced(knots):
+        if is_traced(knots):
             raise InputError(
                 "PiecewiseBasis needs concrete knots (build it outside jax.jit / grad with "
                 "respect to knots); use basis_functions for traced knot vectors"

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._budget import check_extract
+from .._config import is_traced
 from ..errors import InputError
 from .knots import validate_knot_vector
 from .spline import NURBS
@@ -204,7 +205,7 @@ def element_count(spline: NURBS) -> int:
     directions), without building any operator."""
     count = 1
     for u, p in zip(spline.knots, spline.degrees):
-        if isinstance(u, jax.core.Tracer):
+        if is_traced(u):
             raise InputError("Bézier extraction needs concrete knot vectors")
         count *= int(_element_spans(np.asarray(u, dtype=np.float64), p).size)
     return count
@@ -225,7 +226,7 @@ def bezier_extraction(spline: NURBS, method: str = "auto") -> BezierExtraction:
     per_dir = []
     for k in range(d):
         u = spline.knots[k]
-        if isinstance(u, jax.core.Tracer):
+        if is_traced(u):
             raise InputError("Bézier extraction needs concrete knot vectors")
         per_dir.append(extraction_operators(np.asarray(u), spline.degrees[k], spline.periodic[k], method))
     n_fun = tuple(
@@ -247,7 +248,7 @@ def bezier_extraction(spline: NURBS, method: str = "auto") -> BezierExtraction:
     ops = _kron_elements([per_dir[k][0][el[k]] for k in range(d)])
     bounds = np.stack([np.stack([per_dir[k][2][el[k]][:, 0], per_dir[k][2][el[k]][:, 1]], axis=1)
                        for k in range(d)], axis=1)
-    traced = isinstance(spline.control_points, jax.core.Tracer) or isinstance(spline.weights, jax.core.Tracer)
+    traced = is_traced(spline.control_points) or is_traced(spline.weights)
     xp = jnp if traced else np  # NumPy for concrete nets: no XLA compilation per shape
     cp = xp.asarray(spline.control_points)[tuple(slice(0, n) for n in n_fun)]
     w = xp.asarray(spline.weights)[tuple(slice(0, n) for n in n_fun)]
@@ -263,7 +264,7 @@ def bezier_extraction(spline: NURBS, method: str = "auto") -> BezierExtraction:
 def _xp(*arrays):
     """``jax.numpy`` if any input is traced (so grad/jit/vmap work), else NumPy (no XLA
     compilation for every new shape on the host path)."""
-    return jnp if any(isinstance(a, jax.core.Tracer) for a in arrays) else np
+    return jnp if any(is_traced(a) for a in arrays) else np
 
 
 def bernstein(degree: int, xi, order: int = 0):

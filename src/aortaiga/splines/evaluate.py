@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import require_x64
+from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
 from .basis import (
     PiecewiseBasis,
@@ -42,7 +42,7 @@ from .basis import (
     locate,
 )
 from .span_ops import offset_tangent, rational_gather, rational_parts, span_gather
-from .spline import NURBS
+from ._nurbs_data import NURBSData
 
 __all__ = [
     "evaluate",
@@ -55,18 +55,14 @@ __all__ = [
 ]
 
 
-def _is_traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
-def _check_spline(spline) -> NURBS:
-    if not isinstance(spline, NURBS):
+def _check_spline(spline) -> NURBSData:
+    if not isinstance(spline, NURBSData):
         raise InputError(f"expected an aortaiga.splines.NURBS, got {type(spline).__name__}")
     require_x64()
     return spline
 
 
-def _broadcast_params(spline: NURBS, params) -> tuple[tuple[jax.Array, ...], tuple[int, ...]]:
+def _broadcast_params(spline: NURBSData, params) -> tuple[tuple[jax.Array, ...], tuple[int, ...]]:
     d = spline.pdim
     if len(params) != d:
         raise ShapeError(
@@ -82,7 +78,7 @@ def _broadcast_params(spline: NURBS, params) -> tuple[tuple[jax.Array, ...], tup
     return tuple(jnp.broadcast_to(a, shape).reshape(-1) for a in arrs), shape
 
 
-def _net(spline: NURBS) -> jax.Array:
+def _net(spline: NURBSData) -> jax.Array:
     """Control net used in the sums: homogeneous ``(w P, w)`` if rational, else ``P``."""
     return spline.homogeneous if spline.rational else spline.control_points
 
@@ -244,7 +240,7 @@ def _piecewise_basis(knots, degree: int, periodic: bool) -> PiecewiseBasis:
     return _cached_basis(u.tobytes(), int(degree), bool(periodic))
 
 
-def curve_evaluator(spline: NURBS) -> PiecewisePolynomial:
+def curve_evaluator(spline: NURBSData) -> PiecewisePolynomial:
     """The fast evaluator of a curve: a :class:`PiecewisePolynomial`.
 
     The knots must be concrete (the span structure is computed on the host; the result is
@@ -256,7 +252,7 @@ def curve_evaluator(spline: NURBS) -> PiecewisePolynomial:
     spline = _check_spline(spline)
     if spline.pdim != 1:
         raise ShapeError(f"curve_evaluator takes a curve, got a {spline.kind}")
-    if _is_traced(spline.knots[0]):
+    if is_traced(spline.knots[0]):
         raise InputError(
             "curve_evaluator needs concrete knots; build it outside jax.jit, or use "
             "evaluate/derivatives (which handle traced knots)"
@@ -304,7 +300,7 @@ def _curve_coefficients(basis: PiecewiseBasis, net: jax.Array) -> jax.Array:
 
 
 # --- general path --------------------------------------------------------------------------
-def _homogeneous_derivatives(spline: NURBS, params: tuple[jax.Array, ...], nd: int) -> jax.Array:
+def _homogeneous_derivatives(spline: NURBSData, params: tuple[jax.Array, ...], nd: int) -> jax.Array:
     """``A[m, a_1, ..., a_d, f] = d^{|a|}/du^a`` of the (homogeneous) net sum, ``a_i <= nd``."""
     d = spline.pdim
     idx, vals = [], []
@@ -370,11 +366,11 @@ def _check_order(order) -> int:
     return int(order)
 
 
-def _use_fast_path(spline: NURBS) -> bool:
-    return spline.pdim == 1 and not _is_traced(spline.knots[0])
+def _use_fast_path(spline: NURBSData) -> bool:
+    return spline.pdim == 1 and not is_traced(spline.knots[0])
 
 
-def evaluate(spline: NURBS, *params) -> jax.Array:
+def evaluate(spline: NURBSData, *params) -> jax.Array:
     """Points of a curve, surface or volume.
 
     Args:
@@ -396,19 +392,19 @@ def evaluate(spline: NURBS, *params) -> jax.Array:
 
 
 @jax.jit
-def _general_points(spline: NURBS, flat: tuple[jax.Array, ...]) -> jax.Array:
+def _general_points(spline: NURBSData, flat: tuple[jax.Array, ...]) -> jax.Array:
     a = _homogeneous_derivatives(spline, flat, 0)
     a = a.reshape(a.shape[0], a.shape[-1])
     return a[:, :-1] / a[:, -1:] if spline.rational else a
 
 
 @functools.partial(jax.jit, static_argnames=("nd",))
-def _general_derivatives(spline: NURBS, flat: tuple[jax.Array, ...], nd: int) -> jax.Array:
+def _general_derivatives(spline: NURBSData, flat: tuple[jax.Array, ...], nd: int) -> jax.Array:
     a = _homogeneous_derivatives(spline, flat, nd)
     return _rational_from_homogeneous(a, (nd,) * spline.pdim) if spline.rational else a
 
 
-def derivatives(spline: NURBS, *params, order: int = 1) -> jax.Array:
+def derivatives(spline: NURBSData, *params, order: int = 1) -> jax.Array:
     """All partial derivatives up to ``order`` in each direction.
 
     Args:
@@ -438,7 +434,7 @@ def derivatives(spline: NURBS, *params, order: int = 1) -> jax.Array:
     return out.reshape(shape + (nd + 1,) * d + (spline.dim,))
 
 
-def normals(surface: NURBS, u, v) -> jax.Array:
+def normals(surface: NURBSData, u, v) -> jax.Array:
     """Unit normals ``S_u x S_v / |S_u x S_v|`` of a surface in 3-D, shape ``S + (3,)``.
 
     The orientation follows the parametrization (right-hand rule in ``u, v``). At degenerate
@@ -454,7 +450,7 @@ def normals(surface: NURBS, u, v) -> jax.Array:
     return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
 
 
-def evaluate_grid(spline: NURBS, *axes) -> jax.Array:
+def evaluate_grid(spline: NURBSData, *axes) -> jax.Array:
     """Points on the tensor grid of 1-d parameter arrays.
 
     Args:

@@ -17,13 +17,13 @@ differentiable and refuse traced input: inside ``jax.jit`` / ``jax.grad`` use
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 
+from .._config import is_traced
 from ..errors import InputError, ShapeError
 from .basis import _basis_flat
 from .evaluate import _rational_from_homogeneous
-from .spline import NURBS
+from ._nurbs_data import NURBSData
 
 __all__ = ["evaluate_host", "derivatives_host", "design_matrix_host"]
 
@@ -31,11 +31,11 @@ __all__ = ["evaluate_host", "derivatives_host", "design_matrix_host"]
 _BLOCK = 32768
 
 
-def _concrete(spline) -> NURBS:
-    if not isinstance(spline, NURBS):
+def _concrete(spline) -> NURBSData:
+    if not isinstance(spline, NURBSData):
         raise InputError(f"expected an aortaiga.splines.NURBS, got {type(spline).__name__}")
     leaves = (*spline.knots, spline.control_points, spline.weights)
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+    if any(is_traced(x) for x in leaves):
         raise InputError(
             "host evaluation needs concrete knots, control points and weights; inside jax.jit, "
             "jax.grad or jax.vmap use aortaiga.splines.evaluate / derivatives instead"
@@ -43,10 +43,10 @@ def _concrete(spline) -> NURBS:
     return spline
 
 
-def _params(spline: NURBS, params) -> tuple[list[np.ndarray], tuple[int, ...]]:
+def _params(spline: NURBSData, params) -> tuple[list[np.ndarray], tuple[int, ...]]:
     if len(params) != spline.pdim:
         raise ShapeError(f"a {spline.kind} takes {spline.pdim} parameter arrays, got {len(params)}")
-    if any(isinstance(x, jax.core.Tracer) for x in params):
+    if any(is_traced(x) for x in params):
         raise InputError("host evaluation needs concrete parameters; use aortaiga.splines.evaluate under jax")
     arrs = [np.asarray(x, dtype=np.float64) for x in params]
     try:
@@ -67,7 +67,7 @@ def _span(U: np.ndarray, p: int, n: int, u: np.ndarray) -> np.ndarray:
     return np.clip(np.searchsorted(U, u, side="right") - 1, first, last)
 
 
-def _homogeneous(spline: NURBS, flat: list[np.ndarray], nd: int) -> np.ndarray:
+def _homogeneous(spline: NURBSData, flat: list[np.ndarray], nd: int) -> np.ndarray:
     """``A[m, a_1, ..., a_d, f]``: derivatives of the (homogeneous) net sum, ``a_i <= nd``."""
     net = np.asarray(spline.control_points, dtype=np.float64)
     if spline.rational:
@@ -101,7 +101,7 @@ def _homogeneous(spline: NURBS, flat: list[np.ndarray], nd: int) -> np.ndarray:
     return out
 
 
-def derivatives_host(spline: NURBS, *params, order: int = 1) -> np.ndarray:
+def derivatives_host(spline: NURBSData, *params, order: int = 1) -> np.ndarray:
     """All partial derivatives up to ``order`` per direction, in NumPy (see module docstring).
 
     Args:
@@ -125,7 +125,7 @@ def derivatives_host(spline: NURBS, *params, order: int = 1) -> np.ndarray:
     return a.reshape(shape + (nd + 1,) * spline.pdim + (spline.dim,))
 
 
-def evaluate_host(spline: NURBS, *params) -> np.ndarray:
+def evaluate_host(spline: NURBSData, *params) -> np.ndarray:
     """Points of a concrete curve, surface or volume, in NumPy: shape ``S + (dim,)``."""
     spline = _concrete(spline)
     flat, shape = _params(spline, params)
@@ -140,7 +140,7 @@ def design_matrix_host(knots, degree: int, u, n_derivs: int = 0, periodic: bool 
     collocation matrix ``B[..., m, i] = N_i^{(d)}(u_m)``, shape ``S + (n_f,)`` (or
     ``(k + 1,) + S + (n_f,)`` with ``n_derivs = k > 0``), ``n_f = n`` or ``n - p`` periodic (the
     last ``p`` columns folded onto the first ``p``)."""
-    if any(isinstance(x, jax.core.Tracer) for x in (knots, u)):
+    if any(is_traced(x) for x in (knots, u)):
         raise InputError("design_matrix_host needs concrete input; use aortaiga.splines.design_matrix under jax")
     if isinstance(n_derivs, bool) or not isinstance(n_derivs, (int, np.integer)) or n_derivs < 0:
         raise InputError(f"n_derivs must be a non-negative int, got {n_derivs!r}")

@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._budget import check_refine
+from .._config import is_traced
 from ..errors import InputError, KnotVectorError
 from .knots import knot_multiplicities, validate_knot_vector
 from .spline import NURBS
@@ -452,7 +453,7 @@ def _direction_index(direction, pdim: int) -> int:
 
 def _concrete_knots(spline: NURBS, k: int) -> np.ndarray:
     u = spline.knots[k]
-    if isinstance(u, jax.core.Tracer):
+    if is_traced(u):
         raise InputError(
             "refinement needs concrete knot vectors (they decide array shapes); differentiate "
             "or jit with respect to control points and weights only"
@@ -470,7 +471,7 @@ def _apply(spline: NURBS, ops: dict[int, tuple[np.ndarray, np.ndarray, int]]) ->
     if not ops:
         return spline
     rational = spline.rational
-    traced = isinstance(spline.control_points, jax.core.Tracer) or isinstance(spline.weights, jax.core.Tracer)
+    traced = is_traced(spline.control_points) or is_traced(spline.weights)
     xp = jnp if traced else np
     cp = spline.control_points if traced else np.asarray(spline.control_points)
     if rational:

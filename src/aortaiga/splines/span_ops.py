@@ -22,16 +22,17 @@ column axis, a batch of parameters into the parameter axis). So ``grad``, ``jacf
 
 Why primitives: on XLA:CPU a scatter-add is one serial loop with index arithmetic and a bounds
 check per element, and ``span_moments`` is a scatter of ``(p + 1) F`` values per parameter
-after the span lookup has written spans and offsets to memory, which made the gradient 1.7-2.9x
-the evaluation. On the CPU, :func:`span_moments` and :func:`rational_moments` therefore lower
+after the span lookup has written spans and offsets to memory, which made the gradient
+several times the cost of the evaluation (docs/performance.md). On the CPU, :func:`span_moments` and :func:`rational_moments` therefore lower
 to C++ kernels (XLA FFI handlers in the extension ``aortaiga.splines._span_kernels``, source
 ``_kernels/span_moments.cc``) when that extension was built: one pass over ``u`` and ``ybar``
 that finds each span itself (the same operations as :func:`basis.lookup_spans`), recomputes
 ``A`` and ``w`` of a rational curve by Horner's rule, and accumulates into the table, in parts
 on XLA's intra-op thread pool summed in a fixed order. Otherwise, and on other platforms,
 they run the XLA code below (a loop over chunks of parameters, each forming its update rows in
-cache and scatter-adding them). :data:`KERNEL` says which one is in use and why;
-``AORTAIGA_DISABLE_KERNELS=1`` in the environment (read at import) selects the XLA code. The
+cache and scatter-adding them). :data:`KERNEL` (from :mod:`aortaiga.splines._ffi`) says which one is in use
+and why; ``AORTAIGA_DISABLE_KERNELS=1`` in the environment (read at import) selects the XLA
+code. The
 two paths agree to round-off (tests/test_span_ops.py).
 
 The primitives take the parameters ``u`` (already wrapped into the domain of a periodic curve)
@@ -47,7 +48,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +55,7 @@ import numpy as np
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
+from ._ffi import FFI_TARGETS, KERNEL
 from .basis import horner, locate
 
 __all__ = [
@@ -66,32 +67,6 @@ __all__ = [
     "KERNEL",
     "FFI_TARGETS",
 ]
-
-#: XLA custom-call targets of the C++ kernels (CPU)
-FFI_TARGETS = ("aortaiga_span_moments", "aortaiga_rational_moments")
-
-
-def _register_kernel() -> dict:
-    """Register the C++ handler with XLA (CPU) if it was built; say what happened."""
-    if os.environ.get("AORTAIGA_DISABLE_KERNELS", "").strip() not in ("", "0"):
-        return {"available": False, "reason": "disabled by AORTAIGA_DISABLE_KERNELS"}
-    try:
-        from . import _span_kernels
-    except ImportError as exc:  # not built (no C++ compiler at install time)
-        return {"available": False, "reason": f"extension not built ({exc})"}
-    try:
-        for name, capsule in zip(FFI_TARGETS, (_span_kernels.span_moments(),
-                                               _span_kernels.rational_moments())):
-            jax.ffi.register_ffi_target(name, capsule, platform="cpu")
-    except Exception as exc:  # e.g. a jaxlib whose FFI API is older than the headers
-        return {"available": False, "reason": f"XLA refused the handler ({exc})"}
-    return {"available": True, "reason": "C++ kernel registered for the CPU"}
-
-
-#: ``{"available": bool, "reason": str}``: whether :func:`span_moments` uses the C++ kernel
-#: on the CPU.
-KERNEL = _register_kernel()
-
 
 # --- the XLA implementations (also the reference the kernel is tested against) ------------
 _CHUNK = 1024  # target parameters per chunk: update rows of a chunk (<= 128 KiB) stay in L2
@@ -188,10 +163,11 @@ def moments_xla(ybar, u, *loc, p: int, n_steps: int) -> jax.Array:
     return moments_at_spans(ybar, *locate(u, loc, n_steps), p, loc[2].shape[0])
 
 
-def _moments_kernel(ybar, u, table, breaks, centres, lo, scale, *, p: int, n_steps: int):
-    out = jax.ShapeDtypeStruct((centres.shape[0], (p + 1) * ybar.shape[2]), ybar.dtype)
+def _moments_kernel(ybar, u, *loc, p: int, n_steps: int):
+    """:func:`span_moments` by the C++ kernel; ``loc = (table, breaks, centres, lo, scale)``."""
+    out = jax.ShapeDtypeStruct((loc[2].shape[0], (p + 1) * ybar.shape[2]), ybar.dtype)
     return jax.ffi.ffi_call(FFI_TARGETS[0], out)(
-        ybar, u, table, breaks, centres, lo, scale, degree=np.int64(p), n_steps=np.int64(n_steps))
+        ybar, u, *loc, degree=np.int64(p), n_steps=np.int64(n_steps))
 
 
 # --- the primitives -----------------------------------------------------------------------
@@ -384,13 +360,9 @@ def _moments_batch(args, dims, *, p, n_steps):
 
 
 def _register_batcher(prim: Primitive, rule) -> None:
-    # JAX's batchers take the axis data first (``primitive_batchers`` is a shim around this)
-    if hasattr(batching, "fancy_primitive_batchers"):
-        batching.fancy_primitive_batchers[prim] = (
-            lambda axis_data, args, dims, **params: rule(args, dims, **params)
-            if any(d is not None for d in dims) else (prim.bind(*args, **params), None))
-    else:  # older JAX
-        batching.primitive_batchers[prim] = rule
+    # the public registry: JAX calls ``rule(args, dims, **params)`` only when some argument is
+    # batched, and binds ``prim`` unbatched otherwise
+    batching.primitive_batchers[prim] = rule
 
 
 _register_batcher(span_gather_p, _gather_batch)
@@ -408,8 +380,7 @@ def rational_parts(coeffs: jax.Array, s: jax.Array, t: jax.Array, p: int):
     """``(A, w)`` of a rational curve at spans ``s`` and offsets ``t``: homogeneous points
     ``(M, dim)`` and weights ``(M,)`` (``coeffs`` ``(ns, (p + 1) (dim + 1))``). The weight
     polynomial is gathered from its own table: with one gather of all ``(p + 1) F``
-    coefficients XLA materializes the gathered rows for its two consumers (``A`` and ``w``),
-    which made rational points ~4x slower."""
+    coefficients XLA materializes the gathered rows for its two consumers (``A`` and ``w``)."""
     ns = coeffs.shape[0]
     c = coeffs.reshape(ns, p + 1, -1)
     w = horner(c[:, :, -1:][s], t)[:, 0, 0]
@@ -422,11 +393,11 @@ def _chunk_rational_gather(coeffs, dc, s, t, p: int) -> jax.Array:
     """Quotient-rule tangent ``(dA - x dw) / w`` of the points of one chunk, ``(C, dim)``
     (``s``, ``t`` of shape ``(C, 1)``). Checkpointed so that the transposed loop recomputes
     ``x, w`` of the chunk from the coefficient table instead of storing them for all points
-    (as whole arrays, XLA:CPU made the transpose 7-12x the evaluation)."""
+    (as whole arrays, XLA:CPU's transpose is many times the cost of the evaluation)."""
     rows = jax.lax.gather(coeffs, s, _GATHER_ROWS, (1, coeffs.shape[1]),
                           mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
     # Horner for the primal (A, w): it is not transposed, and a product-sum here becomes an
-    # XLA:CPU library reduction per chunk (the transposed loop measured 1.6x slower)
+    # XLA:CPU library reduction per chunk (a slower transposed loop)
     a = horner(rows.reshape(s.shape[0], p + 1, coeffs.shape[1] // (p + 1)), t[:, 0])[:, 0]
     da = _chunk_gather(dc, s, t, p, 0)
     w = a[:, -1:]
@@ -447,12 +418,11 @@ def rational_moments_xla(ybar, coeffs, u, *loc, p: int, n_steps: int) -> jax.Arr
     return cbar
 
 
-def _rational_moments_kernel(ybar, coeffs, u, table, breaks, centres, lo, scale, *, p: int,
-                             n_steps: int):
+def _rational_moments_kernel(ybar, coeffs, u, *loc, p: int, n_steps: int):
+    """:func:`rational_moments` by the C++ kernel; ``loc`` as :func:`_moments_kernel`."""
     out = jax.ShapeDtypeStruct(coeffs.shape, ybar.dtype)
     return jax.ffi.ffi_call(FFI_TARGETS[1], out)(
-        ybar, coeffs, u, table, breaks, centres, lo, scale,
-        degree=np.int64(p), n_steps=np.int64(n_steps))
+        ybar, coeffs, u, *loc, degree=np.int64(p), n_steps=np.int64(n_steps))
 
 
 rational_gather_p = Primitive("aortaiga_rational_gather")
