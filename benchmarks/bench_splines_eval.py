@@ -35,10 +35,10 @@ from aortaiga.splines import (
     curve_evaluator,
     design_matrix_sparse,
     evaluate,
-    horner,
     open_knot_vector,
     piecewise_polynomial,
 )
+from aortaiga.splines.basis import horner
 from aortaiga.splines.span_ops import KERNEL
 
 

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
         if args.shape == "phantom":
             solid = mfem_support.phantom_aorta_solid(Path(tmp))
         else:
-            tube = construct.torus_sector(40.0, 10.0, np.pi / 2, periodic=True, n_arcs=4, n_arcs_axis=2)
+            tube = construct.torus_sector(40.0, 10.0, np.pi / 2, periodic=True, n_arcs=(4, 2))
             solid = solid_lumen(tube, SolidOptions(radial_elements=1))
         mesh = mfem.Mesh(str(export(solid, "mfem", Path(tmp) / "solid.mesh")), 1, 1)
     if args.degree > 2:

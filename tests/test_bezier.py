@@ -16,7 +16,8 @@ from test_refine import random_knots, random_spline, scipy_eval
 
 import aortaiga  # noqa: F401
 from aortaiga import errors
-from aortaiga.splines import bernstein, bezier_extraction, element_basis, extraction_operators, tensor_bernstein
+from aortaiga.splines import bernstein, bezier_extraction, element_basis
+from aortaiga.splines.bezier import extraction_operators, tensor_bernstein
 
 # Borden, Scott, Evans & Hughes (2011), p = 3, Ξ = {0,0,0,0,1,2,3,4,4,4,4}: the four printed
 # element extraction operators.

@@ -15,12 +15,12 @@ from aortaiga.splines import (
     circular_arc,
     cylinder,
     ellipse,
-    orthonormal_frame,
     refine,
     scordelis_lo_roof,
     torus_sector,
     validate_knot_vector,
 )
+from aortaiga.splines.construct import orthonormal_frame
 
 vec = st.tuples(*[st.floats(-100, 100, allow_nan=False)] * 3)
 direction = vec.filter(lambda v: np.linalg.norm(v) > 1e-3)

@@ -250,7 +250,7 @@ def test_poisson_on_the_solid_bent_tube_converges_at_optimal_rates(tmp_path, p, 
     pytest.importorskip("mfem.ser")
     from mfem_support import poisson_rates
 
-    tube = construct.torus_sector(40.0, 10.0, np.pi / 2, periodic=True, n_arcs=4, n_arcs_axis=2)
+    tube = construct.torus_sector(40.0, 10.0, np.pi / 2, periodic=True, n_arcs=(4, 2))
     mp = solid_lumen(tube, SolidOptions(radial_elements=1))
     # p = 3 at five levels (61 309 dofs): CG, where the direct solve took 15 minutes
     l2, h1 = poisson_rates(mp, p, levels, tmp_path, solver="direct" if p == 2 else "cg")

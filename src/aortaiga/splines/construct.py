@@ -21,6 +21,8 @@ Closed curves come in two exact representations:
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..errors import InputError
@@ -83,7 +85,27 @@ def orthonormal_frame(normal=(0.0, 0.0, 1.0), x_axis=None) -> tuple[np.ndarray, 
     return e1, e2, n
 
 
-def _unit_arc(start: float, sweep: float, n_arcs: int | None):
+class _UnitArc(NamedTuple):
+    """A rational quadratic arc of the unit circle: control points ``(n, 2)``, weights
+    ``(n,)``, knots ``(n + 3,)``."""
+
+    points: np.ndarray
+    weights: np.ndarray
+    knots: np.ndarray
+
+
+class _Placement(NamedTuple):
+    """Where a curve of the unit circle's plane goes: ``(x, y) -> center + sx x e1 + sy y e2``
+    (3-vectors ``center``, ``e1``, ``e2``; scale factors ``sx``, ``sy``)."""
+
+    center: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    sx: float
+    sy: float
+
+
+def _unit_arc(start: float, sweep: float, n_arcs: int | None) -> _UnitArc:
     """Control points (2D, unit circle), weights and open knots of an arc (P&T A7.1)."""
     if not np.isfinite(sweep) or sweep == 0 or abs(sweep) > 2 * np.pi * (1 + 1e-15):
         raise InputError(f"arc sweep must be non-zero and at most 2*pi in magnitude, got {sweep!r}")
@@ -106,7 +128,7 @@ def _unit_arc(start: float, sweep: float, n_arcs: int | None):
             wts[2 * i + 1] = w1
     inner = np.repeat(np.arange(1, n_arcs) / n_arcs, 2)
     knots = np.concatenate([[0.0] * 3, inner, [1.0] * 3])
-    return pts, wts, knots
+    return _UnitArc(pts, wts, knots)
 
 
 def _wrap_closed(pts: np.ndarray, wts: np.ndarray, n_arcs: int):
@@ -126,9 +148,14 @@ def _wrap_closed(pts: np.ndarray, wts: np.ndarray, n_arcs: int):
     return P, W, knots
 
 
-def _curve_from_unit(pts2, wts, knots, center, e1, e2, sx, sy, periodic, n_arcs) -> NURBS:
+def _curve_from_unit(arc: _UnitArc, at: _Placement, periodic: bool = False,
+                     n_arcs: int | None = None) -> NURBS:
+    """The curve of ``arc`` placed by ``at``; ``periodic``: a closed ``arc`` of ``n_arcs``
+    segments in aortaiga's periodic representation."""
+    pts2, wts, knots = arc
     if periodic:
         pts2, wts, knots = _wrap_closed(pts2, wts, n_arcs)
+    center, e1, e2, sx, sy = at
     P = center[None, :] + sx * pts2[:, :1] * e1[None, :] + sy * pts2[:, 1:2] * e2[None, :]
     return NURBS((knots,), P, (2,), weights=wts, periodic=(bool(periodic),), rational=True)
 
@@ -150,8 +177,8 @@ def circular_arc(radius: float, start_angle: float, end_angle: float, center=(0.
     r = _positive(radius, "radius")
     c = _vec3(center, "center")
     e1, e2, _ = orthonormal_frame(normal, x_axis)
-    pts, wts, knots = _unit_arc(float(start_angle), float(end_angle) - float(start_angle), n_arcs)
-    return _curve_from_unit(pts, wts, knots, c, e1, e2, r, r, False, None)
+    arc = _unit_arc(float(start_angle), float(end_angle) - float(start_angle), n_arcs)
+    return _curve_from_unit(arc, _Placement(c, e1, e2, r, r))
 
 
 def circle(radius: float, center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), x_axis=None,
@@ -188,9 +215,9 @@ def ellipse(semi_axis_1: float, semi_axis_2: float, center=(0.0, 0.0, 0.0), norm
     e1, e2, _ = orthonormal_frame(normal, x_axis)
     if int(n_arcs) < 3:
         raise InputError(f"a closed ellipse needs n_arcs >= 3 segments, got {n_arcs}")
-    pts, wts, knots = _unit_arc(0.0, 2 * np.pi, int(n_arcs))
-    pts[-1] = pts[0]  # close exactly (cos(2 pi) is not exactly 1 in floating point)
-    return _curve_from_unit(pts, wts, knots, c, e1, e2, a, b, periodic, int(n_arcs))
+    arc = _unit_arc(0.0, 2 * np.pi, int(n_arcs))
+    arc.points[-1] = arc.points[0]  # close exactly (cos(2 pi) is not exactly 1 in floating point)
+    return _curve_from_unit(arc, _Placement(c, e1, e2, a, b), periodic, int(n_arcs))
 
 
 def cylinder(radius: float, length: float, base_center=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0),
@@ -214,8 +241,8 @@ def cylinder(radius: float, length: float, base_center=(0.0, 0.0, 0.0), axis=(0.
 
 
 def torus_sector(major_radius: float, minor_radius: float, sweep: float, center=(0.0, 0.0, 0.0),
-                 normal=(0.0, 0.0, 1.0), x_axis=None, periodic: bool = False, n_arcs: int = 4,
-                 n_arcs_axis: int | None = None) -> NURBS:
+                 normal=(0.0, 0.0, 1.0), x_axis=None, periodic: bool = False,
+                 n_arcs: int | tuple[int, int | None] = 4) -> NURBS:
     """Exact tube around a circular-arc axis (torus sector) as a rational biquadratic surface.
 
     The axis is the arc ``A(φ) = center + R (cos φ e1 + sin φ e2)``, ``φ ∈ [0, sweep]``
@@ -233,7 +260,8 @@ def torus_sector(major_radius: float, minor_radius: float, sweep: float, center=
         sweep: ``0 < sweep <= 2 pi`` radians (counter-clockwise about ``normal``; flip
             ``normal`` to turn the other way).
         periodic: periodic representation of the u (around) direction.
-        n_arcs: segments around the tube; ``n_arcs_axis``: along the axis (default: fewest).
+        n_arcs: segments around the tube, or ``(around, along)`` with the segments along the
+            axis too (``along`` ``None``, the default: the fewest, one per <= 90°).
 
     Returns:
         Surface with control points shape ``(n_u, n_v, 3)``.
@@ -243,6 +271,7 @@ def torus_sector(major_radius: float, minor_radius: float, sweep: float, center=
     sweep = _positive(sweep, "sweep")
     c = _vec3(center, "center")
     e1, e2, n = orthonormal_frame(normal, x_axis)
+    n_arcs, n_arcs_axis = n_arcs if isinstance(n_arcs, (tuple, list)) else (n_arcs, None)
     section = ellipse(1.0, 1.0, (0, 0, 0), (0, 1, 0), (1, 0, 0), periodic=periodic, n_arcs=n_arcs)
     # section in the (radial, axial) plane: x = R + r cos θ, z = -r sin θ (frame (x, -z))
     Q = np.asarray(section.control_points)
