@@ -61,6 +61,26 @@ def test_a_built_kernel_is_used_where_a_compiler_exists():
     assert so.KERNEL["available"], so.KERNEL["reason"]
 
 
+def test_a_kernel_built_against_a_newer_jaxlib_is_refused():
+    """An FFI handler runs on the jaxlib whose headers it was compiled against or a newer one:
+    the kernel status says so instead of registering one built for a newer jaxlib."""
+    import jaxlib
+
+    from aortaiga.splines import _ffi
+
+    reason = _ffi._jaxlib_mismatch("999.0.0")
+    assert reason is not None and "999.0.0" in reason and jaxlib.__version__ in reason
+    assert _ffi._jaxlib_mismatch(jaxlib.__version__) is None
+    assert _ffi._jaxlib_mismatch("0.6.0") is None
+    assert _ffi._jaxlib_mismatch("unknown") is None  # a build that did not record it
+    if so.KERNEL["available"]:
+        from aortaiga.splines import _span_kernels
+
+        built = _span_kernels.built_with_jaxlib
+        assert built == "unknown" or (
+            _ffi._version_tuple(built) <= _ffi._version_tuple(jaxlib.__version__))
+
+
 @pytest.mark.slow
 @needs_kernel
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])

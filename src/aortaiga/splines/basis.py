@@ -44,6 +44,7 @@ import numpy as np
 
 from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
+from ._core import basis_derivatives
 
 __all__ = [
     "find_span",
@@ -167,78 +168,6 @@ def find_span(knots, degree: int, u) -> jax.Array:
     return _find_span_jit(U, p, _as_params(u), n)
 
 
-def _xp(u):
-    """NumPy for host arrays, jax.numpy otherwise (tracers included)."""
-    return np if isinstance(u, np.ndarray) else jnp
-
-
-def _ndu_table(U: jax.Array, p: int, u: jax.Array, span: jax.Array):
-    """P&T A2.2's table for flat ``u``/``span`` of shape ``(M,)``.
-
-    Returns ``ndu`` as a nested list: ``ndu[j][r]`` for ``r >= j`` (upper triangle) is the
-    value of the degree-``r`` function ``N_{span-r+j, r}``; for ``r < j`` (lower triangle) the
-    knot difference ``U[span+r+1] - U[span+r+1-j]`` (> 0).
-    """
-    # Knots U[span-p+1 .. span+p] gathered once (a 2p-wide window) as separate flat arrays.
-    window = [U[span + k] for k in range(-p + 1, p + 1)]  # window[k + p - 1] = U[span + k]
-    left = [None] + [u - window[1 - j + p - 1] for j in range(1, p + 1)]  # u - U[span+1-j]
-    right = [None] + [window[j + p - 1] - u for j in range(1, p + 1)]  # U[span+j] - u
-    # Plain arithmetic only, so NumPy arrays in give NumPy out (aortaiga.splines.host).
-    one = _xp(u).ones_like(u)
-    ndu = [[None] * (p + 1) for _ in range(p + 1)]
-    ndu[0][0] = one
-    for j in range(1, p + 1):
-        saved = None
-        for r in range(j):
-            ndu[j][r] = right[r + 1] + left[j - r]
-            temp = ndu[r][j - 1] / ndu[j][r]
-            term = right[r + 1] * temp
-            ndu[r][j] = term if saved is None else saved + term
-            saved = left[j - r] * temp
-        ndu[j][j] = saved
-    return ndu
-
-
-def _basis_flat(U: jax.Array, p: int, u: jax.Array, span: jax.Array, nd: int) -> list[list[jax.Array]]:
-    """``ders[k][j]``: k-th derivative of ``N_{span-p+j}`` at ``u`` (flat arrays, P&T A2.3)."""
-    ndu = _ndu_table(U, p, u, span)
-    zero = _xp(u).zeros_like(u)
-    ders = [[None] * (p + 1) for _ in range(nd + 1)]
-    for j in range(p + 1):
-        ders[0][j] = ndu[j][p]
-    kmax = min(nd, p)
-    for r in range(p + 1):
-        a_prev = [1.0] + [None] * kmax  # a[s1]
-        for k in range(1, kmax + 1):
-            a_cur = [None] * (kmax + 1)
-            d = None
-            rk, pk = r - k, p - k
-            if r >= k:
-                a_cur[0] = a_prev[0] / ndu[pk + 1][rk]
-                d = a_cur[0] * ndu[rk][pk]
-            j1 = 1 if rk >= -1 else -rk
-            j2 = k - 1 if r - 1 <= pk else p - r
-            for j in range(j1, j2 + 1):
-                a_cur[j] = (a_prev[j] - a_prev[j - 1]) / ndu[pk + 1][rk + j]
-                t = a_cur[j] * ndu[rk + j][pk]
-                d = t if d is None else d + t
-            if r <= pk:
-                a_cur[k] = -a_prev[k - 1] / ndu[pk + 1][r]
-                t = a_cur[k] * ndu[r][pk]
-                d = t if d is None else d + t
-            ders[k][r] = zero if d is None else d
-            a_prev = a_cur
-    fac = float(p)
-    for k in range(1, kmax + 1):
-        for j in range(p + 1):
-            ders[k][j] = ders[k][j] * fac
-        fac *= p - k
-    for k in range(kmax + 1, nd + 1):  # derivatives beyond the degree vanish
-        for j in range(p + 1):
-            ders[k][j] = zero
-    return ders
-
-
 @functools.partial(jax.jit, static_argnames=("p", "nd", "periodic"))
 def _basis_functions(U, n, u, p: int, nd: int, periodic: bool):
     """``U`` padded (``n`` the true number of functions, traced); see :func:`basis_functions`."""
@@ -247,7 +176,7 @@ def _basis_functions(U, n, u, p: int, nd: int, periodic: bool):
     if periodic:
         uf = U[p] + jnp.mod(uf - U[p], U[n] - U[p])
     span = _find_span(U, p, uf, n)
-    ders = _basis_flat(U, p, uf, span, nd)
+    ders = basis_derivatives(U, p, uf, span, nd)
     vals = jnp.stack([jnp.stack(row, axis=-1) for row in ders], axis=-2)  # (M, nd+1, p+1)
     return span.reshape(shape), vals.reshape(shape + (nd + 1, p + 1))
 
@@ -532,7 +461,7 @@ def _taylor_table(U, n, spans, centres, p: int):
     """Taylor coefficients ``N^{(k)}_{span-p+j}(c) / k!`` at each span's centre ``c``:
     shape ``(len(spans), p + 1, p + 1)`` indexed ``[s, k, j]`` (A2.3 at the centres)."""
     del n
-    ders = _basis_flat(U, p, centres, spans, p)
+    ders = basis_derivatives(U, p, centres, spans, p)
     fact = [float(np.prod(np.arange(1, k + 1))) for k in range(p + 1)]
     return jnp.stack([jnp.stack(ders[k], -1) / fact[k] for k in range(p + 1)], axis=1)
 

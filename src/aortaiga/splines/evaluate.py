@@ -23,8 +23,6 @@ coefficients of the curve, a table-driven span lookup and Horner's rule); everyt
 from __future__ import annotations
 
 import functools
-import itertools
-import math
 
 import equinox as eqx
 import jax
@@ -33,6 +31,7 @@ import numpy as np
 
 from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
+from ._core import rational_derivatives
 from .basis import (
     PiecewiseBasis,
     _as_params,
@@ -227,7 +226,7 @@ def _pp_points(pp: PiecewisePolynomial, u: jax.Array) -> jax.Array:
 @functools.partial(jax.jit, static_argnames=("nd",))
 def _pp_derivatives(pp: PiecewisePolynomial, u: jax.Array, nd: int) -> jax.Array:
     a = pp._homogeneous(u, nd)
-    return _rational_from_homogeneous(a, (nd,)) if pp.rational else a
+    return rational_derivatives(a, (nd,)) if pp.rational else a
 
 
 @functools.lru_cache(maxsize=64)
@@ -272,7 +271,6 @@ def piecewise_polynomial(basis: PiecewiseBasis, control_points, weights=None) ->
     Use this inside ``jax.jit``/``jax.grad`` when differentiating with respect to the net:
     ``jax.grad(lambda P: piecewise_polynomial(pb, P)(u).sum())``.
     """
-    p = basis.degree
     P = jnp.asarray(control_points, dtype=jnp.float64)
     if P.ndim != 2 or P.shape[0] != basis.n_functions:
         raise ShapeError(
@@ -338,28 +336,6 @@ def _contract(vals: jax.Array, local: jax.Array, axis: int) -> jax.Array:
     return out
 
 
-def _rational_from_homogeneous(a: jax.Array, orders: tuple[int, ...]) -> jax.Array:
-    """Derivatives of ``x = A / w`` from those of ``(A, w)`` (last axis), any parametric
-    dimension: ``x^(a) = (A^(a) - sum_{0 < b <= a} C(a, b) w^(b) x^(a-b)) / w`` (P&T A4.2,
-    A4.4 generalized to multi-indices). ``a`` has shape ``(M, o_1+1, ..., o_d+1, F)``."""
-    A, w = a[..., :-1], a[..., -1]
-    ranges = [range(o + 1) for o in orders]
-    x: dict[tuple[int, ...], jax.Array] = {}
-    w0 = w[(slice(None),) + (0,) * len(orders)][:, None]
-    for alpha in itertools.product(*ranges):
-        acc = A[(slice(None),) + alpha]
-        for beta in itertools.product(*[range(ai + 1) for ai in alpha]):
-            if not any(beta):
-                continue
-            coef = math.prod(math.comb(ai, bi) for ai, bi in zip(alpha, beta))
-            rest = tuple(ai - bi for ai, bi in zip(alpha, beta))
-            acc = acc - coef * w[(slice(None),) + beta][:, None] * x[rest]
-        x[alpha] = acc / w0
-    xp = np if isinstance(a, np.ndarray) else jnp  # NumPy in, NumPy out (aortaiga.splines.host)
-    out = xp.stack([x[al] for al in itertools.product(*ranges)], axis=1)
-    return out.reshape((a.shape[0],) + tuple(o + 1 for o in orders) + (A.shape[-1],))
-
-
 def _check_order(order) -> int:
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
         raise InputError(f"derivative order must be a non-negative Python int, got {order!r}")
@@ -401,7 +377,7 @@ def _general_points(spline: NURBSData, flat: tuple[jax.Array, ...]) -> jax.Array
 @functools.partial(jax.jit, static_argnames=("nd",))
 def _general_derivatives(spline: NURBSData, flat: tuple[jax.Array, ...], nd: int) -> jax.Array:
     a = _homogeneous_derivatives(spline, flat, nd)
-    return _rational_from_homogeneous(a, (nd,) * spline.pdim) if spline.rational else a
+    return rational_derivatives(a, (nd,) * spline.pdim) if spline.rational else a
 
 
 def derivatives(spline: NURBSData, *params, order: int = 1) -> jax.Array:

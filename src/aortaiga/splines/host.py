@@ -21,8 +21,7 @@ import numpy as np
 
 from .._config import is_traced
 from ..errors import InputError, ShapeError
-from .basis import _basis_flat
-from .evaluate import _rational_from_homogeneous
+from ._core import basis_derivatives, rational_derivatives
 from ._nurbs_data import NURBSData
 
 __all__ = ["evaluate_host", "derivatives_host", "design_matrix_host"]
@@ -88,7 +87,7 @@ def _homogeneous(spline: NURBSData, flat: list[np.ndarray], nd: int) -> np.ndarr
             if per:  # wrapped parameter against the full (wrapped) net
                 u = U[p] + np.mod(u - U[p], U[n] - U[p])
             span = _span(U, p, n, u)
-            ders = _basis_flat(U, p, u, span, nd)  # ders[k][j], NumPy (M,)
+            ders = basis_derivatives(U, p, u, span, nd)  # ders[k][j], NumPy (M,)
             vals.append(np.stack([np.stack(row, axis=-1) for row in ders], axis=1))  # (M, nd+1, p+1)
             idx.append(span[:, None] - p + np.arange(p + 1))
         # local[m, j_1, ..., j_d, f] = net[idx_1[m, j_1], ..., idx_d[m, j_d], f]
@@ -121,7 +120,7 @@ def derivatives_host(spline: NURBSData, *params, order: int = 1) -> np.ndarray:
     flat, shape = _params(spline, params)
     a = _homogeneous(spline, flat, nd)
     if spline.rational:
-        a = _rational_from_homogeneous(a, (nd,) * spline.pdim)
+        a = rational_derivatives(a, (nd,) * spline.pdim)
     return a.reshape(shape + (nd + 1,) * spline.pdim + (spline.dim,))
 
 
@@ -154,7 +153,7 @@ def design_matrix_host(knots, degree: int, u, n_derivs: int = 0, periodic: bool 
     if periodic:
         flat = U[p] + np.mod(flat - U[p], U[n] - U[p])
     span = _span(U, p, n, flat)
-    ders = _basis_flat(U, p, flat, span, nd)
+    ders = basis_derivatives(U, p, flat, span, nd)
     vals = np.stack([np.stack(row, axis=-1) for row in ders], axis=0)  # (nd+1, M, p+1)
     n_f = n - p if periodic else n
     cols = span[:, None] - p + np.arange(p + 1)
