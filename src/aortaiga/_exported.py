@@ -8,8 +8,7 @@ processes, runs it from there.
 
 It is switched on together with the compilation cache
 (:func:`aortaiga.enable_compilation_cache` in :mod:`aortaiga._cache`, which the CLI calls)
-and off otherwise, so plain
-library calls are untouched. A stored program is found again only for the same function,
+and off otherwise, so plain library calls are untouched. A stored program is found again only for the same function,
 argument shapes and dtypes, the same static arguments, the same aortaiga source files and the
 same jax/jaxlib/equinox/lineax/optimistix versions; any change gives a new key. An unreadable
 or corrupt file is exported again. Exported programs have no host callbacks (the fits use

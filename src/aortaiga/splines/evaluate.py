@@ -32,6 +32,7 @@ import numpy as np
 from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
 from ._core import rational_derivatives
+from ._nurbs_data import NURBSData
 from .basis import (
     PiecewiseBasis,
     _as_params,
@@ -41,7 +42,6 @@ from .basis import (
     locate,
 )
 from .span_ops import offset_tangent, rational_gather, rational_parts, span_gather
-from ._nurbs_data import NURBSData
 
 __all__ = [
     "evaluate",
