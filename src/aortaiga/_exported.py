@@ -7,13 +7,14 @@ up, which for the command line's fits is a large part of a warm start (docs/perf
 processes, runs it from there.
 
 It is switched on together with the compilation cache
-(:func:`aortaiga.enable_compilation_cache` in :mod:`aortaiga._cache`, which the CLI calls)
-and off otherwise, so plain library calls are untouched. A stored program is found again only for the same function,
-argument shapes and dtypes, the same static arguments, the same aortaiga source files and the
-same jax/jaxlib/equinox/lineax/optimistix versions; any change gives a new key. An unreadable
-or corrupt file is exported again. Exported programs have no host callbacks (the fits use
-``throw=False``). Serialization needs the ``flatbuffers`` package; without it, or for static
-arguments that are not plain values (e.g. a solver object), :func:`call` is a plain call.
+(:func:`aortaiga.enable_compilation_cache` in :mod:`aortaiga._cache`, which the CLI calls) and
+off otherwise, so plain library calls are untouched. A stored program is found again only for
+the same function, argument shapes and dtypes, the same static arguments, the same aortaiga
+source files and the same jax/jaxlib/equinox/lineax/optimistix versions; any change gives a new
+key. An unreadable or corrupt file is exported again. Exported programs have no host callbacks
+(the fits use ``throw=False``). Serialization needs the ``flatbuffers`` package; without it, or
+for static arguments that are not plain values (e.g. a solver object), :func:`call` is a plain
+call.
 """
 
 from __future__ import annotations

@@ -139,7 +139,7 @@ def _pad_knots(U: jax.Array, p: int) -> tuple[jax.Array, jax.Array]:
 
     Why: the compiled code then depends on the knot vector only through its bucket, so knot
     vectors of many lengths (refinement, fitting with varying control point counts) share one
-    XLA compilation (each costs 0.3-1.6 s). The padding is never read: every gather stays
+    XLA compilation (compilations dominate a cold start). The padding is never read: every gather stays
     within ``U[0 .. n + p]`` and the span search is clamped by the true ``n``.
     """
     length = int(U.shape[0])
@@ -225,8 +225,8 @@ def _design_matrix_dense(U, n, u, p: int, nd: int, periodic: bool):
     (P&T eq. 2.5, derivatives by eq. 2.9 applied recursively) rather than from A2.2's ``p + 1``
     local functions and a scatter: the work is within a small factor ``p (k + 1)`` of the
     output's size anyway, and XLA compiles these plain elementwise levels several times faster
-    than a span search, ``2p`` knot gathers and a scatter (measured 1.6-2.3 s -> ~0.3 s per
-    fit, which every cold start of the command-line tool pays). The degree-0 level is the
+    than a span search, ``2p`` knot gathers and a scatter (a cost every cold start of the
+    command-line tool pays; docs/performance.md). The degree-0 level is the
     one-hot of the clipped span (:func:`find_span`), so the right end of the domain, repeated
     knots and padded knot vectors behave exactly as in :func:`basis_functions`.
     """

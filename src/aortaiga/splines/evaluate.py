@@ -128,17 +128,17 @@ class PiecewisePolynomial(eqx.Module):
 
 
 # --- the span polynomials and their derivative rule ----------------------------------------
-# Why a custom JVP: the points are linear in the coefficient table, ``y_m = sum_k
-# coeffs[s_m, k] t_m^k``, and plain autodiff transposes that gather into one XLA scatter-add
-# of an (M, (p + 1) F) array of update rows ``t_m^k ybar_m``. On XLA:CPU that array is either
-# materialized (10^6 x 12 doubles, ~40 ms of stores on the development box) or fused into the
-# scatter loop, which then evaluates it element by element (~50 ms more); either way the
-# gradient cost 5-9x the evaluation. The rule below gives JAX the same linear tangent map as
-# the primitive :func:`span_ops.span_gather`, whose transpose :func:`span_ops.span_moments` is
-# a C++ kernel on the CPU (or a chunked XLA loop; see :mod:`aortaiga.splines.span_ops`).
-# Because it is a JVP (not a VJP), jax.jvp/jacfwd keep working, and jax.grad/jacrev/
-# linear_transpose get the transposed map; every rule is differentiable again (Hessians with
-# respect to the parameters). Measured in docs/performance.md ("Spline evaluation").
+# Why a custom JVP: the points are linear in the coefficient table,
+# ``y_m = sum_k coeffs[s_m, k] t_m^k``, and plain autodiff transposes that gather into one XLA
+# scatter-add of an (M, (p + 1) F) array of update rows ``t_m^k ybar_m``. On XLA:CPU that array
+# is either materialized (M (p + 1) F doubles of stores) or fused into the scatter loop, which
+# then evaluates it element by element; either way the gradient costs several evaluations. The
+# rule below gives JAX the same linear tangent map as the primitive :func:`span_ops.span_gather`,
+# whose transpose :func:`span_ops.span_moments` is a C++ kernel on the CPU (or a chunked XLA
+# loop; see :mod:`aortaiga.splines.span_ops`). Because it is a JVP (not a VJP), jax.jvp/jacfwd
+# keep working, and jax.grad/jacrev/linear_transpose get the transposed map; every rule is
+# differentiable again (Hessians with respect to the parameters). Measured in
+# docs/performance.md ("Spline evaluation").
 
 
 def _located(u, loc, n_steps):
@@ -308,7 +308,7 @@ def _homogeneous_derivatives(spline: NURBSData, params: tuple[jax.Array, ...], n
         vals.append(v)
     net = _net(spline)
     # Contract one direction at a time with broadcast multiply-adds over the (static) local
-    # index: XLA fuses these, whereas an einsum becomes M tiny batched matmuls (~10x slower).
+    # index: XLA fuses these, whereas an einsum becomes M tiny batched matmuls (much slower).
     if d == 1:
         local = net[idx[0]]  # (M, p+1, F)
         return _contract(vals[0], local, axis=1)  # (M, nd+1, F)

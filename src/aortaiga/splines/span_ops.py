@@ -21,19 +21,19 @@ column axis, a batch of parameters into the parameter axis). So ``grad``, ``jacf
 ``jacrev``, ``vmap`` and Hessians work.
 
 Why primitives: on XLA:CPU a scatter-add is one serial loop with index arithmetic and a bounds
-check per element, and ``span_moments`` is a scatter of ``(p + 1) F`` values per parameter
-after the span lookup has written spans and offsets to memory, which made the gradient
-several times the cost of the evaluation (docs/performance.md). On the CPU, :func:`span_moments` and :func:`rational_moments` therefore lower
-to C++ kernels (XLA FFI handlers in the extension ``aortaiga.splines._span_kernels``, source
-``_kernels/span_moments.cc``) when that extension was built: one pass over ``u`` and ``ybar``
-that finds each span itself (the same operations as :func:`basis.lookup_spans`), recomputes
-``A`` and ``w`` of a rational curve by Horner's rule, and accumulates into the table, in parts
-on XLA's intra-op thread pool summed in a fixed order. Otherwise, and on other platforms,
-they run the XLA code below (a loop over chunks of parameters, each forming its update rows in
-cache and scatter-adding them). :data:`KERNEL` (from :mod:`aortaiga.splines._ffi`) says which one is in use
-and why; ``AORTAIGA_DISABLE_KERNELS=1`` in the environment (read at import) selects the XLA
-code. The
-two paths agree to round-off (tests/test_span_ops.py).
+check per element, and ``span_moments`` is a scatter of ``(p + 1) F`` values per parameter after
+the span lookup has written spans and offsets to memory, which made the gradient several times
+the cost of the evaluation (docs/performance.md). On the CPU, :func:`span_moments` and
+:func:`rational_moments` therefore lower to C++ kernels (XLA FFI handlers in the extension
+``aortaiga.splines._span_kernels``, source ``_kernels/span_moments.cc``) when that extension was
+built: one pass over ``u`` and ``ybar`` that finds each span itself (the same operations as
+:func:`basis.lookup_spans`), recomputes ``A`` and ``w`` of a rational curve by Horner's rule,
+and accumulates into the table, in parts on XLA's intra-op thread pool summed in a fixed order.
+Otherwise, and on other platforms, they run the XLA code below (a loop over chunks of
+parameters, each forming its update rows in cache and scatter-adding them). :data:`KERNEL` (from
+:mod:`aortaiga.splines._ffi`) says which one is in use and why; ``AORTAIGA_DISABLE_KERNELS=1``
+in the environment (read at import) selects the XLA code. The two paths agree to round-off
+(tests/test_span_ops.py).
 
 The primitives take the parameters ``u`` (already wrapped into the domain of a periodic curve)
 with the lookup arrays ``loc = (table, breaks, centres, lo, scale)`` and the static
