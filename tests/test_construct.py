@@ -166,6 +166,14 @@ def test_bad_constructor_input():
         circular_arc(1.0, 0, np.pi, n_arcs=1)
     with pytest.raises(errors.InputError, match="sweep"):
         torus_sector(5, 1, -1.0)
+    with pytest.raises(errors.InputError, match="pair"):
+        torus_sector(5, 1, 1.0, n_arcs=(4,))
+
+
+def test_torus_sector_segments_around_and_along_the_axis():
+    assert torus_sector(5.0, 1.0, np.pi / 2, n_arcs=(4, 2)).shape == (9, 5)
+    assert torus_sector(5.0, 1.0, np.pi / 2, n_arcs=(4, None)).shape == (9, 3)  # fewest along
+    assert torus_sector(5.0, 1.0, np.pi / 2, n_arcs=5).shape == (11, 3)
 
 
 def test_refined_periodic_tube_with_the_library_evaluator():

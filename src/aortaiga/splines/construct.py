@@ -240,6 +240,15 @@ def cylinder(radius: float, length: float, base_center=(0.0, 0.0, 0.0), axis=(0.
                  periodic=(bool(periodic), False), rational=True)
 
 
+def _segments_around_and_along(n_arcs) -> tuple[int, int | None]:
+    """``n_arcs`` of :func:`torus_sector` as ``(around, along)`` (``along`` may be ``None``)."""
+    if not isinstance(n_arcs, (tuple, list)):
+        return n_arcs, None
+    if len(n_arcs) != 2:
+        raise InputError(f"n_arcs must be an int or a pair (around, along), got {n_arcs!r}")
+    return n_arcs[0], n_arcs[1]
+
+
 def torus_sector(major_radius: float, minor_radius: float, sweep: float, center=(0.0, 0.0, 0.0),
                  normal=(0.0, 0.0, 1.0), x_axis=None, periodic: bool = False,
                  n_arcs: int | tuple[int, int | None] = 4) -> NURBS:
@@ -271,7 +280,7 @@ def torus_sector(major_radius: float, minor_radius: float, sweep: float, center=
     sweep = _positive(sweep, "sweep")
     c = _vec3(center, "center")
     e1, e2, n = orthonormal_frame(normal, x_axis)
-    n_arcs, n_arcs_axis = n_arcs if isinstance(n_arcs, (tuple, list)) else (n_arcs, None)
+    n_arcs, n_arcs_axis = _segments_around_and_along(n_arcs)
     section = ellipse(1.0, 1.0, (0, 0, 0), (0, 1, 0), (1, 0, 0), periodic=periodic, n_arcs=n_arcs)
     # section in the (radial, axial) plane: x = R + r cos θ, z = -r sin θ (frame (x, -z))
     Q = np.asarray(section.control_points)
