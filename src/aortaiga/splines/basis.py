@@ -139,8 +139,8 @@ def _pad_knots(U: jax.Array, p: int) -> tuple[jax.Array, jax.Array]:
 
     Why: the compiled code then depends on the knot vector only through its bucket, so knot
     vectors of many lengths (refinement, fitting with varying control point counts) share one
-    XLA compilation (compilations dominate a cold start). The padding is never read: every gather stays
-    within ``U[0 .. n + p]`` and the span search is clamped by the true ``n``.
+    XLA compilation (compilations dominate a cold start). The padding is never read: every
+    gather stays within ``U[0 .. n + p]`` and the span search is clamped by the true ``n``.
     """
     length = int(U.shape[0])
     n = jnp.asarray(length - p - 1, dtype=jnp.int32)
