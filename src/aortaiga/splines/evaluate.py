@@ -23,16 +23,16 @@ coefficients of the curve, a table-driven span lookup and Horner's rule); everyt
 from __future__ import annotations
 
 import functools
-import itertools
-import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import require_x64
+from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
+from ._core import rational_derivatives
+from ._nurbs_data import NURBSData
 from .basis import (
     PiecewiseBasis,
     _as_params,
@@ -42,7 +42,6 @@ from .basis import (
     locate,
 )
 from .span_ops import offset_tangent, rational_gather, rational_parts, span_gather
-from .spline import NURBS
 
 __all__ = [
     "evaluate",
@@ -55,18 +54,14 @@ __all__ = [
 ]
 
 
-def _is_traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
-def _check_spline(spline) -> NURBS:
-    if not isinstance(spline, NURBS):
+def _check_spline(spline) -> NURBSData:
+    if not isinstance(spline, NURBSData):
         raise InputError(f"expected an aortaiga.splines.NURBS, got {type(spline).__name__}")
     require_x64()
     return spline
 
 
-def _broadcast_params(spline: NURBS, params) -> tuple[tuple[jax.Array, ...], tuple[int, ...]]:
+def _broadcast_params(spline: NURBSData, params) -> tuple[tuple[jax.Array, ...], tuple[int, ...]]:
     d = spline.pdim
     if len(params) != d:
         raise ShapeError(
@@ -82,7 +77,7 @@ def _broadcast_params(spline: NURBS, params) -> tuple[tuple[jax.Array, ...], tup
     return tuple(jnp.broadcast_to(a, shape).reshape(-1) for a in arrs), shape
 
 
-def _net(spline: NURBS) -> jax.Array:
+def _net(spline: NURBSData) -> jax.Array:
     """Control net used in the sums: homogeneous ``(w P, w)`` if rational, else ``P``."""
     return spline.homogeneous if spline.rational else spline.control_points
 
@@ -133,17 +128,17 @@ class PiecewisePolynomial(eqx.Module):
 
 
 # --- the span polynomials and their derivative rule ----------------------------------------
-# Why a custom JVP: the points are linear in the coefficient table, ``y_m = sum_k
-# coeffs[s_m, k] t_m^k``, and plain autodiff transposes that gather into one XLA scatter-add
-# of an (M, (p + 1) F) array of update rows ``t_m^k ybar_m``. On XLA:CPU that array is either
-# materialized (10^6 x 12 doubles, ~40 ms of stores on the development box) or fused into the
-# scatter loop, which then evaluates it element by element (~50 ms more); either way the
-# gradient cost 5-9x the evaluation. The rule below gives JAX the same linear tangent map as
-# the primitive :func:`span_ops.span_gather`, whose transpose :func:`span_ops.span_moments` is
-# a C++ kernel on the CPU (or a chunked XLA loop; see :mod:`aortaiga.splines.span_ops`).
-# Because it is a JVP (not a VJP), jax.jvp/jacfwd keep working, and jax.grad/jacrev/
-# linear_transpose get the transposed map; every rule is differentiable again (Hessians with
-# respect to the parameters). Measured in docs/performance.md ("Spline evaluation").
+# Why a custom JVP: the points are linear in the coefficient table,
+# ``y_m = sum_k coeffs[s_m, k] t_m^k``, and plain autodiff transposes that gather into one XLA
+# scatter-add of an (M, (p + 1) F) array of update rows ``t_m^k ybar_m``. On XLA:CPU that array
+# is either materialized (M (p + 1) F doubles of stores) or fused into the scatter loop, which
+# then evaluates it element by element; either way the gradient costs several evaluations. The
+# rule below gives JAX the same linear tangent map as the primitive :func:`span_ops.span_gather`,
+# whose transpose :func:`span_ops.span_moments` is a C++ kernel on the CPU (or a chunked XLA
+# loop; see :mod:`aortaiga.splines.span_ops`). Because it is a JVP (not a VJP), jax.jvp/jacfwd
+# keep working, and jax.grad/jacrev/linear_transpose get the transposed map; every rule is
+# differentiable again (Hessians with respect to the parameters). Measured in
+# docs/performance.md ("Spline evaluation").
 
 
 def _located(u, loc, n_steps):
@@ -231,7 +226,7 @@ def _pp_points(pp: PiecewisePolynomial, u: jax.Array) -> jax.Array:
 @functools.partial(jax.jit, static_argnames=("nd",))
 def _pp_derivatives(pp: PiecewisePolynomial, u: jax.Array, nd: int) -> jax.Array:
     a = pp._homogeneous(u, nd)
-    return _rational_from_homogeneous(a, (nd,)) if pp.rational else a
+    return rational_derivatives(a, (nd,)) if pp.rational else a
 
 
 @functools.lru_cache(maxsize=64)
@@ -244,7 +239,7 @@ def _piecewise_basis(knots, degree: int, periodic: bool) -> PiecewiseBasis:
     return _cached_basis(u.tobytes(), int(degree), bool(periodic))
 
 
-def curve_evaluator(spline: NURBS) -> PiecewisePolynomial:
+def curve_evaluator(spline: NURBSData) -> PiecewisePolynomial:
     """The fast evaluator of a curve: a :class:`PiecewisePolynomial`.
 
     The knots must be concrete (the span structure is computed on the host; the result is
@@ -256,7 +251,7 @@ def curve_evaluator(spline: NURBS) -> PiecewisePolynomial:
     spline = _check_spline(spline)
     if spline.pdim != 1:
         raise ShapeError(f"curve_evaluator takes a curve, got a {spline.kind}")
-    if _is_traced(spline.knots[0]):
+    if is_traced(spline.knots[0]):
         raise InputError(
             "curve_evaluator needs concrete knots; build it outside jax.jit, or use "
             "evaluate/derivatives (which handle traced knots)"
@@ -276,7 +271,6 @@ def piecewise_polynomial(basis: PiecewiseBasis, control_points, weights=None) ->
     Use this inside ``jax.jit``/``jax.grad`` when differentiating with respect to the net:
     ``jax.grad(lambda P: piecewise_polynomial(pb, P)(u).sum())``.
     """
-    p = basis.degree
     P = jnp.asarray(control_points, dtype=jnp.float64)
     if P.ndim != 2 or P.shape[0] != basis.n_functions:
         raise ShapeError(
@@ -304,7 +298,7 @@ def _curve_coefficients(basis: PiecewiseBasis, net: jax.Array) -> jax.Array:
 
 
 # --- general path --------------------------------------------------------------------------
-def _homogeneous_derivatives(spline: NURBS, params: tuple[jax.Array, ...], nd: int) -> jax.Array:
+def _homogeneous_derivatives(spline: NURBSData, params: tuple[jax.Array, ...], nd: int) -> jax.Array:
     """``A[m, a_1, ..., a_d, f] = d^{|a|}/du^a`` of the (homogeneous) net sum, ``a_i <= nd``."""
     d = spline.pdim
     idx, vals = [], []
@@ -314,7 +308,7 @@ def _homogeneous_derivatives(spline: NURBS, params: tuple[jax.Array, ...], nd: i
         vals.append(v)
     net = _net(spline)
     # Contract one direction at a time with broadcast multiply-adds over the (static) local
-    # index: XLA fuses these, whereas an einsum becomes M tiny batched matmuls (~10x slower).
+    # index: XLA fuses these, whereas an einsum becomes M tiny batched matmuls (much slower).
     if d == 1:
         local = net[idx[0]]  # (M, p+1, F)
         return _contract(vals[0], local, axis=1)  # (M, nd+1, F)
@@ -342,39 +336,17 @@ def _contract(vals: jax.Array, local: jax.Array, axis: int) -> jax.Array:
     return out
 
 
-def _rational_from_homogeneous(a: jax.Array, orders: tuple[int, ...]) -> jax.Array:
-    """Derivatives of ``x = A / w`` from those of ``(A, w)`` (last axis), any parametric
-    dimension: ``x^(a) = (A^(a) - sum_{0 < b <= a} C(a, b) w^(b) x^(a-b)) / w`` (P&T A4.2,
-    A4.4 generalized to multi-indices). ``a`` has shape ``(M, o_1+1, ..., o_d+1, F)``."""
-    A, w = a[..., :-1], a[..., -1]
-    ranges = [range(o + 1) for o in orders]
-    x: dict[tuple[int, ...], jax.Array] = {}
-    w0 = w[(slice(None),) + (0,) * len(orders)][:, None]
-    for alpha in itertools.product(*ranges):
-        acc = A[(slice(None),) + alpha]
-        for beta in itertools.product(*[range(ai + 1) for ai in alpha]):
-            if not any(beta):
-                continue
-            coef = math.prod(math.comb(ai, bi) for ai, bi in zip(alpha, beta))
-            rest = tuple(ai - bi for ai, bi in zip(alpha, beta))
-            acc = acc - coef * w[(slice(None),) + beta][:, None] * x[rest]
-        x[alpha] = acc / w0
-    xp = np if isinstance(a, np.ndarray) else jnp  # NumPy in, NumPy out (aortaiga.splines.host)
-    out = xp.stack([x[al] for al in itertools.product(*ranges)], axis=1)
-    return out.reshape((a.shape[0],) + tuple(o + 1 for o in orders) + (A.shape[-1],))
-
-
 def _check_order(order) -> int:
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
         raise InputError(f"derivative order must be a non-negative Python int, got {order!r}")
     return int(order)
 
 
-def _use_fast_path(spline: NURBS) -> bool:
-    return spline.pdim == 1 and not _is_traced(spline.knots[0])
+def _use_fast_path(spline: NURBSData) -> bool:
+    return spline.pdim == 1 and not is_traced(spline.knots[0])
 
 
-def evaluate(spline: NURBS, *params) -> jax.Array:
+def evaluate(spline: NURBSData, *params) -> jax.Array:
     """Points of a curve, surface or volume.
 
     Args:
@@ -396,19 +368,19 @@ def evaluate(spline: NURBS, *params) -> jax.Array:
 
 
 @jax.jit
-def _general_points(spline: NURBS, flat: tuple[jax.Array, ...]) -> jax.Array:
+def _general_points(spline: NURBSData, flat: tuple[jax.Array, ...]) -> jax.Array:
     a = _homogeneous_derivatives(spline, flat, 0)
     a = a.reshape(a.shape[0], a.shape[-1])
     return a[:, :-1] / a[:, -1:] if spline.rational else a
 
 
 @functools.partial(jax.jit, static_argnames=("nd",))
-def _general_derivatives(spline: NURBS, flat: tuple[jax.Array, ...], nd: int) -> jax.Array:
+def _general_derivatives(spline: NURBSData, flat: tuple[jax.Array, ...], nd: int) -> jax.Array:
     a = _homogeneous_derivatives(spline, flat, nd)
-    return _rational_from_homogeneous(a, (nd,) * spline.pdim) if spline.rational else a
+    return rational_derivatives(a, (nd,) * spline.pdim) if spline.rational else a
 
 
-def derivatives(spline: NURBS, *params, order: int = 1) -> jax.Array:
+def derivatives(spline: NURBSData, *params, order: int = 1) -> jax.Array:
     """All partial derivatives up to ``order`` in each direction.
 
     Args:
@@ -438,7 +410,7 @@ def derivatives(spline: NURBS, *params, order: int = 1) -> jax.Array:
     return out.reshape(shape + (nd + 1,) * d + (spline.dim,))
 
 
-def normals(surface: NURBS, u, v) -> jax.Array:
+def normals(surface: NURBSData, u, v) -> jax.Array:
     """Unit normals ``S_u x S_v / |S_u x S_v|`` of a surface in 3-D, shape ``S + (3,)``.
 
     The orientation follows the parametrization (right-hand rule in ``u, v``). At degenerate
@@ -454,7 +426,7 @@ def normals(surface: NURBS, u, v) -> jax.Array:
     return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
 
 
-def evaluate_grid(spline: NURBS, *axes) -> jax.Array:
+def evaluate_grid(spline: NURBSData, *axes) -> jax.Array:
     """Points on the tensor grid of 1-d parameter arrays.
 
     Args:

@@ -17,13 +17,12 @@ differentiable and refuse traced input: inside ``jax.jit`` / ``jax.grad`` use
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 
+from .._config import is_traced
 from ..errors import InputError, ShapeError
-from .basis import _basis_flat
-from .evaluate import _rational_from_homogeneous
-from .spline import NURBS
+from ._core import basis_derivatives, rational_derivatives
+from ._nurbs_data import NURBSData
 
 __all__ = ["evaluate_host", "derivatives_host", "design_matrix_host"]
 
@@ -31,11 +30,11 @@ __all__ = ["evaluate_host", "derivatives_host", "design_matrix_host"]
 _BLOCK = 32768
 
 
-def _concrete(spline) -> NURBS:
-    if not isinstance(spline, NURBS):
+def _concrete(spline) -> NURBSData:
+    if not isinstance(spline, NURBSData):
         raise InputError(f"expected an aortaiga.splines.NURBS, got {type(spline).__name__}")
     leaves = (*spline.knots, spline.control_points, spline.weights)
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+    if any(is_traced(x) for x in leaves):
         raise InputError(
             "host evaluation needs concrete knots, control points and weights; inside jax.jit, "
             "jax.grad or jax.vmap use aortaiga.splines.evaluate / derivatives instead"
@@ -43,10 +42,10 @@ def _concrete(spline) -> NURBS:
     return spline
 
 
-def _params(spline: NURBS, params) -> tuple[list[np.ndarray], tuple[int, ...]]:
+def _params(spline: NURBSData, params) -> tuple[list[np.ndarray], tuple[int, ...]]:
     if len(params) != spline.pdim:
         raise ShapeError(f"a {spline.kind} takes {spline.pdim} parameter arrays, got {len(params)}")
-    if any(isinstance(x, jax.core.Tracer) for x in params):
+    if any(is_traced(x) for x in params):
         raise InputError("host evaluation needs concrete parameters; use aortaiga.splines.evaluate under jax")
     arrs = [np.asarray(x, dtype=np.float64) for x in params]
     try:
@@ -67,7 +66,7 @@ def _span(U: np.ndarray, p: int, n: int, u: np.ndarray) -> np.ndarray:
     return np.clip(np.searchsorted(U, u, side="right") - 1, first, last)
 
 
-def _homogeneous(spline: NURBS, flat: list[np.ndarray], nd: int) -> np.ndarray:
+def _homogeneous(spline: NURBSData, flat: list[np.ndarray], nd: int) -> np.ndarray:
     """``A[m, a_1, ..., a_d, f]``: derivatives of the (homogeneous) net sum, ``a_i <= nd``."""
     net = np.asarray(spline.control_points, dtype=np.float64)
     if spline.rational:
@@ -88,7 +87,7 @@ def _homogeneous(spline: NURBS, flat: list[np.ndarray], nd: int) -> np.ndarray:
             if per:  # wrapped parameter against the full (wrapped) net
                 u = U[p] + np.mod(u - U[p], U[n] - U[p])
             span = _span(U, p, n, u)
-            ders = _basis_flat(U, p, u, span, nd)  # ders[k][j], NumPy (M,)
+            ders = basis_derivatives(U, p, u, span, nd)  # ders[k][j], NumPy (M,)
             vals.append(np.stack([np.stack(row, axis=-1) for row in ders], axis=1))  # (M, nd+1, p+1)
             idx.append(span[:, None] - p + np.arange(p + 1))
         # local[m, j_1, ..., j_d, f] = net[idx_1[m, j_1], ..., idx_d[m, j_d], f]
@@ -101,7 +100,7 @@ def _homogeneous(spline: NURBS, flat: list[np.ndarray], nd: int) -> np.ndarray:
     return out
 
 
-def derivatives_host(spline: NURBS, *params, order: int = 1) -> np.ndarray:
+def derivatives_host(spline: NURBSData, *params, order: int = 1) -> np.ndarray:
     """All partial derivatives up to ``order`` per direction, in NumPy (see module docstring).
 
     Args:
@@ -121,11 +120,11 @@ def derivatives_host(spline: NURBS, *params, order: int = 1) -> np.ndarray:
     flat, shape = _params(spline, params)
     a = _homogeneous(spline, flat, nd)
     if spline.rational:
-        a = _rational_from_homogeneous(a, (nd,) * spline.pdim)
+        a = rational_derivatives(a, (nd,) * spline.pdim)
     return a.reshape(shape + (nd + 1,) * spline.pdim + (spline.dim,))
 
 
-def evaluate_host(spline: NURBS, *params) -> np.ndarray:
+def evaluate_host(spline: NURBSData, *params) -> np.ndarray:
     """Points of a concrete curve, surface or volume, in NumPy: shape ``S + (dim,)``."""
     spline = _concrete(spline)
     flat, shape = _params(spline, params)
@@ -140,7 +139,7 @@ def design_matrix_host(knots, degree: int, u, n_derivs: int = 0, periodic: bool 
     collocation matrix ``B[..., m, i] = N_i^{(d)}(u_m)``, shape ``S + (n_f,)`` (or
     ``(k + 1,) + S + (n_f,)`` with ``n_derivs = k > 0``), ``n_f = n`` or ``n - p`` periodic (the
     last ``p`` columns folded onto the first ``p``)."""
-    if any(isinstance(x, jax.core.Tracer) for x in (knots, u)):
+    if any(is_traced(x) for x in (knots, u)):
         raise InputError("design_matrix_host needs concrete input; use aortaiga.splines.design_matrix under jax")
     if isinstance(n_derivs, bool) or not isinstance(n_derivs, (int, np.integer)) or n_derivs < 0:
         raise InputError(f"n_derivs must be a non-negative int, got {n_derivs!r}")
@@ -154,7 +153,7 @@ def design_matrix_host(knots, degree: int, u, n_derivs: int = 0, periodic: bool 
     if periodic:
         flat = U[p] + np.mod(flat - U[p], U[n] - U[p])
     span = _span(U, p, n, flat)
-    ders = _basis_flat(U, p, flat, span, nd)
+    ders = basis_derivatives(U, p, flat, span, nd)
     vals = np.stack([np.stack(row, axis=-1) for row in ders], axis=0)  # (nd+1, M, p+1)
     n_f = n - p if periodic else n
     cols = span[:, None] - p + np.arange(p + 1)
