@@ -1,0 +1,91 @@
+"""The tracked aorta's voxel mask: the voxels brighter than the local lumen level that lie inside
+the measured polar radius profile of the nearest tracked plane, between the two end planes
+(see :mod:`aortaiga.imaging.track`)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ._track_state import TrackedPlane
+from .tube_section import N_RAYS
+from .volume import Volume, apply_affine
+
+_N_ANGLES = N_RAYS  # rays of the polar radius profile of each section (7.5 degrees apart)
+
+
+def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margin_mm: float, smoothing_mm: float = 0.0) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    C = np.array([p.centre for p in planes])
+    T = np.array([p.normal for p in planes])
+    U = np.array([p.sec.u for p in planes])
+    W = np.array([p.sec.w for p in planes])
+    R = np.array([p.sec.profile for p in planes])  # (P, A)
+    L = np.array([0.5 * (p.sec.lumen + p.sec.band_background) for p in planes])
+    # Densify along the path (nearest-point lookups then see a near-continuous centreline).
+    seg = np.linalg.norm(np.diff(C, axis=0), axis=1)
+    fine = 0.25 * float(np.min(vol.spacing))
+    rows = []
+    for i in range(len(C) - 1):
+        m = max(1, int(np.ceil(seg[i] / fine)))
+        f = np.arange(m) / m
+        rows.append((np.full(m, i), f))
+    rows.append((np.array([len(C) - 1]), np.array([0.0])))
+    I = np.concatenate([r[0] for r in rows])
+    F = np.concatenate([r[1] for r in rows])
+    J = np.minimum(I + 1, len(C) - 1)
+    lerp = lambda A: (1 - F)[:, None] * A[I] + F[:, None] * A[J] if A.ndim == 2 else (1 - F) * A[I] + F * A[J]
+    Cd, Td, Ud, Rd, Ld = lerp(C), lerp(T), lerp(U), lerp(R), lerp(L)
+    Td /= np.linalg.norm(Td, axis=1, keepdims=True)
+    Ud -= np.sum(Ud * Td, axis=1, keepdims=True) * Td
+    Ud /= np.linalg.norm(Ud, axis=1, keepdims=True)
+    Wd = np.cross(Td, Ud)
+    reach = float(R.max()) + margin_mm + fine
+    # Candidate voxels: bright ones in the bounding box of the tube.
+    lo_pts = vol.lps_to_index(C.min(axis=0) - reach)
+    hi_pts = vol.lps_to_index(C.max(axis=0) + reach)
+    a = np.floor(np.minimum(lo_pts, hi_pts)).astype(int)
+    b = np.ceil(np.maximum(lo_pts, hi_pts)).astype(int) + 1
+    a = np.clip(a, 0, np.asarray(image.shape))
+    b = np.clip(b, 0, np.asarray(image.shape))
+    sub = image[a[0] : b[0], a[1] : b[1], a[2] : b[2]]
+    if smoothing_mm > 0:  # the same light smoothing as the planes, on the tube's box only
+        sub = ndimage.gaussian_filter(sub, smoothing_mm / vol.spacing, mode="nearest")
+    cand = np.argwhere(sub >= float(L.min()))
+    mask = np.zeros(image.shape, bool)
+    if len(cand) == 0:
+        return mask
+    idx = cand + a
+    pts = apply_affine(vol.affine, idx.astype(np.float64))
+    tree = cKDTree(Cd)
+    dist, j = tree.query(pts, distance_upper_bound=reach)
+    ok = np.isfinite(dist)
+    idx, pts, j = idx[ok], pts[ok], j[ok]
+    d = pts - Cd[j]
+    along = np.sum(d * Td[j], axis=1)
+    du, dw = np.sum(d * Ud[j], axis=1), np.sum(d * Wd[j], axis=1)
+    rho = np.hypot(du, dw)
+    theta = np.mod(np.arctan2(dw, du), 2 * np.pi) * (_N_ANGLES / (2 * np.pi))
+    k0 = np.floor(theta).astype(int) % _N_ANGLES
+    k1 = (k0 + 1) % _N_ANGLES
+    ft = theta - np.floor(theta)
+    r_th = (1 - ft) * Rd[j, k0] + ft * Rd[j, k1]
+    keep = (rho <= r_th + margin_mm) & (sub[tuple((idx - a).T)] >= Ld[j])
+    # Beyond the end planes nothing belongs to the tracked aorta (near each end, whichever
+    # centre is nearest: at the root the ventricle lies beyond the first plane's side too).
+    end = len(Cd) - 1
+    keep &= ~((j == 0) & (along < -0.5 * fine)) & ~((j == end) & (along > 0.5 * fine))
+    for c_end, t_end, r_end, sign in ((C[0], T[0], R[0].max(), -1.0), (C[-1], T[-1], R[-1].max(), 1.0)):
+        d_end = pts - c_end
+        near_end = np.einsum("ij,ij->i", d_end, d_end) <= (2.5 * r_end + margin_mm) ** 2
+        keep &= ~(near_end & (sign * (d_end @ t_end) > 0.5 * fine))
+    mask[tuple(idx[keep].T)] = True
+    # One connected lumen, holes (noise dips below the level) filled.
+    sl = tuple(slice(lo, hi) for lo, hi in zip(a, b))
+    lab, nlab = ndimage.label(mask[sl])
+    if nlab > 1:
+        sizes = ndimage.sum(mask[sl], lab, index=np.arange(1, nlab + 1))
+        mask[sl] = lab == (1 + int(np.argmax(sizes)))
+    mask[sl] = ndimage.binary_fill_holes(mask[sl])
+    return mask
