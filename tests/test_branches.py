@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from aortaiga.errors import InputError
-from aortaiga.imaging.branches import SUPRA_AORTIC_NAMES, BranchOstium, _candidates, _Params, find_branch_ostia
+from aortaiga.imaging.branches import SUPRA_AORTIC_NAMES, BranchOptions, BranchOstium, _candidates, find_branch_ostia
 from aortaiga.imaging.phantom import make_phantom
 from aortaiga.imaging.track import SectionRecord, track_aorta
 from aortaiga.imaging.volume import Volume
@@ -88,7 +88,7 @@ def test_synthetic_side_branch_found_touching_tube_not():
     # the touching tube is seen (it touches the mask and reaches 12 mm out) and rejected, by
     # both signs of a vessel that merely touches: the dip through the contact and its run along
     # the aorta
-    prm = _Params(10.0, 30.0, 3.0, 0.9, 1 / 3, 0.75, 25.0, (5.0, 15.0), 8.0)
+    prm = BranchOptions(10.0, 30.0, 3.0, 0.9, 1 / 3, 0.75, 25.0, (5.0, 15.0), 8.0)
     cands = _candidates(vol, mask, path, records, prm)
     touch = [c for c in cands if c.contact_lps[0] < 0]
     assert len(touch) == 1 and touch[0].reason is not None
@@ -96,8 +96,8 @@ def test_synthetic_side_branch_found_touching_tube_not():
     assert t.dip > 1 / 3, t
     assert t.elongation > 2.0 and t.axis_angle_deg < 25.0, t
     # either alone keeps it out
-    assert len(find_branch_ostia(vol, mask, path, records, max_dip_fraction=10.0)) == 1
-    assert len(find_branch_ostia(vol, mask, path, records, min_angle_deg=0.0)) == 1
+    assert len(find_branch_ostia(vol, mask, path, records, options=BranchOptions(max_dip_fraction=10.0))) == 1
+    assert len(find_branch_ostia(vol, mask, path, records, options=BranchOptions(min_angle_deg=0.0))) == 1
     # JSON-ready
     d = json.loads(json.dumps(o.as_dict()))
     assert d["name"] == "branch_1" and len(d["position_lps"]) == 3
@@ -110,7 +110,7 @@ def test_synthetic_bone_and_thin_vessels_are_not_branches():
     # a 2 mm "branch" is below the 3 mm floor; with the floor lowered it is found, and thin
     vol, mask, path, records, _ = _tube_scene(branch_radius=1.0)
     assert find_branch_ostia(vol, mask, path, records) == ()
-    (o,) = find_branch_ostia(vol, mask, path, records, min_diameter_mm=1.0)
+    (o,) = find_branch_ostia(vol, mask, path, records, options=BranchOptions(min_diameter_mm=1.0))
     assert 1.0 < o.diameter_mm < 3.0
 
 
@@ -125,7 +125,7 @@ def test_bad_input():
     with pytest.raises(InputError):
         find_branch_ostia(vol.array, mask, path, records)
     with pytest.raises(InputError):
-        find_branch_ostia(vol, mask, path, records, min_length_mm=40.0, reach_mm=30.0)
+        find_branch_ostia(vol, mask, path, records, options=BranchOptions(min_length_mm=40.0, reach_mm=30.0))
 
 
 # ---------------------------------------------------------------------------------------------

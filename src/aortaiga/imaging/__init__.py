@@ -19,7 +19,7 @@ from .segment import (
     section_properties,
     segment_cross_section,
 )
-from .track import SectionRecord, TrackingResult, track_aorta, track_aorta_reference
-from .branches import SUPRA_AORTIC_NAMES, BranchOstium, find_branch_ostia
+from .track import SectionRecord, TrackingResult, TrackOptions, TrackStop, track_aorta, track_aorta_reference
+from .branches import SUPRA_AORTIC_NAMES, BranchOptions, BranchOstium, find_branch_ostia
 from .surface import estimate_lumen_level, lumen_surface, mesh_signed_volume, write_mesh
 from .image_field import BoundaryEstimate, ImageField, LumenImage, lumen_image, noise_sigma

@@ -79,7 +79,8 @@ def _bright_fraction(plane: PlaneSample, centre_rc, outline_px, level: float) ->
     """Fraction of the pixels inside ``outline_px`` about ``centre_rc`` (less its partial-volume
     rim of 1.5 pixels) at or above ``level`` after a 3 x 3 median."""
     vals = plane.values
-    inside = _polygon_mask(vals.shape[0], vals.shape[1], np.asarray(centre_rc, float), np.maximum(outline_px - 1.5, 1.0))
+    inside = _polygon_mask(vals.shape[0], vals.shape[1], np.asarray(centre_rc, float),
+                           np.maximum(outline_px - 1.5, 1.0))
     inside &= ~plane.outside
     if not inside.any():
         return 0.0

@@ -14,7 +14,10 @@ from .volume import Volume, apply_affine
 _N_ANGLES = N_RAYS  # rays of the polar radius profile of each section (7.5 degrees apart)
 
 
-def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margin_mm: float, smoothing_mm: float = 0.0) -> np.ndarray:
+def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margin_mm: float,
+               smoothing_mm: float = 0.0) -> np.ndarray:
+    """The lumen mask on ``vol``'s grid (see the module docstring): ``margin_mm`` beyond each
+    plane's radius profile, ``image`` smoothed by ``smoothing_mm`` as the planes were."""
     from scipy.spatial import cKDTree
 
     C = np.array([p.centre for p in planes])

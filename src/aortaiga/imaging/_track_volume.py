@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from ..errors import InputError, SeedError, TrackingError
 from .volume import Volume, apply_affine
 
 
@@ -52,3 +53,33 @@ def to_given_grid(mask_ax: np.ndarray, ax: Volume, given: Volume) -> np.ndarray:
     ax_idx = apply_affine(M, idx)
     out = ndimage.map_coordinates(mask_ax.astype(np.float32), ax_idx.T, order=1, mode="constant", cval=0.0)
     return (out >= 0.5).reshape(given.shape)
+
+
+def checked_seed(volume: Volume, seed_lps, seed_index, caller: str) -> np.ndarray:
+    """The seed given to ``caller`` (``seed_lps`` or ``seed_index``) as ``(3,)`` LPS mm.
+
+    Raises:
+        InputError: ``volume`` is no :class:`Volume`.
+        SeedError: not exactly one of the two given, not 3 finite numbers, or outside the volume.
+        TrackingError: the volume is too small to track a vessel.
+    """
+    if not isinstance(volume, Volume):
+        raise InputError(f"{caller} needs an aortaiga Volume, got {type(volume).__name__}")
+    if (seed_lps is None) == (seed_index is None):
+        raise SeedError("give exactly one of seed_lps (LPS mm) or seed_index (array index)")
+    if seed_lps is None:
+        seed_lps = volume.index_to_lps(np.asarray(seed_index, np.float64).reshape(3))
+    seed = np.asarray(seed_lps, np.float64).reshape(-1)
+    if seed.shape != (3,) or not np.all(np.isfinite(seed)):
+        raise SeedError(f"the seed must be 3 finite numbers, got {seed_lps!r}")
+    if min(volume.shape) < 5:
+        raise TrackingError(
+            f"the volume {volume.shape} is too small to track a vessel (need >= 5 voxels along every "
+            "axis); load the whole series"
+        )
+    if not volume.contains_index(volume.lps_to_index(seed)):
+        raise SeedError(
+            f"the seed {np.round(seed, 1).tolist()} (LPS mm) lies outside the volume; give a point inside "
+            "the descending aorta"
+        )
+    return seed

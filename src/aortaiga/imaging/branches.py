@@ -114,7 +114,7 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from .volume import Volume
 
-__all__ = ["BranchOstium", "find_branch_ostia", "SUPRA_AORTIC_NAMES"]
+__all__ = ["BranchOptions", "BranchOstium", "find_branch_ostia", "SUPRA_AORTIC_NAMES"]
 
 _NAN = float("nan")
 
@@ -184,16 +184,44 @@ class _Candidate:
 
 
 @dataclasses.dataclass(frozen=True)
-class _Params:
-    min_length_mm: float
-    reach_mm: float
-    min_diameter_mm: float
-    max_diameter_fraction: float
-    max_dip_fraction: float
-    bone_fraction: float
-    min_angle_deg: float
-    direction_range_mm: tuple
-    downstream_mm: float
+class BranchOptions:
+    """Tuning of :func:`find_branch_ostia` (see the module docstring for how each is used).
+
+    Attributes:
+        min_length_mm: how far from the wall a branch must reach, mm.
+        reach_mm: how far from the aortic mask voxels are looked at, mm.
+        min_diameter_mm: the smallest branch diameter reported, mm.
+        max_diameter_fraction: the largest branch diameter, as a fraction of the local aortic
+            diameter.
+        max_dip_fraction: the deepest dip of the lumen through the contact, as a fraction of the
+            local contrast (lumen - background).
+        bone_fraction: voxels brighter than lumen + this x contrast are not blood (CT bone).
+        min_angle_deg: the smallest angle between a branch and the local path tangent, degrees.
+        direction_range_mm: ``(near, far)`` distances from the wall (mm) whose voxels give the
+            direction.
+        downstream_mm: where (beyond the ostium, along the direction, mm) the diameter is
+            measured.
+    """
+
+    min_length_mm: float = 10.0
+    reach_mm: float = 30.0
+    min_diameter_mm: float = 3.0
+    max_diameter_fraction: float = 0.9
+    max_dip_fraction: float = 1.0 / 3.0
+    bone_fraction: float = 0.75
+    min_angle_deg: float = 25.0
+    direction_range_mm: tuple = (5.0, 15.0)
+    downstream_mm: float = 8.0
+
+    def as_floats(self) -> "BranchOptions":
+        """The same options with every number a Python float (ints and numpy scalars given)."""
+        names = [f.name for f in dataclasses.fields(self) if f.name != "direction_range_mm"]
+        try:
+            values = {name: float(getattr(self, name)) for name in names}
+            near_far = tuple(float(v) for v in self.direction_range_mm)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"find_branch_ostia: every option must be a number ({exc})") from None
+        return BranchOptions(**values, direction_range_mm=near_far)
 
 
 def find_branch_ostia(
@@ -202,15 +230,7 @@ def find_branch_ostia(
     path_lps,
     records,
     *,
-    min_length_mm: float = 10.0,
-    reach_mm: float = 30.0,
-    min_diameter_mm: float = 3.0,
-    max_diameter_fraction: float = 0.9,
-    max_dip_fraction: float = 1.0 / 3.0,
-    bone_fraction: float = 0.75,
-    min_angle_deg: float = 25.0,
-    direction_range_mm: tuple[float, float] = (5.0, 15.0),
-    downstream_mm: float = 8.0,
+    options: BranchOptions | None = None,
 ) -> tuple[BranchOstium, ...]:
     """The ostia of the branches that leave the tracked aorta (see module docstring).
 
@@ -221,28 +241,18 @@ def find_branch_ostia(
         records: the ``P`` :class:`~aortaiga.imaging.track.SectionRecord` of the path (their
             ``lumen_intensity``, ``background_intensity``, ``level``, ``area_mm2``,
             ``normal_lps``, ``segment``).
-        min_length_mm: how far from the wall a branch must reach.
-        reach_mm: how far from the aortic mask voxels are looked at.
-        min_diameter_mm: the smallest branch diameter reported.
-        max_diameter_fraction: the largest branch diameter, as a fraction of the local aortic
-            diameter.
-        max_dip_fraction: the deepest dip of the lumen through the contact, as a fraction of the
-            local contrast (lumen - background).
-        bone_fraction: voxels brighter than lumen + this x contrast are not blood (CT bone).
-        min_angle_deg: the smallest angle between a branch and the local path tangent.
-        direction_range_mm: distances from the wall whose voxels give the direction.
-        downstream_mm: where (beyond the ostium, along the direction) the diameter is measured.
+        options: :class:`BranchOptions` (default ``BranchOptions()``).
 
     Returns:
         The ostia, ordered along the path (:class:`BranchOstium`); empty when there are none.
 
     Raises:
         InputError: inconsistent inputs (mask shape, path and records of different lengths,
-            an empty mask, bad parameters).
+            an empty mask, bad options).
     """
-    prm = _Params(float(min_length_mm), float(reach_mm), float(min_diameter_mm), float(max_diameter_fraction),
-                  float(max_dip_fraction), float(bone_fraction), float(min_angle_deg),
-                  tuple(float(v) for v in direction_range_mm), float(downstream_mm))
+    if options is not None and not isinstance(options, BranchOptions):
+        raise InputError(f"find_branch_ostia: options= must be a BranchOptions, got {type(options).__name__}")
+    prm = (BranchOptions() if options is None else options).as_floats()
     kept = sorted((c for c in _candidates(volume, mask, path_lps, records, prm) if c.reason is None),
                   key=lambda c: c.s_mm)
     return _name(kept, tuple(records), np.asarray(path_lps, np.float64).reshape(-1, 3))
@@ -260,7 +270,7 @@ class _Ctx:
     and the distance transform and the labelling -- the cost of the method -- run on ``b^3``
     fewer voxels (and averaging lowers the noise that breaks CT lumen into specks)."""
 
-    def __init__(self, volume: Volume, mask: np.ndarray, path: np.ndarray, records, prm: _Params):
+    def __init__(self, volume: Volume, mask: np.ndarray, path: np.ndarray, records, prm: BranchOptions):
         self.sp = volume.spacing
         self.h = float(self.sp.max())  # the coarsest voxel step
         self.hmin = float(self.sp.min())
@@ -348,7 +358,7 @@ def _block_sum(a, b, dtype):
     return out
 
 
-def _check_inputs(volume, mask, path_lps, records, prm: _Params):
+def _check_inputs(volume, mask, path_lps, records, prm: BranchOptions):
     if not isinstance(volume, Volume):
         raise InputError(f"find_branch_ostia needs an aortaiga Volume, got {type(volume).__name__}")
     mask = np.asarray(mask)
@@ -385,7 +395,7 @@ def _path_tangents(path, records):
 # ---------------------------------------------------------------------------------------------
 # the candidates
 # ---------------------------------------------------------------------------------------------
-def _candidates(volume, mask, path_lps, records, prm: _Params) -> list[_Candidate]:
+def _candidates(volume, mask, path_lps, records, prm: BranchOptions) -> list[_Candidate]:
     mask, path, records = _check_inputs(volume, mask, path_lps, records, prm)
     cx = _Ctx(volume, mask, path, records, prm)
     img, m = cx.gimg, cx.gmask
@@ -470,7 +480,7 @@ def _grow(sl, k, shape):
     return tuple(slice(max(s.start - k, 0), min(s.stop + k, n)) for s, n in zip(sl, shape))
 
 
-def _measure(cx: _Ctx, prm: _Params, part, dcomp, offset, contact_d) -> _Candidate | None:
+def _measure(cx: _Ctx, prm: BranchOptions, part, dcomp, offset, contact_d) -> _Candidate | None:
     """Measure one candidate (on the detection grid: its voxels and their distance from the
     wall; on the full-resolution image: the wall, the contact's intensities, the section),
     cheapest first: the decision stops at the first reason it is not a branch."""
@@ -661,7 +671,7 @@ def _arclength(p, path, s_path) -> float:
 # ---------------------------------------------------------------------------------------------
 # the decision and the names
 # ---------------------------------------------------------------------------------------------
-def _judge(c: _Candidate, prm: _Params) -> str | None:
+def _judge(c: _Candidate, prm: BranchOptions) -> str | None:
     """Why ``c`` is not a branch, or None (see module docstring, step 5)."""
     if c.end_margin < 0 or c.beyond_end > 0.25:
         return "at a tracked end (the aorta's continuation, a chamber)"

@@ -12,6 +12,8 @@ the brighter cortex around its marrow, not by a global threshold).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy import ndimage
 from skimage.filters import threshold_otsu
@@ -21,6 +23,21 @@ from ..errors import SeedError
 from .volume import Volume
 
 __all__ = ["find_descending_aorta_seed"]
+
+
+class _Region(NamedTuple):
+    """A candidate disc on one axial slice.
+
+    Attributes:
+        row, col: its centroid, pixel indices of the slice.
+        diameter_mm: its area-equivalent diameter, mm.
+        score: how aorta-like it is (solidity, roundness, homogeneity; higher is better).
+    """
+
+    row: float
+    col: float
+    diameter_mm: float
+    score: float
 
 
 def _bright_thresholds(img: np.ndarray) -> list[float]:
@@ -46,7 +63,7 @@ def _bright_thresholds(img: np.ndarray) -> list[float]:
 
 def _candidates(slice_img: np.ndarray, spacing_rc: np.ndarray, d_range_mm: tuple[float, float]):
     """Bright, compact, homogeneous regions on one axial slice that are not bone: list of
-    ``(row, col, d_mm, score)``.
+    :class:`_Region`.
 
     The region must be brighter than its surroundings all around (the median of a ring 2-6 mm
     beyond it below its own median; marrow is enclosed by a brighter cortex), compact
@@ -93,7 +110,7 @@ def _regions(img, level, spacing_rc, d_range_mm) -> list:
         mad = float(np.median(np.abs(vals - med)))
         cv = 1.4826 * mad / max(med - float(np.median(ring_vals)), 1e-9)
         score = sol * (1.0 - 0.5 * ecc) / (1.0 + 5.0 * cv)
-        out.append((r0, c0, d_mm, score))
+        out.append(_Region(r0, c0, d_mm, score))
     return out
 
 

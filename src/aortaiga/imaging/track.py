@@ -52,14 +52,14 @@ from typing import Callable, NamedTuple, Optional
 import numpy as np
 
 from .._plane_sampling import PlaneSampler
-from ..errors import InputError, SeedError, TrackingError
+from ..errors import InputError, TrackingError
 from ._track_dissection import dissection_at_seed
 from ._track_follow import descending_pass, follow, refine
 from ._track_mask import build_mask
 from ._track_path import trim_to_waist
 from ._track_seed import CT_BLOOD_HU, init_at_seed, vessel_direction
 from ._track_state import AxialPass, TrackedPlane, TrackStart
-from ._track_volume import axial_stack, is_axial, to_given_grid
+from ._track_volume import axial_stack, checked_seed, is_axial, to_given_grid
 from .branches import SUPRA_AORTIC_NAMES, find_branch_ostia
 from .track_reference import track_aorta_reference
 from .track_result import SectionRecord, TrackingResult, TrackStop
@@ -161,7 +161,7 @@ def track_aorta(
         TrackingError: the volume is too small, or no vessel could be followed from the seed.
     """
     options = TrackOptions() if options is None else options
-    seed = _checked_seed(volume, seed_lps, seed_index)
+    seed = checked_seed(volume, seed_lps, seed_index, "track_aorta")
     run = _prepare(volume, _checked_axial(volume, axial), first_slice, last_slice, options)
     run, start, axial_pass = _start(run, seed, options.max_radius_mm)
     ends = _oblique_passes(run, start, progress)
@@ -171,30 +171,6 @@ def track_aorta(
     if axial_pass.arch_slice is None:
         axial_pass = axial_pass._replace(arch_slice=_arch_from_path(run.axial, planes, ends.up, start.radius))
     return _result(run, planes, axial_pass, ends)
-
-
-def _checked_seed(volume: Volume, seed_lps, seed_index) -> np.ndarray:
-    """The seed as ``(3,)`` LPS mm, checked against the volume (see :func:`track_aorta`)."""
-    if not isinstance(volume, Volume):
-        raise InputError(f"track_aorta needs an aortaiga Volume, got {type(volume).__name__}")
-    if (seed_lps is None) == (seed_index is None):
-        raise SeedError("give exactly one of seed_lps (LPS mm) or seed_index (array index)")
-    if seed_lps is None:
-        seed_lps = volume.index_to_lps(np.asarray(seed_index, np.float64).reshape(3))
-    seed = np.asarray(seed_lps, np.float64).reshape(-1)
-    if seed.shape != (3,) or not np.all(np.isfinite(seed)):
-        raise SeedError(f"the seed must be 3 finite numbers, got {seed_lps!r}")
-    if min(volume.shape) < 5:
-        raise TrackingError(
-            f"the volume {volume.shape} is too small to track a vessel (need >= 5 voxels along every "
-            "axis); load the whole series"
-        )
-    if not volume.contains_index(volume.lps_to_index(seed)):
-        raise SeedError(
-            f"the seed {np.round(seed, 1).tolist()} (LPS mm) lies outside the volume; give a point inside "
-            "the descending aorta"
-        )
-    return seed
 
 
 def _checked_axial(volume: Volume, axial: Volume | None) -> Volume:

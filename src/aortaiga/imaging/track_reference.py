@@ -11,7 +11,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import SeedError, SegmentationError, TrackingError
-from ._track_volume import axial_stack, to_given_grid
+from ._track_volume import axial_stack, checked_seed, to_given_grid
 from .segment import SectionProperties, canny_edges, link_edges, section_properties, segment_cross_section
 from .track_result import SectionRecord, TrackingResult
 from .volume import Volume
@@ -160,20 +160,6 @@ def _arch(stack: _AxialStack, arch: int, n_arch: int, axis_rc, max_radius_mm: fl
         sections.record(k, best | (ndimage.binary_dilation(best, np.ones((3, 3))) & e), "arch")
 
 
-def _reference_seed(volume: Volume, seed_lps, seed_index) -> np.ndarray:
-    """The seed as ``(3,)`` LPS mm, checked against the volume."""
-    if (seed_lps is None) == (seed_index is None):
-        raise SeedError("give exactly one of seed_lps (LPS mm) or seed_index (array index)")
-    if seed_lps is None:
-        seed_lps = volume.index_to_lps(np.asarray(seed_index, np.float64).reshape(3))
-    seed = np.asarray(seed_lps, np.float64).reshape(3)
-    if min(volume.shape) < 5:
-        raise TrackingError(f"the volume {volume.shape} is too small to track a vessel")
-    if not volume.contains_index(volume.lps_to_index(seed)):
-        raise SeedError("the seed lies outside the volume; give a point inside the descending aorta")
-    return seed
-
-
 def track_aorta_reference(
     volume: Volume,
     seed_lps=None,
@@ -200,9 +186,9 @@ def track_aorta_reference(
         down to the seed; ``lumen_level``: estimated from the mask).
 
     Raises:
-        SeedError, TrackingError: as :func:`~aortaiga.imaging.track.track_aorta`.
+        InputError, SeedError, TrackingError: as :func:`~aortaiga.imaging.track.track_aorta`.
     """
-    seed = _reference_seed(volume, seed_lps, seed_index)
+    seed = checked_seed(volume, seed_lps, seed_index, "track_aorta_reference")
     ax = axial_stack(volume)
     arr = np.asarray(ax.array, np.float64)
     sp = ax.spacing

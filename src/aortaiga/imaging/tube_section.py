@@ -37,11 +37,12 @@ ray angle ``theta`` is measured from ``u`` towards ``w``.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["N_RAYS", "TubeSection", "segment_tube_section", "tube_levels", "profile_about"]
+__all__ = ["N_RAYS", "LeakSector", "TubeSection", "segment_tube_section", "tube_levels", "profile_about"]
 
 N_RAYS = 48
 _THETA = np.arange(N_RAYS) * (2 * np.pi / N_RAYS)
@@ -65,7 +66,7 @@ class TubeSection:
             between it and the lumen is the lumen's iso-level and the lumen band's lower bound.
         band_background: the same (kept apart for callers that track the two separately).
         leak_fraction: fraction of the rays that ran into a neighbour.
-        leaks: ``[(theta_mid, width_rad, reach_mm)]`` contiguous leaking sectors.
+        leaks: the contiguous leaking sectors, :class:`LeakSector` ``(theta_mid, width_rad, reach_mm)``.
         solidity: area / convex-hull area of the final region.
         inliers: ``(48,)`` bool, the rays whose boundary was measured.
     """
@@ -179,12 +180,26 @@ def _robust_ellipse(r: np.ndarray, use: np.ndarray, iterations: int = 4, tol: fl
     return rho
 
 
+class LeakSector(NamedTuple):
+    """A contiguous run of leaking rays of a section.
+
+    Attributes:
+        theta_mid: the run's middle angle, radians in ``[0, 2 pi)`` (0 along the plane's ``u``).
+        width_rad: its angular width, radians.
+        reach_mm: how far out its rays stayed in the region, mm.
+    """
+
+    theta_mid: float
+    width_rad: float
+    reach_mm: float
+
+
 def _sectors(flags: np.ndarray, reach: np.ndarray, step_mm: float) -> list:
-    """Contiguous runs of True rays (circular): ``[(theta_mid, width, reach_mm)]``."""
+    """Contiguous runs of True rays (circular): list of :class:`LeakSector`."""
     if not flags.any():
         return []
     if flags.all():
-        return [(0.0, 2 * np.pi, float(reach.max()) * step_mm)]
+        return [LeakSector(0.0, 2 * np.pi, float(reach.max()) * step_mm)]
     start = int(np.argmin(flags))  # a False ray: runs do not wrap past it
     order = (np.arange(N_RAYS) + start) % N_RAYS
     out, run = [], []
@@ -194,7 +209,8 @@ def _sectors(flags: np.ndarray, reach: np.ndarray, step_mm: float) -> list:
         elif run:
             idx = np.array(run)
             mid = _THETA[idx[len(idx) // 2]] if len(idx) % 2 else _THETA[idx[len(idx) // 2 - 1]] + np.pi / N_RAYS
-            out.append((float(mid % (2 * np.pi)), len(idx) * 2 * np.pi / N_RAYS, float(reach[idx].max()) * step_mm))
+            out.append(LeakSector(float(mid % (2 * np.pi)), len(idx) * 2 * np.pi / N_RAYS,
+                                  float(reach[idx].max()) * step_mm))
             run = []
     return out
 
@@ -213,7 +229,23 @@ def profile_about(profile_px: np.ndarray, centre_rc, new_centre_rc) -> np.ndarra
     return np.interp(_THETA, ang, rad)
 
 
-def _boundaries(vals, comp, centre, lumen, background, rmax_px, hi):
+class _RayBoundaries(NamedTuple):
+    """What :func:`_boundaries` reads along the rays.
+
+    Attributes:
+        samples_px: ``(S,)`` the radii sampled along each ray, pixels.
+        profiles: ``(N_RAYS, S)`` the image along each ray.
+        exit_px: ``(N_RAYS,)`` where each ray leaves the region, pixels.
+        crossing_px: ``(N_RAYS,)`` the sub-pixel crossing of the lumen's level (at most the exit).
+    """
+
+    samples_px: np.ndarray
+    profiles: np.ndarray
+    exit_px: np.ndarray
+    crossing_px: np.ndarray
+
+
+def _boundaries(vals, comp, centre, lumen, background, rmax_px, hi) -> _RayBoundaries:
     """Per ray: the exit from the region and the sub-pixel crossing of the midway level
     between the lumen and the background (downwards into tissue, or upwards into bone
     cortex or a calcification), in pixels; also the ray samples and profiles."""
@@ -236,7 +268,7 @@ def _boundaries(vals, comp, centre, lumen, background, rmax_px, hi):
     thr = np.where(v1 < level, level, top)
     frac = np.clip((v0 - thr) / np.where(np.abs(v0 - v1) > 1e-12, v0 - v1, 1e-12), 0.0, 1.0)
     cross = np.where(has, s[k1] + frac * _DS, exit_px)
-    return s, prof, exit_px, np.minimum(cross, exit_px)
+    return _RayBoundaries(s, prof, exit_px, np.minimum(cross, exit_px))
 
 
 def _beyond(s, prof, r_px, near_px, far_px, stat=np.median) -> np.ndarray:
