@@ -126,6 +126,10 @@ def test_bad_input():
         find_branch_ostia(vol.array, mask, path, records)
     with pytest.raises(InputError):
         find_branch_ostia(vol, mask, path, records, options=BranchOptions(min_length_mm=40.0, reach_mm=30.0))
+    with pytest.raises(InputError):
+        find_branch_ostia(vol, mask, path, records, options={"min_length_mm": 10.0})
+    with pytest.raises(InputError):
+        find_branch_ostia(vol, mask, path, records, options=BranchOptions(reach_mm="far"))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -149,6 +149,24 @@ def test_seed_arguments(small_phantom):
         track_aorta(vol, seed_lps=[np.nan, 0, 0])
 
 
+def test_options(small_phantom):
+    from aortaiga.errors import InputError
+    from aortaiga.imaging import TrackOptions
+
+    vol, truth = small_phantom
+    for bad in (dict(max_radius_mm=0.0), dict(max_radius_mm=float("nan")), dict(max_radius_mm="25"),
+                dict(smoothing_mm=-1.0), dict(smoothing_mm=True)):
+        with pytest.raises(InputError):
+            TrackOptions(**bad)
+    with pytest.raises(InputError, match="TrackOptions"):
+        track_aorta(vol, seed_lps=truth.seed_lps, options={"max_radius_mm": 25.0})
+    # the defaults spelled out track exactly as no options
+    a = track_aorta(vol, seed_lps=truth.seed_lps)
+    b = track_aorta(vol, seed_lps=truth.seed_lps, options=TrackOptions(max_radius_mm=25.0, smoothing_mm=None))
+    np.testing.assert_array_equal(a.path_lps, b.path_lps)
+    np.testing.assert_array_equal(a.mask, b.mask)
+
+
 def test_volume_too_small():
     vol = Volume(np.ones((3, 40, 40), np.float32), np.eye(4))
     with pytest.raises(TrackingError, match="too small"):

@@ -20,7 +20,7 @@ from scipy import ndimage
 
 from .errors import GeometryError
 
-__all__ = ["PlaneSample", "PlaneSampler", "crop_around"]
+__all__ = ["PlaneSample", "PlaneSampler", "apply_affine", "crop_around", "in_plane_axes"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -87,7 +87,7 @@ class PlaneSampler:
         mode, cval, prefilter, output: passed to ``map_coordinates`` as they are (``output=None``:
             the image's dtype).
         index_by_matmul: map points to indices by one matrix product (``points @ A.T + b``)
-            instead of the three broadcast sums of :func:`_affine_broadcast`; the two round
+            instead of the three broadcast sums of :func:`apply_affine`; the two round
             differently in the last bit, and each user's outputs were recorded with one of them.
     """
 
@@ -116,7 +116,7 @@ class PlaneSampler:
         M = self.lps_to_index
         if self.index_by_matmul:
             return points @ M[:3, :3].T + M[:3, 3]
-        return _affine_broadcast(M, points.reshape(-1, 3)).reshape(points.shape)
+        return apply_affine(M, points.reshape(-1, 3)).reshape(points.shape)
 
     def sample_index(self, idx, image=None, order: Optional[int] = None) -> np.ndarray:
         """Values at array indices ``idx`` ``(..., 3)`` of ``image`` (default the sampler's),
@@ -148,7 +148,7 @@ class PlaneSampler:
         return PlaneSample(vals, outside, centre, u, w, n, self.step_mm)
 
 
-def _affine_broadcast(M: np.ndarray, points: np.ndarray) -> np.ndarray:
+def apply_affine(M: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``points @ M[:3, :3].T + M[:3, 3]`` for ``(N, 3)`` points, by broadcasting: a tall
     (N, 3) x (3, 3) BLAS product is slow when BLAS threads compete for the cores."""
     p = np.asarray(points, dtype=np.float64)

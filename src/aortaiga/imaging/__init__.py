@@ -1,6 +1,7 @@
 """Imaging front end: volumes in LPS mm, enhancement, segmentation, tracking, surfaces.
 
-Stands alone (imports nothing of aortaiga's but ``errors`` and ``_atomic``)."""
+Stands alone (imports nothing of aortaiga's but ``errors``, ``_atomic`` and the leaf module
+``_plane_sampling``)."""
 
 from .volume import Volume
 from .dicom import SeriesInfo, describe_series, list_series, load_series, orientation_label, rgb_to_gray

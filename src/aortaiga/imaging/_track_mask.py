@@ -23,7 +23,6 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     C = np.array([p.centre for p in planes])
     T = np.array([p.normal for p in planes])
     U = np.array([p.sec.u for p in planes])
-    W = np.array([p.sec.w for p in planes])
     R = np.array([p.sec.profile for p in planes])  # (P, A)
     L = np.array([0.5 * (p.sec.lumen + p.sec.band_background) for p in planes])
     # Densify along the path (nearest-point lookups then see a near-continuous centreline).

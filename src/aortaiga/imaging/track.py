@@ -87,6 +87,17 @@ class TrackOptions:
     max_radius_mm: float = 25.0
     smoothing_mm: Optional[float] = None
 
+    def __post_init__(self):
+        if not _is_number(self.max_radius_mm) or not self.max_radius_mm > 0:
+            raise InputError(f"TrackOptions: max_radius_mm must be a positive number, got {self.max_radius_mm!r}")
+        if self.smoothing_mm is not None and (not _is_number(self.smoothing_mm) or not self.smoothing_mm >= 0):
+            raise InputError(f"TrackOptions: smoothing_mm must be None or a number >= 0, got {self.smoothing_mm!r}")
+
+
+def _is_number(x) -> bool:
+    """A finite real number (not a bool)."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and bool(np.isfinite(x))
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _Tracking:
@@ -155,11 +166,14 @@ def track_aorta(
         :class:`TrackingResult`.
 
     Raises:
-        InputError: ``volume`` is no :class:`Volume`, or ``axial`` is not its axial stack.
+        InputError: ``volume`` is no :class:`Volume`, ``axial`` is not its axial stack, or
+            ``options`` is no :class:`TrackOptions`.
         SeedError: the seed is missing, outside the volume, outside the body or not in a
             bright region.
         TrackingError: the volume is too small, or no vessel could be followed from the seed.
     """
+    if options is not None and not isinstance(options, TrackOptions):
+        raise InputError(f"track_aorta: options= must be a TrackOptions, got {type(options).__name__}")
     options = TrackOptions() if options is None else options
     seed = checked_seed(volume, seed_lps, seed_index, "track_aorta")
     run = _prepare(volume, _checked_axial(volume, axial), first_slice, last_slice, options)
