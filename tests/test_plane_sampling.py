@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from aortaiga._plane_sampling import PlaneSampler, crop_around
+from aortaiga._plane_sampling import PlaneSampler, crop_around, sampling_array
 from aortaiga.errors import GeometryError
 
 
@@ -97,3 +97,21 @@ def test_with_step_keeps_the_rest():
     s = PlaneSampler(_image(), np.eye(4), step_mm=1.0, smoothing_mm=0.5)
     t = s.with_step(2.0)
     assert t.step_mm == 2.0 and t.smoothing_mm == 0.5 and t.image is s.image and s.step_mm == 1.0
+
+
+@pytest.mark.parametrize("dtype, order", [(bool, 1), (np.float16, 1), (np.int16, 1), (np.float32, 1), (np.float32, 3)])
+def test_sampling_array_as_before(dtype, order):
+    img = _image(np.float32)
+    crop = (img > 0) if dtype is bool else img.astype(dtype)
+    ref = crop
+    if ref.dtype == bool:
+        ref = ref.view(np.uint8)
+    elif ref.dtype.kind not in "iuf" or ref.dtype == np.float16:
+        ref = np.asarray(ref, dtype=np.float64)
+    if order > 1:
+        ref = ndimage.spline_filter(np.asarray(ref, dtype=np.float64), order=order, mode="mirror")
+    got = sampling_array(crop, order)
+    assert got.dtype == ref.dtype
+    np.testing.assert_array_equal(got, ref)
+    if order <= 1 and dtype in (bool, np.float32):
+        assert np.shares_memory(got, crop)  # a view, not a copy

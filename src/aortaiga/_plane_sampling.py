@@ -20,7 +20,7 @@ from scipy import ndimage
 
 from .errors import GeometryError
 
-__all__ = ["PlaneSample", "PlaneSampler", "apply_affine", "crop_around", "in_plane_axes"]
+__all__ = ["PlaneSample", "PlaneSampler", "apply_affine", "crop_around", "in_plane_axes", "sampling_array"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -180,3 +180,17 @@ def crop_around(shape, affine: np.ndarray, points_lps: np.ndarray, margin_mm: fl
     shift = np.eye(4)
     shift[:3, 3] = -lo
     return tuple(slice(a, b) for a, b in zip(lo, hi)), shift @ inv_full
+
+
+def sampling_array(crop: np.ndarray, order: int) -> np.ndarray:
+    """``crop`` as ``map_coordinates`` with ``prefilter=False`` samples it at spline ``order``:
+    a view where possible (bool as uint8; at order <= 1 no copy of ~10^7 voxels), float64 for
+    the types ndimage refuses (float16, non-numeric), and the spline coefficients (mode
+    "mirror") above order 1."""
+    if crop.dtype == bool:
+        crop = crop.view(np.uint8)
+    elif crop.dtype.kind not in "iuf" or crop.dtype == np.float16:
+        crop = np.asarray(crop, dtype=np.float64)
+    if order > 1:
+        crop = ndimage.spline_filter(np.asarray(crop, dtype=np.float64), order=order, mode="mirror")
+    return crop

@@ -47,11 +47,10 @@ class SeedLevels(NamedTuple):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _SeedCandidate:
-    """A candidate axis at the seed with its plane, the noise in it and its section."""
+    """A candidate axis at the seed with its plane and the section segmented in it."""
 
     axis: np.ndarray
     sample: PlaneSample
-    noise: float
     section: TubeSection
 
 
@@ -309,7 +308,7 @@ def _smallest_section(planes: list[AxisPlane], max_radius_mm: float) -> "_SeedCa
             why = why or f"no vessel cross-section could be segmented at the seed ({sec.reason})"
             continue
         if best is None or sec.area < best.section.area:
-            best = _SeedCandidate(t, sample, levels.noise, sec)
+            best = _SeedCandidate(t, sample, sec)
     if best is None:
         raise SeedError(f"{why or 'no vessel at the seed'}; put the seed inside the contrast-filled descending aorta")
     return best

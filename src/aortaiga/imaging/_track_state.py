@@ -97,7 +97,7 @@ class Course:
     centre: np.ndarray
     t: np.ndarray
     u_hint: np.ndarray
-    prior: object
+    prior: "np.ndarray | float"
     radius: float
     lumen: float
     background: float

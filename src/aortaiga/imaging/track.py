@@ -107,7 +107,8 @@ class _Tracking:
         given: the volume as given (the mask is returned on its grid).
         axial: its axial stack, which the tracking runs on.
         image: ``axial.array`` as float32.
-        sampler: the plane sampler on ``image`` (pixel: the smallest voxel spacing).
+        sampler: the plane sampler on ``image`` (pixel: the smallest voxel spacing; for the
+            passes, as :func:`_start` sets it).
         smoothing_mm: the in-plane smoothing in use, mm.
         k_first, k_last: the axial slice range tracked.
     """
@@ -128,8 +129,8 @@ class _Tracking:
 
 class _Ends(NamedTuple):
     """The two passes joined: the planes in path order (ascending root -> distal end), the
-    planes of the upward pass (reversed into path order), why each end stopped, and whether
-    the upward pass came over the arch."""
+    upward pass's planes (in the pass's order, their normals turned to the path's), why each end
+    stopped ``(proximal, distal)``, and whether the upward pass came over the arch."""
 
     planes: list
     up: list
