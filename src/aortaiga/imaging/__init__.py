@@ -1,6 +1,7 @@
 """Imaging front end: volumes in LPS mm, enhancement, segmentation, tracking, surfaces.
 
-Stands alone (imports nothing of aortaiga's but ``errors`` and ``_atomic``)."""
+Stands alone (imports nothing of aortaiga's but ``errors``, ``_atomic`` and the leaf module
+``_plane_sampling``)."""
 
 from .volume import Volume
 from .dicom import SeriesInfo, describe_series, list_series, load_series, orientation_label, rgb_to_gray
@@ -19,7 +20,7 @@ from .segment import (
     section_properties,
     segment_cross_section,
 )
-from .track import SectionRecord, TrackingResult, track_aorta, track_aorta_reference
-from .branches import SUPRA_AORTIC_NAMES, BranchOstium, find_branch_ostia
+from .track import SectionRecord, TrackingResult, TrackOptions, TrackStop, track_aorta, track_aorta_reference
+from .branches import SUPRA_AORTIC_NAMES, BranchOptions, BranchOstium, find_branch_ostia
 from .surface import estimate_lumen_level, lumen_surface, mesh_signed_volume, write_mesh
 from .image_field import BoundaryEstimate, ImageField, LumenImage, lumen_image, noise_sigma
