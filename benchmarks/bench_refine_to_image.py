@@ -56,14 +56,14 @@ def main() -> None:
     ap.add_argument("--modality", default="MR")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    from aortaiga.imaging.dicom_write import write_dicom_series
+    from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
     from aortaiga.imaging.phantom import make_phantom
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         vol, truth = make_phantom(shape=args.shape, spacing=args.spacing, modality=args.modality, seed=1)
-        write_dicom_series(vol, tmp / "dicom", modality=args.modality, seed=1)
+        write_dicom_series(vol, tmp / "dicom", modality=args.modality, options=DicomWriteOptions(seed=1))
         cache = tmp / "cache"
         for rep in range(2):
             for refine in (False, True):

@@ -24,7 +24,7 @@ import pytest
 
 from aortaiga.batch import CohortOptions, discover_studies, file_study_id, run_cohort, series_study_id
 from aortaiga.errors import InputError
-from aortaiga.imaging.dicom_write import write_dicom_series
+from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
 from aortaiga.imaging.formats import write_nifti
 from aortaiga.imaging.phantom import make_phantom
 
@@ -47,8 +47,8 @@ COMPARED = ("surface.json", "bezier.json", "sections.csv", "centerline.csv", "lu
 
 
 def _series(volume, folder: Path, modality: str, number: int) -> list[Path]:
-    paths = write_dicom_series(volume, folder, modality=modality, patient_name=PHI["PatientName"], seed=number,
-                               series_number=number)
+    paths = write_dicom_series(volume, folder, modality=modality, options=DicomWriteOptions(
+        patient_name=PHI["PatientName"], seed=number, series_number=number))
     for path in paths:
         ds = pydicom.dcmread(path)
         for key, value in PHI.items():

@@ -24,7 +24,7 @@ import pydicom
 import pytest
 
 from aortaiga import cli
-from aortaiga.imaging.dicom_write import write_dicom_series
+from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
 from aortaiga.imaging.phantom import make_phantom
 from aortaiga.imaging.volume import Volume
 from aortaiga.iga.files import write_nurbs
@@ -82,15 +82,15 @@ def series(tmp_path_factory) -> Path:
     """A small phantom series that reconstructs in a few seconds, with planted free text."""
     folder = tmp_path_factory.mktemp("series") / "dicom"
     vol, _ = make_phantom(shape=(40, 64, 64), spacing=(3.0, 3.0, 3.0), modality="MR", seed=0)
-    write_dicom_series(vol, folder, modality="MR", series_description=PLANTED["SeriesDescription"],
-                       manufacturer=PLANTED["Manufacturer"], seed=3)
+    write_dicom_series(vol, folder, modality="MR", options=DicomWriteOptions(
+        series_description=PLANTED["SeriesDescription"], manufacturer=PLANTED["Manufacturer"], seed=3))
     return folder
 
 
 def _tiny_series(folder: Path, **options) -> list[Path]:
     rng = np.random.default_rng(0)
     return write_dicom_series(Volume(rng.random((4, 32, 32)).astype(np.float32) * 500, np.eye(4)), folder,
-                              **options)
+                              options=DicomWriteOptions(**options))
 
 
 @pytest.fixture(scope="module")
@@ -345,7 +345,7 @@ def _corrupt_jpeg2000(folder: Path) -> None:
 
     rng = np.random.default_rng(0)
     paths = write_dicom_series(Volume(rng.random((3, 40, 40)).astype(np.float32) * 900, np.eye(4)), folder,
-                               transfer_syntax="jpeg2000 lossless")
+                               options=DicomWriteOptions(transfer_syntax="jpeg2000 lossless"))
     for path in paths:
         ds = pydicom.dcmread(path)
         (frame,) = generate_frames(ds.PixelData, number_of_frames=1)
@@ -382,7 +382,7 @@ def test_messages_show_numbers_not_numpy_reprs(surface_file, tmp_path, capsys):
 def test_a_missing_slice_names_the_option_that_resamples(tmp_path, temp_folder, capsys):
     rng = np.random.default_rng(2)
     paths = write_dicom_series(Volume(rng.random((6, 32, 32)).astype(np.float32), np.eye(4)), tmp_path / "dicom",
-                               shuffle_names=False)
+                               options=DicomWriteOptions(shuffle_names=False))
     paths[2].unlink()
     args = ["reconstruct", tmp_path / "dicom", "-o", tmp_path / "out", "-q", "--first-slice", "1000"]
     code, err, _ = _run(capsys, *args)
@@ -397,7 +397,7 @@ def test_warnings_are_one_line_and_name_the_option(tmp_path, temp_folder, capsys
     _tiny_series(tmp_path / "dicom", series_number=1)
     rng = np.random.default_rng(1)
     write_dicom_series(Volume(rng.random((3, 32, 32)).astype(np.float32), np.eye(4)), tmp_path / "dicom",
-                       series_number=2)
+                       options=DicomWriteOptions(series_number=2))
     code, err, _ = _run(capsys, "reconstruct", tmp_path / "dicom", "-o", tmp_path / "out", "-q",
                         "--first-slice", "1000")
     _assert_refused(code, err, "reconstruct", "--first-slice 1000")

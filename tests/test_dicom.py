@@ -26,7 +26,7 @@ from aortaiga.imaging import (
     to_axial,
     write_dicom_series,
 )
-from aortaiga.imaging.dicom_write import ORIENTATIONS
+from aortaiga.imaging.dicom_write import ORIENTATIONS, DicomWriteOptions
 
 PHI = "PHITEST^Secret^Name"
 
@@ -62,7 +62,8 @@ def test_round_trip_standard_orientations(tmp_path, orientation):
     aff = np.diag([1.7, 0.8, 2.3, 1.0])
     aff[:3, 3] = [-50.25, 33.125, 12.0]
     vol = Volume(arr, aff)
-    paths = write_dicom_series(vol, tmp_path, modality="MR", orientation=orientation, seed=3)
+    paths = write_dicom_series(vol, tmp_path, modality="MR", orientation=orientation,
+                               options=DicomWriteOptions(seed=3))
     ds = pydicom.dcmread(paths[0])
     row_cos, col_cos = ORIENTATIONS[orientation]
     np.testing.assert_allclose([float(v) for v in ds.ImageOrientationPatient], [*row_cos, *col_cos], atol=0)
@@ -77,7 +78,7 @@ def test_round_trip_standard_orientations(tmp_path, orientation):
 @pytest.mark.parametrize("transfer_syntax", ["explicit little endian", "implicit little endian", "rle", "jpeg2000 lossless"])
 def test_round_trip_oblique_anisotropic_identical(tmp_path, transfer_syntax):
     vol = _volume(shape=(5, 40, 36), rotation=OBLIQUE)
-    paths = write_dicom_series(vol, tmp_path, transfer_syntax=transfer_syntax, seed=2)
+    paths = write_dicom_series(vol, tmp_path, options=DicomWriteOptions(transfer_syntax=transfer_syntax, seed=2))
     assert len(paths) == 5
     back = load_series(tmp_path)
     np.testing.assert_array_equal(back.array, vol.array)
@@ -101,7 +102,7 @@ def test_round_trip_property_any_orientation_and_tilt(tmp_path_factory, angles, 
     aff[:3, 0] += tilt * aff[:3, 1]  # slice step no longer along the normal
     vol = Volume(vol.array, aff)
     folder = tmp_path_factory.mktemp("prop")
-    write_dicom_series(vol, folder, modality="CT", seed=7)
+    write_dicom_series(vol, folder, modality="CT", options=DicomWriteOptions(seed=7))
     back = load_series(folder)
     np.testing.assert_array_equal(back.array, vol.array)
     np.testing.assert_allclose(back.affine, vol.affine, atol=1e-6, rtol=0)
@@ -109,7 +110,7 @@ def test_round_trip_property_any_orientation_and_tilt(tmp_path_factory, angles, 
 
 def test_shuffled_names_and_instance_numbers_do_not_decide_the_order(tmp_path):
     vol = _volume(shape=(8, 6, 5))
-    paths = write_dicom_series(vol, tmp_path, seed=11, shuffle_names=True)
+    paths = write_dicom_series(vol, tmp_path, options=DicomWriteOptions(seed=11, shuffle_names=True))
     numbers = [int(pydicom.dcmread(p).InstanceNumber) for p in paths]  # paths are in slice order
     assert numbers != sorted(numbers)
     names = [p.name for p in paths]
@@ -283,7 +284,8 @@ def test_shared_ct_missing_decoder_names_the_package(shared_data, monkeypatch):
 def test_missing_decoder_on_a_written_jpeg2000_series(tmp_path, monkeypatch):
     from pydicom.pixels import get_decoder
 
-    write_dicom_series(_volume(shape=(3, 40, 40)), tmp_path, transfer_syntax="jpeg2000 lossless")
+    write_dicom_series(_volume(shape=(3, 40, 40)), tmp_path,
+                       options=DicomWriteOptions(transfer_syntax="jpeg2000 lossless"))
     decoder = get_decoder(JPEG2000Lossless)
     monkeypatch.setattr(decoder, "_available", {})
     with pytest.raises(MissingDecoderError, match="pip install pylibjpeg pylibjpeg-openjpeg"):
@@ -298,7 +300,7 @@ def test_jpeg_lossless_without_decoder_names_libjpeg(tmp_path):
 
     if get_decoder(JPEGLossless).is_available:
         pytest.skip("a JPEG lossless decoder is installed here")
-    paths = write_dicom_series(_volume(shape=(2, 8, 8)), tmp_path, shuffle_names=False)
+    paths = write_dicom_series(_volume(shape=(2, 8, 8)), tmp_path, options=DicomWriteOptions(shuffle_names=False))
     for p in paths:
         ds = pydicom.dcmread(p)
         ds.file_meta.TransferSyntaxUID = JPEGLossless
@@ -341,8 +343,8 @@ def test_non_dicom_files_are_ignored_with_a_warning_and_folders_searched_recursi
 def test_mixed_series_pick_largest_or_requested(tmp_path):
     big = _volume(shape=(6, 8, 8), seed=1)
     small = _volume(shape=(3, 8, 8), seed=2, rotation=OBLIQUE)
-    write_dicom_series(big, tmp_path, series_description="big", series_number=1)
-    write_dicom_series(small, tmp_path, series_description="small", series_number=2)
+    write_dicom_series(big, tmp_path, options=DicomWriteOptions(series_description="big", series_number=1))
+    write_dicom_series(small, tmp_path, options=DicomWriteOptions(series_description="small", series_number=2))
     infos = list_series(tmp_path, keep_descriptions=True)
     assert [i.description for i in infos] == ["big", "small"]
     assert [i.description for i in list_series(tmp_path)] == ["", ""]  # free text: only when asked
@@ -362,7 +364,7 @@ def test_mixed_series_pick_largest_or_requested(tmp_path):
 
 
 def test_mixed_sizes_in_one_series(tmp_path):
-    paths = write_dicom_series(_volume(shape=(4, 8, 8)), tmp_path, shuffle_names=False)
+    paths = write_dicom_series(_volume(shape=(4, 8, 8)), tmp_path, options=DicomWriteOptions(shuffle_names=False))
     ds = pydicom.dcmread(paths[2])
     ds.Rows, ds.Columns = 4, 4
     ds.PixelData = np.zeros((4, 4), np.uint16).tobytes()
@@ -374,7 +376,7 @@ def test_mixed_sizes_in_one_series(tmp_path):
 
 @pytest.mark.parametrize("where", ["pixels", "header"])
 def test_truncated_file_is_named(tmp_path, where):
-    paths = write_dicom_series(_volume(shape=(4, 32, 32)), tmp_path, shuffle_names=False)
+    paths = write_dicom_series(_volume(shape=(4, 32, 32)), tmp_path, options=DicomWriteOptions(shuffle_names=False))
     data = paths[1].read_bytes()
     cut = len(data) - 700 if where == "pixels" else 400
     paths[1].write_bytes(data[:cut])
@@ -384,7 +386,7 @@ def test_truncated_file_is_named(tmp_path, where):
 
 
 def test_missing_slice(tmp_path):
-    paths = write_dicom_series(_volume(shape=(7, 6, 6)), tmp_path, shuffle_names=False)
+    paths = write_dicom_series(_volume(shape=(7, 6, 6)), tmp_path, options=DicomWriteOptions(shuffle_names=False))
     os.remove(paths[3])
     with pytest.raises(SeriesGeometryError, match="1 slice\\(s\\) missing"):
         load_series(tmp_path)
@@ -397,7 +399,7 @@ def _uneven_series(folder: Path, z_positions, values):
     images ``values``: written evenly, then the positions edited."""
     n = len(z_positions)
     vol = Volume(np.ones((n, 5, 4)), _dicom_affine(np.eye(3), (1.0, 0.5, 0.5), (0.0, 0.0, 0.0)))
-    paths = write_dicom_series(vol, folder, shuffle_names=False, rescale=(1.0, 0.0))
+    paths = write_dicom_series(vol, folder, options=DicomWriteOptions(shuffle_names=False, rescale=(1.0, 0.0)))
     for p, z, val in zip(paths, z_positions, values):
         ds = pydicom.dcmread(p)
         ds.ImagePositionPatient = [0, 0, z]
@@ -424,7 +426,8 @@ def test_duplicate_positions_and_single_image(tmp_path):
     _uneven_series(tmp_path, [0.0], [1.0])
     with pytest.raises(SeriesGeometryError, match="single image"):
         load_series(tmp_path)
-    paths = write_dicom_series(_volume(shape=(3, 6, 6)), tmp_path / "dup", shuffle_names=False)
+    paths = write_dicom_series(_volume(shape=(3, 6, 6)), tmp_path / "dup",
+                               options=DicomWriteOptions(shuffle_names=False))
     ds = pydicom.dcmread(paths[2])
     ds.ImagePositionPatient = pydicom.dcmread(paths[1]).ImagePositionPatient
     ds.save_as(paths[2], enforce_file_format=True)
@@ -435,7 +438,7 @@ def test_duplicate_positions_and_single_image(tmp_path):
 # --- privacy ---------------------------------------------------------------------------------
 def test_patient_identifiers_never_leak(tmp_path):
     vol = _volume(shape=(3, 6, 6))
-    paths = write_dicom_series(vol, tmp_path, patient_name=PHI)
+    paths = write_dicom_series(vol, tmp_path, options=DicomWriteOptions(patient_name=PHI))
     for p in paths:  # make the files carry identifiers like a real export
         ds = pydicom.dcmread(p)
         assert str(ds.PatientName) == PHI
@@ -463,7 +466,7 @@ def test_writer_rejects_bad_input(tmp_path):
     with pytest.raises(InputError, match="NaN"):
         write_dicom_series(vol.with_array(np.full(vol.shape, np.nan)), tmp_path)
     with pytest.raises(InputError, match="32 x 32"):
-        write_dicom_series(vol, tmp_path, transfer_syntax="jpeg2000 lossless")
+        write_dicom_series(vol, tmp_path, options=DicomWriteOptions(transfer_syntax="jpeg2000 lossless"))
 
 
 @pytest.mark.parametrize("name", ["MR_small_RLE.dcm", "MR_small_jp2klossless.dcm"])

@@ -62,11 +62,11 @@ def test_unenhanced_false_lumen_is_one_lumen():
 def test_tracker_follows_the_true_lumen_through_the_phantom_dissection():
     """Seed below the flap (analytic CT phantom): the path runs through the dissection in the
     brighter lumen, comes out where the flap ends and goes on over the arch to the root."""
-    from aortaiga.imaging.phantom import make_phantom
+    from aortaiga.imaging.phantom import PhantomAnatomy, make_phantom
     from aortaiga.imaging.track import track_aorta
     from aortaiga.imaging.volume import apply_affine
 
-    vol, truth = make_phantom(modality="CT", dissection=True, seed=1)
+    vol, truth = make_phantom(modality="CT", seed=1, anatomy=PhantomAnatomy(dissection=True))
     res = track_aorta(vol, seed_lps=truth.seed_lps)
     assert res.complete, [st.describe() for st in res.stops]
     s1, s2 = truth.flap_range
@@ -96,11 +96,12 @@ def test_reconstruct_reports_the_dissection(tmp_path):
     followed the true lumen, over the flap's range."""
     import json
 
-    from aortaiga.imaging.phantom import write_phantom_series
+    from aortaiga.imaging.phantom import PhantomAnatomy, write_phantom_series
     from aortaiga.pipeline import reconstruct
 
-    _, truth = write_phantom_series(tmp_path / "dicom", modality="CT", dissection=True, seed=3, noise=0.13,
-                                    false_lumen_factor=0.45, dissection_twist_deg=200.0, orientation="coronal")
+    _, truth = write_phantom_series(tmp_path / "dicom", modality="CT", seed=3, noise=0.13, orientation="coronal",
+                                    anatomy=PhantomAnatomy(dissection=True, false_lumen_factor=0.45,
+                                                           dissection_twist_deg=200.0))
     res = reconstruct(tmp_path / "dicom", tmp_path / "out", seed_lps=truth.seed_lps, figures=False)
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["partial"] is False
@@ -132,10 +133,10 @@ def _lumen_point(truth, s, part):
 def test_seed_inside_the_dissection(s, part):
     """A seed in the true lumen (the usual clinical click), or in the false one: the path runs in
     the true lumen both ways out of the flap and on to the root and the distal end."""
-    from aortaiga.imaging.phantom import make_phantom
+    from aortaiga.imaging.phantom import PhantomAnatomy, make_phantom
     from aortaiga.imaging.track import track_aorta
 
-    vol, truth = make_phantom(modality="CT", dissection=True, seed=1)
+    vol, truth = make_phantom(modality="CT", seed=1, anatomy=PhantomAnatomy(dissection=True))
     seed = _lumen_point(truth, s, part)
     assert truth.lumen_part(seed[None])[0] == part
     res = track_aorta(vol, seed_lps=seed)

@@ -223,11 +223,11 @@ def test_reconstruct_refine_to_image_against_the_phantom_truth(tmp_path, modalit
 
     from aortaiga import cli
     from aortaiga.imaging.phantom import make_phantom
-    from aortaiga.imaging.dicom_write import write_dicom_series
+    from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
     from aortaiga.pipeline import reconstruct
 
     vol, truth = make_phantom(modality=modality, orientation="axial" if modality == "CT" else "coronal", seed=3)
-    write_dicom_series(vol, tmp_path / "dicom", modality=modality, seed=1)
+    write_dicom_series(vol, tmp_path / "dicom", modality=modality, options=DicomWriteOptions(seed=1))
     res = reconstruct(tmp_path / "dicom", tmp_path / "out", truth=truth, refine_image=True)
     ref = res.report["refine_to_image"]
     assert ref["applied"] and ref["min_jacobian_relative"] >= 0.3

@@ -20,7 +20,7 @@ import pytest
 from aortaiga import cli
 from aortaiga.errors import OrientationError, SeedError
 from aortaiga.imaging import Volume, load_volume, make_phantom, write_nifti
-from aortaiga.imaging.dicom_write import write_dicom_series
+from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
 from aortaiga.imaging.orientation_check import check_orientation, header_claim
 from aortaiga.imaging.phantom import phantom_orientation
 
@@ -141,7 +141,8 @@ def test_an_axial_phantom_whose_header_claims_coronal_is_flagged():
 
 
 def test_reconstruct_refuses_a_mislabelled_series_and_writes_nothing(tmp_path, capsys):
-    write_dicom_series(_relabelled(_phantom("coronal")), tmp_path / "dicom", modality="MR", seed=1)
+    write_dicom_series(_relabelled(_phantom("coronal")), tmp_path / "dicom", modality="MR",
+                       options=DicomWriteOptions(seed=1))
     out = tmp_path / "out"
     code, err = _refusal(capsys, "reconstruct", tmp_path / "dicom", "-o", out, "-q")
     _assert_one_line_refusal(code, err, "dicom (series ", "axial slices (k along +z)", "along j",

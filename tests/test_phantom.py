@@ -18,6 +18,7 @@ from aortaiga.errors import InputError
 from aortaiga.imaging.phantom import (
     LABELS,
     SEGMENTS,
+    PhantomAnatomy,
     box_fraction,
     make_phantom,
     phantom_orientation,
@@ -355,7 +356,7 @@ def test_same_anatomy_in_any_orientation(mr, orientation, shape, spacing):
 
 
 def test_geometry_variation_keeps_invariants(mr):
-    vol, tr = make_phantom(noise=0.0, radius_scale=0.85, geometry_jitter_mm=3.0, seed=11)
+    vol, tr = make_phantom(noise=0.0, seed=11, anatomy=PhantomAnatomy(radius_scale=0.85, geometry_jitter_mm=3.0))
     a = tr.aorta
     ref = mr[1].aorta
     assert not np.allclose(a.points[:100], ref.points[:100])
@@ -392,9 +393,9 @@ def test_bad_input():
     with pytest.raises(InputError, match="orthonormal"):
         make_phantom(orientation=np.ones((3, 3)))
     with pytest.raises(InputError, match="field of view"):
-        make_phantom(shape=(16, 16, 16), centre_lps=(400.0, 400.0, 400.0))
+        make_phantom(shape=(16, 16, 16), anatomy=PhantomAnatomy(centre_lps=(400.0, 400.0, 400.0)))
     with pytest.raises(InputError, match="radius_scale"):
-        make_phantom(radius_scale=3.0)
+        make_phantom(anatomy=PhantomAnatomy(radius_scale=3.0))
     with pytest.raises(InputError, match="noise"):
         make_phantom(noise=-0.1)
 

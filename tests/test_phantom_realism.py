@@ -31,7 +31,7 @@ from scipy.interpolate import CubicSpline
 
 from aortaiga.errors import InputError
 from aortaiga.imaging import phantom as ph
-from aortaiga.imaging.phantom import LABELS, LUMEN_LABELS, LUMEN_PARTS, make_phantom
+from aortaiga.imaging.phantom import LABELS, LUMEN_LABELS, LUMEN_PARTS, PhantomAnatomy, make_phantom
 
 SMALL = dict(shape=(60, 80, 80), spacing=(4.0, 3.2, 3.2), noise=0.0)
 REPO = Path(__file__).resolve().parents[1]
@@ -50,6 +50,17 @@ def base_mr():
 
 def _unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+_ACQUISITION = ("shape", "spacing", "orientation", "modality", "noise", "seed")
+
+
+def _make(kw, **anatomy):
+    """make_phantom with the flat keywords of the module before PhantomAnatomy (``kw``) plus
+    more anatomy fields."""
+    acq = {k: v for k, v in kw.items() if k in _ACQUISITION}
+    anatomy.update({k: v for k, v in kw.items() if k not in _ACQUISITION})
+    return make_phantom(**acq, anatomy=PhantomAnatomy(**anatomy))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -88,7 +99,7 @@ def test_defaults_are_bit_identical_to_before(kw):
     if old is None:
         pytest.skip(f"commit {BEFORE} not available")
     v0, t0 = old.make_phantom(**kw)
-    v1, t1 = make_phantom(**kw)
+    v1, t1 = _make(kw)
     assert np.array_equal(v0.array, v1.array)
     assert np.array_equal(t0.labels, t1.labels)
     assert np.array_equal(t0.aorta_fraction, t1.aorta_fraction)
@@ -96,7 +107,7 @@ def test_defaults_are_bit_identical_to_before(kw):
     for name in t0.pulmonary:
         assert np.array_equal(t0.pulmonary[name].points, t1.pulmonary[name].points)
     # the new options at their defaults, spelled out, change nothing either
-    v2, _ = make_phantom(**kw, pa_contact_mm=None, branch_anatomy="default", calcifications=0, dissection=False)
+    v2, _ = _make(kw, pa_contact_mm=None, branch_anatomy="default", calcifications=0, dissection=False)
     assert np.array_equal(v2.array, v1.array)
     assert t1.pa_contact_range is None and t1.calcifications == () and t1.flap_range is None
 
@@ -109,7 +120,7 @@ def test_default_size_images_are_bit_identical_to_before(kw):
     if old is None:
         pytest.skip(f"commit {BEFORE} not available")
     v0, t0 = old.make_phantom(**kw)
-    v1, t1 = make_phantom(**kw)
+    v1, t1 = _make(kw)
     assert np.array_equal(v0.array, v1.array)
     assert np.array_equal(t0.labels, t1.labels)
     assert np.array_equal(t0.aorta_fraction, t1.aorta_fraction)
@@ -179,7 +190,7 @@ def test_pa_contact_refuses_a_folding_trunk():
 
 
 def test_pa_contact_image(base_mr):
-    vol, truth = make_phantom(modality="MR", pa_contact_mm=30.0, **SMALL)
+    vol, truth = make_phantom(modality="MR", **SMALL, anatomy=PhantomAnatomy(pa_contact_mm=30.0))
     v0, t0 = base_mr
     # the aorta is untouched
     assert np.array_equal(truth.aorta_fraction, t0.aorta_fraction)
@@ -212,7 +223,7 @@ def test_pa_contact_image(base_mr):
 # supra-aortic branches at published sizes and angles
 # ---------------------------------------------------------------------------------------------
 def test_realistic_branches():
-    vol, truth = make_phantom(branch_anatomy="realistic", **SMALL)
+    vol, truth = make_phantom(**SMALL, anatomy=PhantomAnatomy(branch_anatomy="realistic"))
     a = truth.aorta
     c = CubicSpline(a.arclength, a.points)
     published = {"brachiocephalic": (12.50, 44.9), "left_common_carotid": (8.28, 25.7), "left_subclavian": (10.4, 28.8)}
@@ -270,7 +281,7 @@ def _ball_occupancy_brute(vol, idx, centre, r, m=10):
 @pytest.mark.parametrize("modality", ["CT", "MR"])
 def test_calcifications(modality, base_ct, base_mr):
     v0, t0 = base_ct if modality == "CT" else base_mr
-    vol, truth = make_phantom(modality=modality, calcifications=25, calcification_seed=4, **SMALL)
+    vol, truth = make_phantom(modality=modality, **SMALL, anatomy=PhantomAnatomy(calcifications=25, calcification_seed=4))
     # the lumen is unchanged, bit for bit
     assert np.array_equal(truth.aorta_fraction, t0.aorta_fraction)
     assert np.array_equal(truth.aorta_mask, t0.aorta_mask)
@@ -335,8 +346,8 @@ def test_calcifications(modality, base_ct, base_mr):
 @pytest.mark.parametrize("modality", ["MR", "CT"])
 def test_dissection_labels_and_lumen(modality, base_ct, base_mr):
     v0, t0 = base_ct if modality == "CT" else base_mr
-    vol, truth = make_phantom(modality=modality, dissection=True, false_lumen_factor=0.5, flap_thickness_mm=1.5,
-                              dissection_twist_deg=180.0, **SMALL)
+    vol, truth = make_phantom(modality=modality, **SMALL, anatomy=PhantomAnatomy(
+        dissection=True, false_lumen_factor=0.5, flap_thickness_mm=1.5, dissection_twist_deg=180.0))
     # the whole lumen stays the aortic lumen
     assert np.array_equal(truth.aorta_fraction, t0.aorta_fraction)
     assert np.array_equal(truth.aorta_mask, t0.aorta_mask)
@@ -393,7 +404,7 @@ def dissection_crop():
     desc0 = anat.segment_ranges["descending"][0]
     centre = anat.aorta.point_at(desc0 + 80.0)
     kw = dict(shape=(40, 48, 48), spacing=(0.8, 0.8, 0.8), noise=0.0, centre_lps=tuple(centre))
-    return make_phantom(**kw), make_phantom(dissection=True, flap_thickness_mm=1.5, false_lumen_factor=0.6, **kw)
+    return _make(kw), _make(kw, dissection=True, flap_thickness_mm=1.5, false_lumen_factor=0.6)
 
 
 def test_dissection_flap_at_fine_resolution(dissection_crop):
@@ -448,8 +459,8 @@ def test_all_options_together_through_dicom(tmp_path):
     from aortaiga.imaging import load_series
     from aortaiga.imaging.phantom import write_phantom_series
 
-    kw = dict(shape=(24, 40, 40), spacing=(10.0, 6.4, 6.4), modality="CT", seed=2, pa_contact_mm=25.0,
-              branch_anatomy="realistic", calcifications=10, dissection=True)
+    kw = dict(shape=(24, 40, 40), spacing=(10.0, 6.4, 6.4), modality="CT", seed=2, anatomy=PhantomAnatomy(
+        pa_contact_mm=25.0, branch_anatomy="realistic", calcifications=10, dissection=True))
     paths, truth = write_phantom_series(tmp_path / "s", **kw)
     assert len(paths) == 24
     assert truth.pa_contact_range is not None and len(truth.calcifications) == 10 and truth.flap_range is not None
@@ -462,7 +473,8 @@ def test_block_culling_changes_nothing_with_all_options(monkeypatch):
     """Plaques and the flap are evaluated in culled blocks too: rendering every voxel gives the
     same image (the plaques' voxels are added to those evaluated)."""
     kw = dict(shape=(32, 48, 48), spacing=(7.5, 5.4, 5.4), orientation="oblique", modality="CT", noise=0.0,
-              pa_contact_mm=30.0, branch_anatomy="realistic", calcifications=30, dissection=True)
+              anatomy=PhantomAnatomy(pa_contact_mm=30.0, branch_anatomy="realistic", calcifications=30,
+                                     dissection=True))
     v1, t1 = ph.make_phantom(**kw)
     monkeypatch.setattr(ph, "_CULL_MM", 0.0)
     v0, t0 = ph.make_phantom(**kw)
@@ -486,4 +498,4 @@ def test_block_culling_changes_nothing_with_all_options(monkeypatch):
 )
 def test_bad_options(kw, match):
     with pytest.raises(InputError, match=match):
-        make_phantom(shape=(16, 16, 16), spacing=(10.0, 10.0, 10.0), **kw)
+        make_phantom(shape=(16, 16, 16), spacing=(10.0, 10.0, 10.0), anatomy=PhantomAnatomy(**kw))

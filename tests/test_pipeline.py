@@ -14,7 +14,7 @@ import pytest
 
 from aortaiga import cli
 from aortaiga.iga.files import read_bezier, read_nurbs
-from aortaiga.imaging.dicom_write import write_dicom_series
+from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
 from aortaiga.imaging.phantom import make_phantom
 from aortaiga.pipeline import reconstruct
 
@@ -26,7 +26,8 @@ OUTPUTS = {"surface.json", "bezier.json", "centerline.csv", "sections.csv", "lum
 
 
 def _write_series_with_phi(volume, folder, modality):
-    paths = write_dicom_series(volume, folder, modality=modality, patient_name=PHI["PatientName"], seed=1)
+    paths = write_dicom_series(volume, folder, modality=modality,
+                               options=DicomWriteOptions(patient_name=PHI["PatientName"], seed=1))
     for path in paths:  # a real export also carries an ID and a birth date
         ds = pydicom.dcmread(path)
         for key in ("PatientID", "PatientBirthDate", "SeriesDescription", "Manufacturer"):

@@ -12,7 +12,7 @@ import pytest
 from aortaiga import cli
 from aortaiga.errors import SeedError
 from aortaiga.imaging.formats import write_nifti
-from aortaiga.imaging.phantom import LABELS, make_phantom
+from aortaiga.imaging.phantom import LABELS, PhantomAnatomy, make_phantom
 from aortaiga.imaging.track import track_aorta
 
 
@@ -33,10 +33,11 @@ CASES = {
     # CT at the noise of real scans (sigma = 0.13 x 310 HU = 40 HU), the trunk pressed against the
     # ascending aorta at 0.3 mm over 3 cm, branches at published sizes and take-off angles,
     # calcified plaques in the wall
-    "ct_noisy_contact": dict(modality="CT", noise=0.13, seed=5, pa_gap_mm=0.3, pa_contact_mm=30.0,
-                             branch_anatomy="realistic", calcifications=8),
+    "ct_noisy_contact": dict(modality="CT", noise=0.13, seed=5, anatomy=PhantomAnatomy(
+        pa_gap_mm=0.3, pa_contact_mm=30.0, branch_anatomy="realistic", calcifications=8)),
     # MR, the trunk at 0.4 mm, another shape
-    "mr_contact_shape": dict(modality="MR", seed=7, pa_gap_mm=0.4, geometry_jitter_mm=3.0, radius_scale=1.1),
+    "mr_contact_shape": dict(modality="MR", seed=7, anatomy=PhantomAnatomy(pa_gap_mm=0.4, geometry_jitter_mm=3.0,
+                                                                             radius_scale=1.1)),
 }
 
 

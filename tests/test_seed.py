@@ -48,9 +48,9 @@ def test_an_automatic_seed_on_the_field_edge_is_moved_up_when_it_gives_no_path(t
     assert low[2] - edge < 5.0 and high[2] - edge >= 15.0  # one diameter (~20 mm), give or take a probe step
     for point in (low, high):
         assert truth.signed_distance(point[None])[0] < -5.0  # both well inside the aorta
-    from aortaiga.imaging.dicom_write import write_dicom_series
+    from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
 
-    write_dicom_series(vol, tmp_path / "dicom", modality="MR", seed=4)
+    write_dicom_series(vol, tmp_path / "dicom", modality="MR", options=DicomWriteOptions(seed=4))
     res = reconstruct(tmp_path / "dicom", tmp_path / "out", figures=False)
     assert res.report["parameters"]["seed_source"].startswith("automatic (one diameter above")
     assert np.allclose(res.report["parameters"]["seed_lps"], high)

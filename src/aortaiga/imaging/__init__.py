@@ -6,8 +6,8 @@ from .volume import Volume
 from .dicom import SeriesInfo, describe_series, list_series, load_series, orientation_label, rgb_to_gray
 from .formats import load_volume, read_metaimage, read_nifti, read_nrrd, write_nifti
 from .reformat import lps_permutation, minmax_to_uint8, permute_axes, resample_to_grid, to_axial, uint8_to_intensity
-from .dicom_write import write_dicom_series
-from .phantom import PhantomTruth, TubeTruth, make_phantom, write_phantom_series
+from .dicom_write import DicomWriteOptions, write_dicom_series
+from .phantom import PhantomAnatomy, PhantomTruth, TubeTruth, make_phantom, write_phantom_series
 from .enhance import enhancement_figure, equalize_adaptive, equalize_histogram, gamma_correction, minmax_scale
 from .segment import (
     SectionProperties,
@@ -23,3 +23,68 @@ from .track import SectionRecord, TrackingResult, track_aorta, track_aorta_refer
 from .branches import SUPRA_AORTIC_NAMES, BranchOstium, find_branch_ostia
 from .surface import estimate_lumen_level, lumen_surface, mesh_signed_volume, write_mesh
 from .image_field import BoundaryEstimate, ImageField, LumenImage, lumen_image, noise_sigma
+
+__all__ = [
+    # volumes and readers
+    "Volume",
+    "SeriesInfo",
+    "describe_series",
+    "list_series",
+    "load_series",
+    "orientation_label",
+    "rgb_to_gray",
+    "load_volume",
+    "read_metaimage",
+    "read_nifti",
+    "read_nrrd",
+    # reformatting
+    "lps_permutation",
+    "minmax_to_uint8",
+    "permute_axes",
+    "resample_to_grid",
+    "to_axial",
+    "uint8_to_intensity",
+    # writers
+    "DicomWriteOptions",
+    "write_dicom_series",
+    "write_nifti",
+    # phantoms
+    "PhantomAnatomy",
+    "PhantomTruth",
+    "TubeTruth",
+    "make_phantom",
+    "write_phantom_series",
+    # enhancement
+    "enhancement_figure",
+    "equalize_adaptive",
+    "equalize_histogram",
+    "gamma_correction",
+    "minmax_scale",
+    # segmentation
+    "SectionProperties",
+    "bridge_gaps",
+    "canny_edges",
+    "fill_from_seed",
+    "link_edges",
+    "region_grow",
+    "section_properties",
+    "segment_cross_section",
+    # tracking and branches
+    "SectionRecord",
+    "TrackingResult",
+    "track_aorta",
+    "track_aorta_reference",
+    "SUPRA_AORTIC_NAMES",
+    "BranchOstium",
+    "find_branch_ostia",
+    # surfaces and image fields
+    "estimate_lumen_level",
+    "lumen_surface",
+    "mesh_signed_volume",
+    "write_mesh",
+    "BoundaryEstimate",
+    "ImageField",
+    "LumenImage",
+    "lumen_image",
+    "noise_sigma",
+]

@@ -53,7 +53,7 @@ import re
 import struct
 import warnings
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -462,10 +462,10 @@ def orientation_label(normal, tol: float = 1e-4) -> str:
     return "oblique"
 
 
-def _geometry(group: _Group, *, spacing_tolerance: float, resample_uneven: bool) -> _Geometry:
-    """Order the frames along the normal and derive the grid affine (see module docstring)."""
+def _stack_axes(group: _Group, label: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(row cosine, column cosine, PixelSpacing)`` shared by all frames of ``group``;
+    :class:`SeriesGeometryError` where the frames are not one 3D stack."""
     frames = group.frames
-    label = f"series {group.uid or '(no SeriesInstanceUID)'}"
     sizes: dict[tuple[int, int], int] = {}
     for fr in frames:
         sizes[(fr.rows, fr.cols)] = sizes.get((fr.rows, fr.cols), 0) + 1
@@ -489,6 +489,56 @@ def _geometry(group: _Group, *, spacing_tolerance: float, resample_uneven: bool)
     col_cos = frames[0].col_cosine / np.linalg.norm(frames[0].col_cosine)
     if abs(float(row_cos @ col_cos)) > 1e-4:
         raise SeriesGeometryError(f"{label}: ImageOrientationPatient row and column cosines are not orthogonal")
+    return row_cos, col_cos, pss[0]
+
+
+def _uneven_error(label: str, t: np.ndarray, step: float, tol: float) -> SeriesGeometryError:
+    """The error for unevenly spaced slices ``t`` (sorted positions along the normal): missing
+    slices where every uneven step is a whole multiple of ``step``, else uneven spacing."""
+    dt = np.diff(t)
+    uneven = np.abs(dt - step) > tol
+    ratio = dt / step
+    gaps = [
+        (float(t[k]), float(t[k + 1]), int(round(ratio[k])) - 1)
+        for k in np.nonzero(uneven)[0]
+        if abs(ratio[k] - round(ratio[k])) * step <= tol and round(ratio[k]) >= 2
+    ]
+    if gaps and len(gaps) == int(np.sum(uneven)):
+        detail = "; ".join(f"{m} slice(s) missing between {a:.3f} and {b:.3f} mm" for a, b, m in gaps)
+        return SeriesGeometryError(
+            f"{label}: slices are missing (regular step {step:.4g} mm along the normal; {detail}). "
+            "Copy the complete series, or pass --resample-uneven (resample_uneven=True in Python) to "
+            "interpolate across the gap"
+        )
+    return SeriesGeometryError(
+        f"{label}: slices are unevenly spaced (steps from {np.min(dt):.4g} to {np.max(dt):.4g} mm "
+        f"along the normal, median {step:.4g} mm). Pass --resample-uneven (resample_uneven=True in "
+        "Python) to resample onto an even grid"
+    )
+
+
+def _slice_line(index: np.ndarray, p: np.ndarray, tol: float, label: str) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares line ``p = p0 + index * v`` through the positions: ``(v, p0)``, the slice
+    step vector ``v`` (not necessarily along the normal: gantry tilt gives a sheared grid)."""
+    # Centred normal equations: exact for exactly collinear, evenly spaced positions.
+    k_mean = index.mean()
+    p_mean = p.mean(axis=0)
+    v = ((index - k_mean) @ (p - p_mean)) / np.sum((index - k_mean) ** 2)
+    p0 = p_mean - k_mean * v
+    residual = np.max(np.linalg.norm(p0 + index[:, None] * v - p, axis=1))
+    if residual > tol:
+        raise SeriesGeometryError(
+            f"{label}: slice positions do not lie on a line (off by up to {residual:.3g} mm); "
+            "the images are not one regular stack"
+        )
+    return v, p0
+
+
+def _geometry(group: _Group, *, spacing_tolerance: float, resample_uneven: bool) -> _Geometry:
+    """Order the frames along the normal and derive the grid affine (see module docstring)."""
+    frames = group.frames
+    label = f"series {group.uid or '(no SeriesInstanceUID)'}"
+    row_cos, col_cos, pixel_spacing = _stack_axes(group, label)
     normal = np.cross(row_cos, col_cos)
     n = len(frames)
     if n < 2:
@@ -511,51 +561,20 @@ def _geometry(group: _Group, *, spacing_tolerance: float, resample_uneven: bool)
             "Export one of them as its own series"
         )
     tol = max(spacing_tolerance * step, abs_tol)
-    uneven = np.abs(dt - step) > tol
-    resampled = False
-    if np.any(uneven):
-        if not resample_uneven:
-            ratio = dt / step
-            gaps = [
-                (float(t[k]), float(t[k + 1]), int(round(ratio[k])) - 1)
-                for k in np.nonzero(uneven)[0]
-                if abs(ratio[k] - round(ratio[k])) * step <= tol and round(ratio[k]) >= 2
-            ]
-            if gaps and len(gaps) == int(np.sum(uneven)):
-                detail = "; ".join(f"{m} slice(s) missing between {a:.3f} and {b:.3f} mm" for a, b, m in gaps)
-                raise SeriesGeometryError(
-                    f"{label}: slices are missing (regular step {step:.4g} mm along the normal; {detail}). "
-                    "Copy the complete series, or pass --resample-uneven (resample_uneven=True in Python) to "
-                    "interpolate across the gap"
-                )
-            raise SeriesGeometryError(
-                f"{label}: slices are unevenly spaced (steps from {np.min(dt):.4g} to {np.max(dt):.4g} mm "
-                f"along the normal, median {step:.4g} mm). Pass --resample-uneven (resample_uneven=True in "
-                "Python) to resample onto an even grid"
-            )
-        resampled = True
+    resampled = bool(np.any(np.abs(dt - step) > tol))
+    if resampled and not resample_uneven:
+        raise _uneven_error(label, t, step, tol)
+    if resampled:
         n_slices = int(round((t[-1] - t[0]) / step)) + 1
         index = (t - t[0]) * (n_slices - 1) / (t[-1] - t[0])
     else:
         n_slices = n
         index = np.arange(n, dtype=np.float64)
-    # Least-squares line p = p0 + index * v through the positions: the slice step vector v
-    # (not necessarily along the normal: gantry tilt gives a sheared grid).
-    # Centred normal equations: exact for exactly collinear, evenly spaced positions.
-    k_mean = index.mean()
-    p_mean = p.mean(axis=0)
-    v = ((index - k_mean) @ (p - p_mean)) / np.sum((index - k_mean) ** 2)
-    p0 = p_mean - k_mean * v
-    residual = np.max(np.linalg.norm(p0 + index[:, None] * v - p, axis=1))
-    if residual > tol:
-        raise SeriesGeometryError(
-            f"{label}: slice positions do not lie on a line (off by up to {residual:.3g} mm); "
-            "the images are not one regular stack"
-        )
+    v, p0 = _slice_line(index, p, tol, label)
     affine = np.eye(4)
     affine[:3, 0] = v
-    affine[:3, 1] = col_cos * pss[0][0]
-    affine[:3, 2] = row_cos * pss[0][1]
+    affine[:3, 1] = col_cos * pixel_spacing[0]
+    affine[:3, 2] = row_cos * pixel_spacing[1]
     affine[:3, 3] = p0
     return _Geometry(order=order, affine=affine, t=t, slice_index=index, n_slices=n_slices, resampled=resampled)
 
@@ -821,33 +840,62 @@ def load_series(
         ResourceLimitError: the voxel array would not fit in the memory available.
         DicomError: a truncated/corrupt file (named in the message).
     """
-    import pydicom
-
     groups, skipped = _scan(path, keep_descriptions=keep_descriptions)
     group, choice = _select(groups, series, path)
     geo = _geometry(group, spacing_tolerance=spacing_tolerance, resample_uneven=resample_uneven)
     frames = [group.frames[i] for i in geo.order]
     fr0 = frames[0]
-    n = len(frames)
-    _check_voxel_memory(max(n, geo.n_slices), fr0.rows, fr0.cols, np.dtype(dtype).itemsize, geo.resampled)
+    _check_voxel_memory(max(len(frames), geo.n_slices), fr0.rows, fr0.cols, np.dtype(dtype).itemsize, geo.resampled)
+    stack, rgb = _read_stack(frames, dtype, geo.resampled)
+    if geo.resampled:
+        stack = _resample_slices(stack, geo.slice_index, geo.n_slices)
+    selection = {
+        "series_choice": choice,
+        "other_series": [g.uid for g in groups if g is not group],
+        "n_ignored_files": len(skipped),
+    }
+    h = group.header
+    return Volume(
+        array=stack.astype(dtype, copy=False),
+        affine=geo.affine,
+        modality=h["modality"],
+        manufacturer=h["manufacturer"],
+        series_description=h["series_description"],
+        series_uid=group.uid,
+        meta=_volume_meta(group, frames, geo, rgb, selection),
+    )
+
+
+def _frame_pixels(fr: _Frame) -> np.ndarray:
+    """The decoded pixel array of ``fr``'s file (frames first), checked against its header."""
+    import pydicom
+
+    try:
+        ds = pydicom.dcmread(fr.path)
+    except Exception as exc:  # truncated inside the header or pixel element
+        raise DicomError(
+            f"cannot read {fr.path} ({exc}); the file is truncated or corrupt: copy it "
+            "again from the archive or remove it"
+        ) from None
+    with _interpreting(fr.path):  # e.g. an unknown transfer syntax UID
+        pixels = _decode(ds, fr.path)
+    if pixels.shape[1:3] != (fr.rows, fr.cols):
+        raise DicomError(f"{fr.path}: pixel array {pixels.shape[1:3]} does not match Rows x Columns")
+    return pixels
+
+
+def _read_stack(frames: list[_Frame], dtype, resampled: bool) -> tuple[np.ndarray, bool]:
+    """``(stack, rgb)``: the rescaled images of ``frames`` in order (float64 when they are to
+    be resampled, else ``dtype``), and whether any was RGB (converted to gray)."""
+    fr0 = frames[0]
     # Rescale in float64 per image, store in the output dtype (half the memory of a float64 stack).
-    stack = np.empty((n, fr0.rows, fr0.cols), dtype=np.float64 if geo.resampled else dtype)
+    stack = np.empty((len(frames), fr0.rows, fr0.cols), dtype=np.float64 if resampled else dtype)
     cache: dict[Path, np.ndarray] = {}
     rgb = False
     for k, fr in enumerate(frames):
         pixels = cache.get(fr.path)
         if pixels is None:
-            try:
-                ds = pydicom.dcmread(fr.path)
-            except Exception as exc:  # truncated inside the header or pixel element
-                raise DicomError(
-                    f"cannot read {fr.path} ({exc}); the file is truncated or corrupt: copy it "
-                    "again from the archive or remove it"
-                ) from None
-            with _interpreting(fr.path):  # e.g. an unknown transfer syntax UID
-                pixels = _decode(ds, fr.path)
-            if pixels.shape[1:3] != (fr.rows, fr.cols):
-                raise DicomError(f"{fr.path}: pixel array {pixels.shape[1:3]} does not match Rows x Columns")
+            pixels = _frame_pixels(fr)
             if pixels.ndim == 4:
                 rgb = True
             if fr.frame is not None:  # keep multi-frame files for their other frames
@@ -858,10 +906,15 @@ def load_series(
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported just below
             stack[k] = np.asarray(image, dtype=np.float64) * fr.slope + fr.intercept
         _require_finite(stack[k], fr)
-    if geo.resampled:
-        stack = _resample_slices(stack, geo.slice_index, geo.n_slices)
+    return stack, rgb
+
+
+def _volume_meta(group: _Group, frames: list[_Frame], geo: _Geometry, rgb: bool, selection: dict) -> dict:
+    """:attr:`Volume.meta` of a read series; ``selection``: ``series_choice``,
+    ``other_series``, ``n_ignored_files``."""
     h = group.header
-    meta = {
+    fr0 = frames[0]
+    return {
         "source_format": "dicom",
         "transfer_syntax": h["transfer_syntax"],
         "transfer_syntax_uid": h["transfer_syntax_uid"],
@@ -871,25 +924,16 @@ def load_series(
         "orientation": orientation_label(np.cross(fr0.row_cosine, fr0.col_cosine)),
         "header_slice_thickness": h["slice_thickness"],
         "n_files": len(group.files),
-        "n_images": n,
+        "n_images": len(frames),
         "multiframe": h["multiframe"],
-        "series_choice": choice,
-        "other_series": [g.uid for g in groups if g is not group],
-        "n_ignored_files": len(skipped),
+        "series_choice": selection["series_choice"],
+        "other_series": selection["other_series"],
+        "n_ignored_files": selection["n_ignored_files"],
         "resampled_uneven": geo.resampled,
         "rescale_applied": True,
         "rgb_to_gray": "0.3R+0.6G+0.1B" if rgb else None,
         "photometric": h["photometric"],
     }
-    return Volume(
-        array=stack.astype(dtype, copy=False),
-        affine=geo.affine,
-        modality=h["modality"],
-        manufacturer=h["manufacturer"],
-        series_description=h["series_description"],
-        series_uid=group.uid,
-        meta=meta,
-    )
 
 
 def _check_voxel_memory(n_slices: int, rows: int, cols: int, itemsize: int, resampled: bool) -> None:

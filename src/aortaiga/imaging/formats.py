@@ -305,22 +305,9 @@ def _true(value: str | None) -> bool:
     return str(value).strip().lower() in {"true", "1", "yes"}
 
 
-def read_metaimage(path) -> Volume:
-    """A MetaImage file (``.mha`` with LOCAL data, or ``.mhd`` with a separate data file; raw or
-    zlib-compressed) -> :class:`Volume` with array ``(k, j, i)`` in memory order and the LPS
-    affine (see module docstring).
-
-    Supports 3D scalar images (``ElementNumberOfChannels`` 1), ``HeaderSize`` (including -1:
-    data at the end of the file), ``BinaryDataByteOrderMSB``/``ElementByteOrderMSB``.
-    """
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise VolumeFormatError(f"{path}: cannot read ({exc})") from None
-    fields, data_start = _parse_metaheader(raw, path)
-    if fields.get("ObjectType", "Image").lower() != "image":
-        raise VolumeFormatError(f"{path}: MetaImage ObjectType {fields.get('ObjectType')!r} is not an image")
+def _metaimage_grid(fields, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(dims, affine)``: DimSize (i, j, k) and the LPS affine of the array ``(k, j, i)``
+    from a MetaImage header (the affine not yet checked)."""
     ndims = _integer(fields, "NDims", 0, path, 0)
     if ndims != 3:
         raise VolumeFormatError(f"{path}: a 3D MetaImage is needed, NDims = {ndims}")
@@ -335,6 +322,18 @@ def read_metaimage(path) -> Volume:
     origin = _numbers(fields, origin_key, 3, path) if origin_key else np.zeros(3)
     matrix_key = next((k for k in ("TransformMatrix", "Rotation", "Orientation") if k in fields), None)
     matrix = _numbers(fields, matrix_key, 9, path).reshape(3, 3) if matrix_key else np.eye(3)
+    # Direction of image axis a = row a of the row-major TransformMatrix (ITK MetaImageIO).
+    directions = matrix  # directions[a] = unit vector of axis a (i, j, k)
+    affine = np.eye(4)
+    for col, axis in enumerate((2, 1, 0)):  # array axes (k, j, i)
+        affine[:3, col] = directions[axis] * spacing[axis]
+    affine[:3, 3] = origin
+    return dims, affine
+
+
+def _metaimage_dtype(fields, path: Path) -> tuple[np.dtype, bool]:
+    """``(dtype, msb)``: the stored element type (with its byte order) of a scalar binary
+    MetaImage, and whether it is big-endian."""
     channels = _integer(fields, "ElementNumberOfChannels", 1, path, 1)
     if channels != 1:
         raise VolumeFormatError(f"{path}: {channels}-channel MetaImage; aortaiga reads scalar images")
@@ -345,9 +344,13 @@ def read_metaimage(path) -> Volume:
     dtype = np.dtype(_MET_TYPES[etype]).newbyteorder(">" if msb else "<")
     if "BinaryData" in fields and not _true(fields["BinaryData"]):
         raise VolumeFormatError(f"{path}: ASCII MetaImage data (BinaryData = False) are not supported")
+    return dtype, msb
+
+
+def _metaimage_payload(fields, raw: bytes, data_start: int, path: Path, n_bytes: int) -> bytes:
+    """The ``n_bytes`` or more of voxel data: LOCAL (after the header) or in the data file,
+    past ``HeaderSize``, inflated where compressed."""
     data_file = fields["ElementDataFile"]
-    n_bytes = int(np.prod(dims, dtype=object)) * dtype.itemsize
-    _check_size(path, dims, dtype.itemsize, "MetaImage")
     if data_file.upper() == "LOCAL":
         payload = raw[data_start:]
     elif data_file.upper().startswith("LIST") or "%" in data_file:
@@ -371,16 +374,34 @@ def read_metaimage(path) -> Volume:
             f"{path}: the data hold {len(payload)} bytes, DimSize x ElementType needs {n_bytes}; the "
             "file is truncated"
         )
+    return payload
+
+
+def read_metaimage(path) -> Volume:
+    """A MetaImage file (``.mha`` with LOCAL data, or ``.mhd`` with a separate data file; raw or
+    zlib-compressed) -> :class:`Volume` with array ``(k, j, i)`` in memory order and the LPS
+    affine (see module docstring).
+
+    Supports 3D scalar images (``ElementNumberOfChannels`` 1), ``HeaderSize`` (including -1:
+    data at the end of the file), ``BinaryDataByteOrderMSB``/``ElementByteOrderMSB``.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise VolumeFormatError(f"{path}: cannot read ({exc})") from None
+    fields, data_start = _parse_metaheader(raw, path)
+    if fields.get("ObjectType", "Image").lower() != "image":
+        raise VolumeFormatError(f"{path}: MetaImage ObjectType {fields.get('ObjectType')!r} is not an image")
+    dims, affine = _metaimage_grid(fields, path)
+    dtype, msb = _metaimage_dtype(fields, path)
+    n_bytes = int(np.prod(dims, dtype=object)) * dtype.itemsize
+    _check_size(path, dims, dtype.itemsize, "MetaImage")
+    payload = _metaimage_payload(fields, raw, data_start, path, n_bytes)
     # x (i) varies fastest in the file: C order (k, j, i).
     array = np.frombuffer(payload[:n_bytes], dtype=dtype).reshape(dims[2], dims[1], dims[0])
     if msb:
         array = array.astype(dtype.newbyteorder("="))
-    # Direction of image axis a = row a of the row-major TransformMatrix (ITK MetaImageIO).
-    directions = matrix  # directions[a] = unit vector of axis a (i, j, k)
-    affine = np.eye(4)
-    for col, axis in enumerate((2, 1, 0)):  # array axes (k, j, i)
-        affine[:3, col] = directions[axis] * spacing[axis]
-    affine[:3, 3] = origin
     _require_finite(array, path, "")
     return Volume(
         array=array,

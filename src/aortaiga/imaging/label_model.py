@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
@@ -447,20 +448,8 @@ def _extend_to_valve(phi: Field, pts, tan, r_guess: float):
     return new, arc, t
 
 
-def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: float = 1.0) -> LabelAnatomy:
-    """Analyse an aorta label (and optionally its ventricle label) -- see module docstring.
-
-    Args:
-        aorta: binary label volume of the aortic lumen (any non-zero value is inside), LPS mm;
-            the aorta must run from the root (touching ``ventricle``) to a distal end below it.
-        ventricle: binary label of the left ventricle on the same grid (required: where the
-            aorta label touches it is the aortic root).
-        smoothing_mm: standard deviation of the Gaussian whose 0.5 level is the truth wall.
-
-    Raises:
-        InputError: an empty label, a missing or misplaced ventricle, no path from the root to
-            the distal end, or grids that differ.
-    """
+def _label_masks(aorta: Volume, ventricle: Volume | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(aorta mask, ventricle mask less the aorta)``, checked."""
     if ventricle is None:
         raise InputError("label_anatomy needs the ventricle label to find the aortic root")
     if aorta.shape != ventricle.shape or not np.allclose(aorta.affine, ventricle.affine, atol=1e-6):
@@ -469,13 +458,24 @@ def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: 
     V = (np.asarray(ventricle.array) > 0) & ~M
     if M.sum() < 1000 or V.sum() < 1000:
         raise InputError("the aorta or ventricle label is (nearly) empty")
-    sp = aorta.spacing
-    sigma = float(smoothing_mm)
-    margin = int(np.ceil(6 * sigma / sp.min())) + 2
-    phi = _smoothed(M, aorta.affine, sigma, margin)
-    phi_v = _smoothed(V, aorta.affine, sigma, margin)
+    return M, V
 
-    # coarse grid over the label's field
+
+class _CoarseLabel(NamedTuple):
+    """The smoothed labels on a coarse grid (``affine``, ``shape``) over the label's field:
+    inside the aorta, signed distances to the aorta and the ventricle (mm), the depth inside
+    the aorta; ``bounds`` the label volume's LPS box."""
+
+    affine: np.ndarray
+    shape: tuple
+    inside: np.ndarray
+    d_label: np.ndarray
+    d_vent: np.ndarray
+    depth: np.ndarray
+    bounds: tuple
+
+
+def _coarse_label(aorta: Volume, phi: Field, phi_v: Field) -> _CoarseLabel:
     n = np.asarray(aorta.shape) - 1
     corners = np.array([[a, b, c] for a in (0, n[0]) for b in (0, n[1]) for c in (0, n[2])], float)
     cpts = corners @ aorta.affine[:3, :3].T + aorta.affine[:3, 3]
@@ -492,9 +492,14 @@ def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: 
     d_label = _signed_edt(inside, _COARSE_MM)
     d_vent = _signed_edt(in_v, _COARSE_MM)
     depth = np.maximum(-d_label, 0.0)
+    return _CoarseLabel(caff, cshape, inside, d_label, d_vent, depth, bounds)
 
-    # root: label points touching the ventricle; distal end: the label's lowest 6 mm
-    touch = inside & (d_vent < 3.0)
+
+def _root_to_end_path(c: _CoarseLabel) -> np.ndarray:
+    """LPS points of the minimal path through the label from the root (label points touching
+    the ventricle) to the distal end (the label's lowest 6 mm), between the deepest points."""
+    inside, depth, caff, cshape = c.inside, c.depth, c.affine, c.shape
+    touch = inside & (c.d_vent < 3.0)
     if not touch.any():
         raise InputError("the aorta label does not touch the ventricle label: no aortic root")
     root = np.argwhere(touch).mean(axis=0)
@@ -511,9 +516,14 @@ def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: 
         return np.array([w.start + kk for w, kk in zip(win, k)])
 
     path_idx = _minimal_path(inside, depth / _COARSE_MM, snap(root), snap(end))
-    path = path_idx @ caff[:3, :3].T + caff[:3, 3]
+    return path_idx @ caff[:3, :3].T + caff[:3, 3]
+
+
+def _centred_centerline(phi: Field, path: np.ndarray, c: _CoarseLabel):
+    """The centerline re-centred on the smoothed label's sections, prolonged to the valve:
+    ``(points, arclength, tangents, proper tube, equivalent radius)``."""
     pts, arc, tan = _smooth_curve(path, lam_mm=10.0)
-    r_guess = float(np.max(Field(depth, caff)(pts))) + 4.0
+    r_guess = float(np.max(Field(c.depth, c.affine)(pts))) + 4.0
     # re-centre twice on the sections of the smoothed label (branch stubs opened away)
     for _ in range(2):
         cents, areas, _ = _recentre(phi, pts, tan, r_guess)
@@ -527,8 +537,32 @@ def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: 
     proper = ProperTube(pts[st][good], tan[st][good], _without_bumps(profiles[good]))
     r_eq = np.sqrt(np.interp(arc, arc[st][good], areas[good]) / np.pi)
     r_eq = ndimage.gaussian_filter1d(ndimage.median_filter(r_eq, size=41, mode="nearest"), 16.0, mode="nearest")
-    tree = cKDTree(pts)
-    found = _branches(inside, caff, phi, proper, tree, arc)
+    return pts, arc, tan, proper, r_eq
+
+
+def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: float = 1.0) -> LabelAnatomy:
+    """Analyse an aorta label (and optionally its ventricle label) -- see module docstring.
+
+    Args:
+        aorta: binary label volume of the aortic lumen (any non-zero value is inside), LPS mm;
+            the aorta must run from the root (touching ``ventricle``) to a distal end below it.
+        ventricle: binary label of the left ventricle on the same grid (required: where the
+            aorta label touches it is the aortic root).
+        smoothing_mm: standard deviation of the Gaussian whose 0.5 level is the truth wall.
+
+    Raises:
+        InputError: an empty label, a missing or misplaced ventricle, no path from the root to
+            the distal end, or grids that differ.
+    """
+    M, V = _label_masks(aorta, ventricle)
+    sp = aorta.spacing
+    sigma = float(smoothing_mm)
+    margin = int(np.ceil(6 * sigma / sp.min())) + 2
+    phi = _smoothed(M, aorta.affine, sigma, margin)
+    phi_v = _smoothed(V, aorta.affine, sigma, margin)
+    c = _coarse_label(aorta, phi, phi_v)
+    pts, arc, tan, proper, r_eq = _centred_centerline(phi, _root_to_end_path(c), c)
+    found = _branches(c.inside, c.affine, phi, proper, cKDTree(pts), arc)
     branches = _name_branches(found, float(arc[-1]))
     if len(branches) == 0:
         raise InputError("no supra-aortic branch found in the label: cannot tell ascending aorta, arch and descending apart")
@@ -538,7 +572,7 @@ def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: 
            "descending": (float(s_isthmus), float(arc[-1]))}
     # the evaluated path starts 5 mm above the valve plane (the centerline 5 mm clear of the
     # ventricle): the sinuses are in it, the annulus, where the lumen opens, is not
-    dv_cl = Field(d_vent, caff, 1e3)(pts)
+    dv_cl = Field(c.d_vent, c.affine, 1e3)(pts)
     clear = np.flatnonzero((dv_cl >= 5.0) & (arc < s_first))
     path_start = float(arc[clear[0]]) if len(clear) else 0.0
 
@@ -549,10 +583,10 @@ def label_anatomy(aorta: Volume, ventricle: Volume | None = None, smoothing_mm: 
     vb = proper.excess(verts) > 1.5
     return LabelAnatomy(
         phi=phi, phi_ventricle=phi_v, sigma_mm=sigma,
-        d_label=Field(d_label, caff, 1e3), proper=proper, d_ventricle=Field(d_vent, caff, 1e3),
+        d_label=Field(c.d_label, c.affine, 1e3), proper=proper, d_ventricle=Field(c.d_vent, c.affine, 1e3),
         centerline=pts, arclength=arc, radius=r_eq, tangent=tan, segment_ranges=seg, branches=branches,
         mesh_vertices=verts, mesh_faces=faces.astype(np.int64), vertex_branch=vb, path_start_mm=path_start,
-        bounds=bounds, stj_mm=_sinotubular_junction(arc, r_eq, s_first),
+        bounds=c.bounds, stj_mm=_sinotubular_junction(arc, r_eq, s_first),
     )
 
 

@@ -1090,10 +1090,10 @@ def write_label_phantom_series(folder: str | os.PathLike, *, anatomy: LabelAnato
     Returns:
         ``(paths, truth)``.
     """
-    from .dicom_write import write_dicom_series
+    from .dicom_write import DicomWriteOptions, write_dicom_series
 
     volume, truth = make_label_phantom(anatomy, **kwargs)
-    paths = write_dicom_series(volume, folder, modality=truth.modality, orientation=None,
-                               series_description=volume.series_description, shuffle_names=shuffle_names,
-                               seed=int(kwargs.get("seed", 0)), manufacturer=volume.manufacturer)
+    options = DicomWriteOptions(series_description=volume.series_description, shuffle_names=shuffle_names,
+                                seed=int(kwargs.get("seed", 0)), manufacturer=volume.manufacturer)
+    paths = write_dicom_series(volume, folder, modality=truth.modality, orientation=None, options=options)
     return [Path(p) for p in paths], truth

@@ -71,6 +71,7 @@ Only the image array and its affine are read: no header free text, no identifier
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 
@@ -254,46 +255,60 @@ def _unjudged(volume: Volume, why: str, seconds: float) -> OrientationFinding:
                               f"orientation not checked: {why}", {"seconds": round(seconds, 3)})
 
 
-def check_orientation(volume: Volume) -> OrientationFinding:
-    """Judge the header's orientation of ``volume`` by the image (see the module docstring).
+class _Cues(NamedTuple):
+    """The image's orientation cues, each ``(3,)`` in LPS order (x, y, z): ``share`` the bright
+    tubes' direction share relative to noise (``raw`` and ``null`` before that), ``ext`` the
+    foreground's extent (mm), ``fov`` the coarse grid's field of view (mm), ``cover`` the
+    foreground's cover of the two faces across each axis; ``tube_fraction`` the tube-like
+    share of bright voxels, ``spacing`` the coarse grid's (LPS order)."""
 
-    Args:
-        volume: the volume as read (its array axes name the file's axes in the explanation).
+    share: np.ndarray
+    raw: np.ndarray
+    null: np.ndarray
+    tube_fraction: float
+    ext: np.ndarray
+    fov: np.ndarray
+    cover: np.ndarray
+    spacing: np.ndarray
 
-    Returns:
-        :class:`OrientationFinding`. Takes ~0.2-0.6 s (the coarse grid has at most ~0.4 M
-        voxels whatever the volume's size).
-    """
-    import time
 
+def _smoothed_coarse(volume: Volume):
+    """``(g, sp)`` the smoothed coarse LPS stack and its spacing, or a reason (str) why the
+    image cannot be judged."""
     from scipy import ndimage
-    from skimage.filters import threshold_otsu
 
-    t0 = time.perf_counter()
     fov = np.asarray(volume.shape) * volume.spacing
     if np.count_nonzero(fov >= MIN_FOV_MM) < 2:
         sizes = " x ".join(f"{v:.0f}" for v in fov)
-        return _unjudged(volume, f"the field of view ({sizes} mm) is too small to show the body's long axis "
-                         f"(at least {MIN_FOV_MM:.0f} mm along two axes)", time.perf_counter() - t0)
+        return (f"the field of view ({sizes} mm) is too small to show the body's long axis "
+                f"(at least {MIN_FOV_MM:.0f} mm along two axes)")
     a, sp = _coarse(volume)
     if min(a.shape) < 4:
         sizes = " x ".join(map(str, volume.shape))
-        return _unjudged(volume, f"too few voxels ({sizes})", time.perf_counter() - t0)
+        return f"too few voxels ({sizes})"
     g = ndimage.gaussian_filter(a, SIGMA_MM / sp, mode="nearest")
     lo, hi = float(g.min()), float(g.max())
     if not hi > lo:
-        return _unjudged(volume, "the image is constant", time.perf_counter() - t0)
+        return "the image is constant"
+    return g, sp
+
+
+def _cues(g: np.ndarray, sp: np.ndarray) -> _Cues:
+    """The cues of the smoothed coarse stack ``g`` (array axes z, y, x; spacing ``sp``)."""
+    from scipy import ndimage
+    from skimage.filters import threshold_otsu
+
     fg = g > float(threshold_otsu(g.ravel()))
     raw_zyx, tube_fraction = _tube_share(g, sp, fg)
     # What the same measurement gives on structureless noise on the same grid: a thin axis
     # looks tube-like by itself (the smoothing leaves little curvature across a slab), so the
     # shares are taken relative to this null (a likelihood ratio, normalised to sum to 1).
-    noise = ndimage.gaussian_filter(np.random.default_rng(0).standard_normal(a.shape).astype(np.float32),
+    noise = ndimage.gaussian_filter(np.random.default_rng(0).standard_normal(g.shape).astype(np.float32),
                                     SIGMA_MM / sp, mode="nearest")
     null_zyx, _ = _tube_share(noise, sp, noise > float(threshold_otsu(noise.ravel())), NULL_SAMPLES)
     share_zyx = raw_zyx / np.maximum(null_zyx, 1e-3)
     share_zyx /= share_zyx.sum()
-    fov_zyx = np.asarray(a.shape) * sp
+    fov_zyx = np.asarray(g.shape) * sp
     ext_zyx, cover_zyx = np.zeros(3), np.zeros(3)
     coords = np.nonzero(fg)
     for k in range(3):
@@ -303,8 +318,24 @@ def check_orientation(volume: Volume) -> OrientationFinding:
             ext_zyx[k] = (p_hi - p_lo + 1.0) * sp[k]
         profile = fg.mean(axis=others)
         cover_zyx[k] = min(float(profile[:2].mean()), float(profile[-2:].mean()))
-    # LPS order x, y, z from here on
-    share, ext, fov, cover = share_zyx[::-1], ext_zyx[::-1], fov_zyx[::-1], cover_zyx[::-1]
+    return _Cues(share_zyx[::-1], raw_zyx[::-1], null_zyx[::-1], tube_fraction, ext_zyx[::-1], fov_zyx[::-1],
+                 cover_zyx[::-1], sp[::-1])
+
+
+class _Verdict(NamedTuple):
+    """``si`` the image's superior-inferior LPS axis, ``top`` the bright tubes' axis, ``votes``
+    ``(3,)``, whether the header is ``flagged`` (and ``strong``ly), whether the body backs z."""
+
+    si: int
+    top: int
+    votes: np.ndarray
+    flagged: bool
+    strong: bool
+    body_backs_z: bool
+
+
+def _verdict(c: _Cues) -> _Verdict:
+    share, ext, fov, cover = c.share, c.ext, c.fov, c.cover
     ext_vote = ext / ext.sum() if ext.sum() > 0 else np.full(3, 1.0 / 3.0)
     cover_vote = cover / cover.sum() if cover.sum() > 0.05 else np.full(3, 1.0 / 3.0)
     votes = 0.5 * share + 0.25 * ext_vote + 0.25 * cover_vote
@@ -328,26 +359,35 @@ def check_orientation(volume: Volume) -> OrientationFinding:
                   and corroborated)
     if flagged:
         si = top
-    seconds = time.perf_counter() - t0
-    evidence = {
-        "tube_share": [round(float(v), 3) for v in share],
-        "tube_share_raw": [round(float(v), 3) for v in raw_zyx[::-1]],
-        "tube_share_noise": [round(float(v), 3) for v in null_zyx[::-1]],
-        "tube_like_fraction": round(tube_fraction, 3),
-        "extent_mm": [round(float(v), 1) for v in ext],
-        "fov_mm": [round(float(v), 1) for v in fov],
-        "face_cover": [round(float(v), 3) for v in cover],
-        "votes": [round(float(v), 3) for v in votes],
-        "body_backs_z": body_backs_z,
-        "coarse_spacing_mm": [round(float(v), 2) for v in sp[::-1]],
+    return _Verdict(si, top, votes, flagged, strong, body_backs_z)
+
+
+def _evidence(c: _Cues, v: _Verdict, seconds: float) -> dict:
+    return {
+        "tube_share": [round(float(x), 3) for x in c.share],
+        "tube_share_raw": [round(float(x), 3) for x in c.raw],
+        "tube_share_noise": [round(float(x), 3) for x in c.null],
+        "tube_like_fraction": round(c.tube_fraction, 3),
+        "extent_mm": [round(float(x), 1) for x in c.ext],
+        "fov_mm": [round(float(x), 1) for x in c.fov],
+        "face_cover": [round(float(x), 3) for x in c.cover],
+        "votes": [round(float(x), 3) for x in v.votes],
+        "body_backs_z": v.body_backs_z,
+        "coarse_spacing_mm": [round(float(x), 2) for x in c.spacing],
         "seconds": round(seconds, 3),
     }
-    # the volume's own axis that runs closest to the image's superior-inferior axis
-    si_vol = int(np.argmax(np.abs(volume.directions[si])))
+
+
+def _pct(v) -> str:
+    return f"{100.0 * float(v):.0f} %"
+
+
+def _explanation(volume: Volume, c: _Cues, v: _Verdict, si_vol: int) -> str:
+    """One line: the finding and the evidence behind it."""
+    share, ext, fov, votes, si = c.share, c.ext, c.fov, v.votes, v.si
     names = axis_names(volume)
     claim = header_claim(volume)
-    pct = lambda v: f"{100.0 * float(v):.0f} %"  # noqa: E731
-    if flagged:
+    if v.flagged:
         header_lps, _ = _signed(volume.directions[:, si_vol])
         slice_axis = _slice_axis(volume)
         if si_vol == slice_axis:
@@ -357,26 +397,51 @@ def check_orientation(volume: Volume) -> OrientationFinding:
         else:
             looks = "the header's axes are mislabelled"
         role = "" if names[0] == "i" else _ROLE[names[si_vol]]  # NIfTI's i, j, k are not rows
-        explanation = (
+        return (
             f"the header claims {claim}, but the body's long axis and the aorta run along "
             f"{names[si_vol]}{role}, which the header calls {_LPS_NAMES[header_lps]}: "
-            f"{looks} (bright tubes {pct(share[si])} along {names[si_vol]}, {pct(share[2])} along z; "
+            f"{looks} (bright tubes {_pct(share[si])} along {names[si_vol]}, {_pct(share[2])} along z; "
             f"foreground {ext[si]:.0f} mm along {names[si_vol]} vs {ext[2]:.0f} mm along z; "
             f"field of view {fov[si]:.0f} vs {fov[2]:.0f} mm)"
         )
-    else:
-        explanation = (
+    if si == 2:
+        return (
             f"the header claims {claim}; the image agrees that z is the body's long axis "
-            f"(confidence {votes[si]:.2f}: bright tubes {pct(share[2])} along z; foreground "
+            f"(confidence {votes[si]:.2f}: bright tubes {_pct(share[2])} along z; foreground "
             f"{ext[2]:.0f} mm along z, field of view {fov[2]:.0f} mm)"
-            if si == 2 else
-            f"the header claims {claim}; the image's evidence is mixed (votes x/y/z "
-            f"{votes[0]:.2f}/{votes[1]:.2f}/{votes[2]:.2f}; bright tubes {pct(share[2])} along z), not "
-            "enough to doubt the header"
         )
+    return (
+        f"the header claims {claim}; the image's evidence is mixed (votes x/y/z "
+        f"{votes[0]:.2f}/{votes[1]:.2f}/{votes[2]:.2f}; bright tubes {_pct(share[2])} along z), not "
+        "enough to doubt the header"
+    )
+
+
+def check_orientation(volume: Volume) -> OrientationFinding:
+    """Judge the header's orientation of ``volume`` by the image (see the module docstring).
+
+    Args:
+        volume: the volume as read (its array axes name the file's axes in the explanation).
+
+    Returns:
+        :class:`OrientationFinding`. The work is bounded whatever the volume's size: the
+        coarse grid has at most about :data:`COARSE_VOXELS` voxels.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    coarse = _smoothed_coarse(volume)
+    if isinstance(coarse, str):
+        return _unjudged(volume, coarse, time.perf_counter() - t0)
+    c = _cues(*coarse)
+    v = _verdict(c)
+    evidence = _evidence(c, v, time.perf_counter() - t0)
+    # the volume's own axis that runs closest to the image's superior-inferior axis
+    si_vol = int(np.argmax(np.abs(volume.directions[v.si])))
     return OrientationFinding(
-        si_axis=_LPS[si], si_volume_axis=si_vol, confidence=float(votes[si]), consistent=not flagged,
-        strong=strong, header=claim, explanation=explanation, evidence=evidence,
+        si_axis=_LPS[v.si], si_volume_axis=si_vol, confidence=float(v.votes[v.si]), consistent=not v.flagged,
+        strong=v.strong, header=header_claim(volume), explanation=_explanation(volume, c, v, si_vol),
+        evidence=evidence,
     )
 
 

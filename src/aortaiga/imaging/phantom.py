@@ -24,8 +24,8 @@ Anatomy (LPS mm: x to the patient's left, y posterior, z superior)
 * **Lungs** -- two ellipsoids (dark); **body** -- an elliptic cylinder of soft tissue in air;
   **vessel wall** -- a 2 mm soft-tissue shell around the aorta, branches and pulmonary arteries.
 
-Real-anatomy options (keyword arguments of :func:`make_phantom`; their defaults leave the
-image above unchanged, bit for bit)
+Real-anatomy options (fields of :class:`PhantomAnatomy`, :func:`make_phantom`'s ``anatomy``; their
+defaults leave the image above unchanged, bit for bit)
 -------------------------------------------------------------------------------------------
 * **Extended pulmonary contact** (``pa_contact_mm``, 10--45 mm) -- the trunk's axis is written
   in cylindrical coordinates about the aortic centerline: at aortic arclength ``s`` it lies in
@@ -143,7 +143,7 @@ import dataclasses
 import math
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 from scipy import ndimage
@@ -163,6 +163,7 @@ __all__ = [
     "Calcification",
     "Dissection",
     "LUMEN_PARTS",
+    "PhantomAnatomy",
     "make_phantom",
     "write_phantom_series",
     "phantom_orientation",
@@ -181,7 +182,7 @@ LABELS: dict[str, int] = {
     "pulmonary_artery": 7,
     "branch": 8,
     "aorta": 9,
-    # optional pathology (make_phantom(dissection=True, calcifications=n)); added codes only,
+    # optional pathology (PhantomAnatomy(dissection=True, calcifications=n)); added codes only,
     # the codes above are unchanged
     "false_lumen": 10,
     "dissection_flap": 11,
@@ -881,7 +882,7 @@ class PhantomTruth:
         labels: ``shape`` uint8, the structure at each voxel centre (:data:`LABELS`).
         intensities: the noise-free tissue values; noise_sigma: the noise ``s`` (image units).
         modality: ``"MR"`` or ``"CT"``.
-        parameters: the arguments of :func:`make_phantom`.
+        parameters: the arguments of :func:`make_phantom`, ``anatomy``'s fields in place of it.
         pa_contact_range: ``(s_a, s_b)`` the aortic arclength range over which the pulmonary
             trunk runs at exactly ``pa_gap_mm`` from the ascending aorta (``pa_contact_mm``);
             ``None`` for the default one-point contact.
@@ -1206,6 +1207,182 @@ _PA_RUNOUT_MM = 15.0
 _PA_BRANCH_CLEARANCE_MM = 3.0
 
 
+class _AorticCylinder:
+    """Cylindrical coordinates ``(s, phi, delta)`` about the aortic centerline for a tube of
+    radius ``r_pt`` at the wall-to-wall gap ``pa_gap + delta``: a point lies in the aorta's
+    normal plane at arclength ``s``, at angle ``phi`` from ``ref`` (the side of the aorta the
+    trunk lies on), at distance :meth:`rho` ``+ delta`` from the axis."""
+
+    def __init__(self, aorta: TubeTruth, ref, pa_gap: float, r_pt: float):
+        self.aorta, self.ref, self.pa_gap, self.r_pt = aorta, ref, pa_gap, r_pt
+        self.c = CubicSpline(aorta.arclength, aorta.points)  # smooth c(s) and c'(s)
+        self.dc = self.c.derivative()
+        self.d2c = self.c.derivative(2)
+
+    def frame(self, s):
+        """``(t, e1, e2)`` the unit tangent and the normal-plane axes (``e1`` towards ``ref``)."""
+        t = _unit(self.dc(s))
+        e1 = _unit(self.ref - (t @ self.ref)[..., None] * t)
+        return t, e1, np.cross(t, e1)
+
+    def rho(self, s):
+        """Axis-to-axis distance at zero extra gap (``delta = 0``)."""
+        return self.aorta.radius_at(s) + self.pa_gap + self.r_pt
+
+    def coordinates(self, p):
+        """``(s, phi, delta)`` of one LPS point, with ``p`` exactly in the normal plane at ``s``
+        (Newton steps on ``(p - c) . t``)."""
+        _, sp, _ = self.aorta.query(np.asarray(p, dtype=np.float64)[None])
+        sp = float(sp[0])
+        for _ in range(30):
+            v, d1, d2 = p - self.c(sp), self.dc(sp), self.d2c(sp)
+            step = -float(v @ d1) / float(v @ d2 - d1 @ d1)
+            sp += step
+            if abs(step) < 1e-12:
+                break
+        _, e1, e2 = self.frame(sp)
+        v = p - self.c(sp)
+        return sp, float(math.atan2(v @ e2, v @ e1)), float(np.linalg.norm(v) - self.rho(sp))
+
+    def points(self, ss, phi, delta):
+        """LPS points of the coordinates ``(ss, phi, delta)`` (arrays of one length)."""
+        _, e1, e2 = self.frame(ss)
+        radial = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
+        return self.c(ss) + (self.rho(ss) + delta)[:, None] * radial, radial
+
+
+def _wrap_angle(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _contact_start(cyl: _AorticCylinder, heart: _Ellipsoid, s_bct: float, s_touch: float, length: float) -> float:
+    """Start ``s_a`` of the contact: where both cross-sections have cleared the heart blood pool
+    by 1 mm, or half the length before the default tree's closest point, whichever is later."""
+    grid = np.arange(0.0, s_bct, _STEP_MM)
+    t, e1, _ = cyl.frame(grid)
+    q = cyl.c(grid) + cyl.rho(grid)[:, None] * e1
+    clear = (heart.distance(cyl.c(grid)) >= cyl.aorta.radius_at(grid) + 1.0) & (heart.distance(q) >= cyl.r_pt + 1.0)
+    if not np.any(clear):
+        raise InputError("pa_contact_mm: the ascending aorta never clears the heart")
+    return max(float(grid[np.argmax(clear)]), s_touch - 0.5 * length)
+
+
+def _bifurcation_lift(cyl: _AorticCylinder, heart: _Ellipsoid, shift, bif0, s_b: float, length: float):
+    """Translation of the pulmonary bifurcation ``bif0``: lifted until the trunk has
+    ``_PA_RUNOUT_MM`` past the contact's end ``s_b``, then moved posteriorly until the
+    left/right pulmonary arteries clear the aorta."""
+    aorta = cyl.aorta
+    need = max(_PA_BRANCH_CLEARANCE_MM, cyl.pa_gap + 1.0)
+    lift = np.zeros(3)
+    ok = False
+    for _ in range(200):
+        s_x = cyl.coordinates(bif0 + lift)[0]
+        if s_x < s_b + _PA_RUNOUT_MM:
+            lift[2] += 0.5
+            continue
+        tree = _pulmonary_tree(shift + lift)
+        gaps = [_pa_min_gap(aorta, heart, tree[n])[0] for n in ("left_pulmonary", "right_pulmonary")]
+        if min(gaps) >= need:
+            ok = True
+            break
+        lift[1] += 0.5
+        if lift[1] > 20.0:
+            break
+    if not ok or lift[2] > 30.0:
+        raise InputError(
+            f"pa_contact_mm={length:g}: no room for the pulmonary bifurcation above the contact; "
+            "use a shorter contact"
+        )
+    return lift
+
+
+class _TrunkEnds(NamedTuple):
+    """Cylindrical coordinates of the trunk's right-ventricular end (``p``) and of the
+    bifurcation (``x``), and the contact ``[s_a, s_b]``."""
+
+    s_p: float
+    phi_p: float
+    delta_p: float
+    s_x: float
+    phi_x: float
+    delta_x: float
+    s_a: float
+    s_b: float
+
+
+def _trunk_axis(cyl: _AorticCylinder, heart: _Ellipsoid, ends: _TrunkEnds):
+    """The trunk's axis (LPS points, sampled finely in ``s``): ``delta = 0`` on the contact,
+    quadratic (C1) towards the two ends, ``phi`` turning smoothly between them; raised where
+    another part of the aorta is closer than the normal-plane foot. Returns ``(ss, fine)``."""
+    s_p, phi_p, delta_p, s_x, phi_x, delta_x, s_a, s_b = ends
+    ss = np.arange(s_p, s_x, 0.05)
+    ss = np.append(ss, s_x)
+    phi = np.full_like(ss, 0.0)
+    delta = np.zeros_like(ss)
+    lo = ss < s_a
+    w = ((s_a - ss[lo]) / (s_a - s_p)) ** 2
+    phi[lo] = _wrap_angle(phi_p) * w
+    delta[lo] = delta_p * w
+    up = ~lo
+    u = (ss[up] - s_a) / (s_x - s_a)
+    phi[up] = _wrap_angle(phi_x) * u * u * (3.0 - 2.0 * u)
+    hi = ss > s_b
+    delta[hi] = delta_x * ((ss[hi] - s_b) / (s_x - s_b)) ** 2
+    fine, radial = cyl.points(ss, phi, delta)
+    # Where another part of the aorta is closer than the normal-plane foot (its bend towards the
+    # arch) or the spline differs from the polyline truth, move out radially by the deficit:
+    # raw on the contact (there it is ~1e-4 mm), smoothed beyond it (running maximum over 4 mm,
+    # then a 1.5 mm Gaussian, blended in over 3 mm) so the axis stays smooth, tapered to zero
+    # at the two ends.
+    target = cyl.pa_gap + delta
+    outside = heart.distance(fine) > 0.0
+    ramp = np.clip(np.maximum(s_a - ss, ss - s_b) / 3.0, 0.0, 1.0)
+    taper = np.clip(np.minimum(ss - s_p, s_x - ss) / 5.0, 0.0, 1.0)
+    for _ in range(8):
+        g = np.full(len(ss), np.inf)
+        g[outside] = cyl.aorta.query(fine[outside])[0] - cyl.r_pt
+        deficit = np.where(outside, np.maximum(target - g, 0.0), 0.0)
+        if deficit.max() < 2e-4:
+            break
+        smooth = np.maximum(ndimage.gaussian_filter1d(ndimage.maximum_filter1d(deficit, 81), 30.0), deficit)
+        delta = delta + (deficit + ramp * (smooth - deficit)) * taper
+        fine = cyl.c(ss) + (cyl.rho(ss) + delta)[:, None] * radial
+    return ss, fine
+
+
+def _trunk_tube(fine, r_pt: float, length: float) -> TubeTruth:
+    """The trunk as a tube of radius ``r_pt`` around the fine axis, resampled at ``_STEP_MM``;
+    :class:`InputError` where it would fold (axis curvature > 0.25 / mm)."""
+    seg = np.sqrt(np.sum(np.diff(fine, axis=0) ** 2, axis=1))
+    arc_f = np.concatenate([[0.0], np.cumsum(seg)])
+    arc = np.linspace(0.0, arc_f[-1], int(math.ceil(arc_f[-1] / _STEP_MM)) + 1)  # both ends kept
+    pts = np.stack([np.interp(arc, arc_f, fine[:, k]) for k in range(3)], -1)
+    # a fold: the offset beyond the aorta's radius of curvature on the concave side of a bend
+    # (with geometry jitter the bifurcation can lie over a sharp bend of the aorta)
+    chords = _unit(np.diff(pts, axis=0))
+    turn = np.arccos(np.clip(np.sum(chords[1:] * chords[:-1], axis=1), -1.0, 1.0)) / np.diff(arc)[1:]
+    if np.max(turn) > 0.25:  # curvature above 0.25 / mm (radius under 4 mm)
+        raise InputError(
+            f"pa_contact_mm={length:g}: the pulmonary trunk would fold around this aorta's bend; "
+            "use a shorter contact or less geometry jitter"
+        )
+    tan_f = _unit(np.gradient(fine, arc_f, axis=0))
+    tan = _unit(np.stack([np.interp(arc, arc_f, tan_f[:, k]) for k in range(3)], -1))
+    arc = np.concatenate([[0.0], np.cumsum(np.sqrt(np.sum(np.diff(pts, axis=0) ** 2, axis=1)))])
+    return TubeTruth("pulmonary_trunk", pts, arc, np.full(len(arc), r_pt), tan, np.full(len(arc), -1, np.int8))
+
+
+def _check_pulmonary_clearance(tree: dict, aorta: TubeTruth, heart: _Ellipsoid, pa_gap: float, branches: dict):
+    """The contact is the closest approach, and the tree stays clear of the branches."""
+    for name, tube in tree.items():
+        g = _pa_min_gap(aorta, heart, tube)[0]
+        if g < pa_gap - 1e-3:
+            raise InputError(f"pa_contact_mm: the {name} comes closer than pa_gap_mm to the aorta")
+        for b in branches.values():
+            if np.min(b.query(tube.points)[0] - tube.radius) < 1.0:
+                raise InputError(f"pa_contact_mm: the {name} runs into the {b.name}")
+
+
 def _pulmonary_contact(aorta: TubeTruth, heart: _Ellipsoid, pa_gap: float, length: float, shift, branches, seg_fn):
     """The pulmonary tree with its trunk pressed against the ascending aorta over ``length`` mm.
 
@@ -1228,175 +1405,55 @@ def _pulmonary_contact(aorta: TubeTruth, heart: _Ellipsoid, pa_gap: float, lengt
 
     Returns ``(tubes, (s_a, s_b))``.
     """
-    if not (10.0 <= length <= 45.0):
-        raise InputError(f"pa_contact_mm must lie in [10, 45] mm, got {length}")
     pul0 = _pulmonary_tree(shift)
     pt0 = pul0["pulmonary_trunk"]
     r_pt = float(pt0.radius[0])
     _, p_touch, foot_touch, s_touch = _pa_min_gap(aorta, heart, pt0)
-    ref = _unit(p_touch - foot_touch)  # the side of the aorta the trunk lies on
-
-    c_spl = CubicSpline(aorta.arclength, aorta.points)  # smooth c(s) and c'(s)
-    dc_spl = c_spl.derivative()
-    d2c_spl = c_spl.derivative(2)
-
-    def frame(s):
-        t = _unit(dc_spl(s))
-        e1 = _unit(ref - (t @ ref)[..., None] * t)
-        return t, e1, np.cross(t, e1)
-
-    def rho(s):
-        return aorta.radius_at(s) + pa_gap + r_pt
-
-    def cylindrical(p):
-        # (s, phi, delta) with p exactly in the normal plane at s (Newton steps on (p - c) . t)
-        _, sp, _ = aorta.query(np.asarray(p, dtype=np.float64)[None])
-        sp = float(sp[0])
-        for _ in range(30):
-            v, d1, d2 = p - c_spl(sp), dc_spl(sp), d2c_spl(sp)
-            step = -float(v @ d1) / float(v @ d2 - d1 @ d1)
-            sp += step
-            if abs(step) < 1e-12:
-                break
-        _, e1, e2 = frame(sp)
-        v = p - c_spl(sp)
-        return sp, float(math.atan2(v @ e2, v @ e1)), float(np.linalg.norm(v) - rho(sp))
-
-    def wrap(a):
-        return (a + math.pi) % (2 * math.pi) - math.pi
+    cyl = _AorticCylinder(aorta, _unit(p_touch - foot_touch), pa_gap, r_pt)
 
     s_bct = float(aorta.arclength[np.flatnonzero(seg_fn(aorta.arclength) >= 1)[0]])
-    # start of the contact: both cross-sections clear of the heart blood pool by 1 mm
-    grid = np.arange(0.0, s_bct, _STEP_MM)
-    t, e1, _ = frame(grid)
-    q = c_spl(grid) + rho(grid)[:, None] * e1
-    clear = (heart.distance(c_spl(grid)) >= aorta.radius_at(grid) + 1.0) & (heart.distance(q) >= r_pt + 1.0)
-    if not np.any(clear):
-        raise InputError("pa_contact_mm: the ascending aorta never clears the heart")
-    s_a = max(float(grid[np.argmax(clear)]), s_touch - 0.5 * length)
+    s_a = _contact_start(cyl, heart, s_bct, s_touch, length)
     s_b = s_a + length
-
-    # bifurcation: lift until the trunk has _PA_RUNOUT_MM past the contact, then move it
-    # posteriorly until the left/right pulmonary arteries clear the aorta
     bif0 = pul0["left_pulmonary"].points[0]  # the bifurcation control point (left and right start there)
-    need = max(_PA_BRANCH_CLEARANCE_MM, pa_gap + 1.0)
-    lift = np.zeros(3)
-    ok = False
-    for _ in range(200):
-        s_x = cylindrical(bif0 + lift)[0]
-        if s_x < s_b + _PA_RUNOUT_MM:
-            lift[2] += 0.5
-            continue
-        tree = _pulmonary_tree(shift + lift)
-        gaps = [_pa_min_gap(aorta, heart, tree[n])[0] for n in ("left_pulmonary", "right_pulmonary")]
-        if min(gaps) >= need:
-            ok = True
-            break
-        lift[1] += 0.5
-        if lift[1] > 20.0:
-            break
-    if not ok or lift[2] > 30.0:
-        raise InputError(
-            f"pa_contact_mm={length:g}: no room for the pulmonary bifurcation above the contact; "
-            "use a shorter contact"
-        )
-    s_x, phi_x, delta_x = cylindrical(bif0 + lift)
-    s_p, phi_p, delta_p = cylindrical(pt0.points[0])  # right-ventricular end (in the heart)
+    lift = _bifurcation_lift(cyl, heart, shift, bif0, s_b, length)
+    s_x, phi_x, delta_x = cyl.coordinates(bif0 + lift)
+    s_p, phi_p, delta_p = cyl.coordinates(pt0.points[0])  # right-ventricular end (in the heart)
     # (inside the heart the default trunk may come closer to the root than the contact; its
     # start is then moved out radially, still in the right ventricle)
     delta_p = max(delta_p, 3.0)
     if not (s_p < s_a - 5.0 and delta_x >= 0.0):
         raise InputError("pa_contact_mm: the pulmonary trunk's ends do not fit around the contact")
 
-    # trunk axis in cylindrical coordinates, sampled finely in s
-    ss = np.arange(s_p, s_x, 0.05)
-    ss = np.append(ss, s_x)
-    phi = np.full_like(ss, 0.0)
-    delta = np.zeros_like(ss)
-    lo = ss < s_a
-    w = ((s_a - ss[lo]) / (s_a - s_p)) ** 2
-    phi[lo] = wrap(phi_p) * w
-    delta[lo] = delta_p * w
-    up = ~lo
-    u = (ss[up] - s_a) / (s_x - s_a)
-    phi[up] = wrap(phi_x) * u * u * (3.0 - 2.0 * u)
-    hi = ss > s_b
-    delta[hi] = delta_x * ((ss[hi] - s_b) / (s_x - s_b)) ** 2
-    _, e1, e2 = frame(ss)
-    radial = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
-    fine = c_spl(ss) + (rho(ss) + delta)[:, None] * radial
-    # Where another part of the aorta is closer than the normal-plane foot (its bend towards the
-    # arch) or the spline differs from the polyline truth, move out radially by the deficit:
-    # raw on the contact (there it is ~1e-4 mm), smoothed beyond it (running maximum over 4 mm,
-    # then a 1.5 mm Gaussian, blended in over 3 mm) so the axis stays smooth, tapered to zero
-    # at the two ends.
-    target = pa_gap + delta
-    outside = heart.distance(fine) > 0.0
-    ramp = np.clip(np.maximum(s_a - ss, ss - s_b) / 3.0, 0.0, 1.0)
-    taper = np.clip(np.minimum(ss - s_p, s_x - ss) / 5.0, 0.0, 1.0)
-    for _ in range(8):
-        g = np.full(len(ss), np.inf)
-        g[outside] = aorta.query(fine[outside])[0] - r_pt
-        deficit = np.where(outside, np.maximum(target - g, 0.0), 0.0)
-        if deficit.max() < 2e-4:
-            break
-        smooth = np.maximum(ndimage.gaussian_filter1d(ndimage.maximum_filter1d(deficit, 81), 30.0), deficit)
-        delta = delta + (deficit + ramp * (smooth - deficit)) * taper
-        fine = c_spl(ss) + (rho(ss) + delta)[:, None] * radial
-    seg = np.sqrt(np.sum(np.diff(fine, axis=0) ** 2, axis=1))
-    arc_f = np.concatenate([[0.0], np.cumsum(seg)])
-    arc = np.linspace(0.0, arc_f[-1], int(math.ceil(arc_f[-1] / _STEP_MM)) + 1)  # both ends kept
-    pts = np.stack([np.interp(arc, arc_f, fine[:, k]) for k in range(3)], -1)
-    # a fold: the offset beyond the aorta's radius of curvature on the concave side of a bend
-    # (with geometry jitter the bifurcation can lie over a sharp bend of the aorta)
-    chords = _unit(np.diff(pts, axis=0))
-    turn = np.arccos(np.clip(np.sum(chords[1:] * chords[:-1], axis=1), -1.0, 1.0)) / np.diff(arc)[1:]
-    if np.max(turn) > 0.25:  # curvature above 0.25 / mm (radius under 4 mm)
-        raise InputError(
-            f"pa_contact_mm={length:g}: the pulmonary trunk would fold around this aorta's bend; "
-            "use a shorter contact or less geometry jitter"
-        )
-    tan_f = _unit(np.gradient(fine, arc_f, axis=0))
-    tan = _unit(np.stack([np.interp(arc, arc_f, tan_f[:, k]) for k in range(3)], -1))
-    arc = np.concatenate([[0.0], np.cumsum(np.sqrt(np.sum(np.diff(pts, axis=0) ** 2, axis=1)))])
-    trunk = TubeTruth("pulmonary_trunk", pts, arc, np.full(len(arc), r_pt), tan, np.full(len(arc), -1, np.int8))
-
+    _, fine = _trunk_axis(cyl, heart, _TrunkEnds(s_p, phi_p, delta_p, s_x, phi_x, delta_x, s_a, s_b))
     tree = _pulmonary_tree(shift + lift)
-    tree["pulmonary_trunk"] = trunk
-    # checks: the contact is the closest approach, and the tree stays clear of the branches
-    for name, tube in tree.items():
-        g = _pa_min_gap(aorta, heart, tube)[0]
-        if g < pa_gap - 1e-3:
-            raise InputError(f"pa_contact_mm: the {name} comes closer than pa_gap_mm to the aorta")
-        for b in branches.values():
-            if np.min(b.query(tube.points)[0] - tube.radius) < 1.0:
-                raise InputError(f"pa_contact_mm: the {name} runs into the {b.name}")
+    tree["pulmonary_trunk"] = _trunk_tube(fine, r_pt, length)
+    _check_pulmonary_clearance(tree, aorta, heart, pa_gap, branches)
     return {n: tree[n] for n in ("pulmonary_trunk", "left_pulmonary", "right_pulmonary")}, (float(s_a), float(s_b))
 
 
-def _build_anatomy(radius_scale: float, jitter: float, pa_gap: float, rng, *, pa_contact: float | None = None,
-                   branch_anatomy: str = "default") -> _Anatomy:
-    if not (0.5 <= radius_scale <= 1.5):
-        raise InputError(f"radius_scale must lie in [0.5, 1.5], got {radius_scale}")
-    if not (0.0 <= jitter <= 6.0):
-        raise InputError(f"geometry_jitter_mm must lie in [0, 6] mm, got {jitter}")
-    if not (0.0 < pa_gap <= 10.0):
-        raise InputError(f"pa_gap_mm must lie in (0, 10] mm, got {pa_gap}")
-    control = _AORTA_CONTROL + (rng.normal(0.0, jitter, _AORTA_CONTROL.shape) if jitter else 0.0)
-    heart = _Ellipsoid(np.array([22.0, -28.0, -90.0]), np.array([58.0, 46.0, 48.0]), _rot("z", -20.0))
+class _AorticTube(NamedTuple):
+    """The aorta and its landmarks: ``s_branch`` the branch origins' arclengths by name,
+    ``s_bct`` / ``s_isthmus`` the arch's ends, ``seg_fn`` arclength -> segment code."""
+
+    tube: TubeTruth
+    s_branch: dict
+    s_bct: float
+    s_isthmus: float
+    seg_fn: Callable
+
+
+def _aortic_tube(control, heart: _Ellipsoid, radius_scale: float, table, diaphragm_z: float) -> _AorticTube:
+    """The aorta around the centerline of ``control``, with its branch origins (``table``:
+    ``_BRANCHES`` or ``_BRANCHES_REALISTIC``)."""
     pts, arc, tan = _dense_curve(control)
     if heart.distance(pts[:1])[0] > -8.0:
         raise InputError("the jittered aortic root left the heart; reduce geometry_jitter_mm")
-    if branch_anatomy not in BRANCH_ANATOMIES:
-        raise InputError(f"branch_anatomy must be one of {BRANCH_ANATOMIES}, got {branch_anatomy!r}")
-    table = _BRANCHES if branch_anatomy == "default" else _BRANCHES_REALISTIC
     i_apex = int(np.argmax(pts[:, 2]))
     s_apex = arc[i_apex]
     s_branch = {row[0]: s_apex + row[1] * radius_scale for row in table}
     s_bct, s_lsa = s_branch["brachiocephalic"], s_branch["left_subclavian"]
     r_lsa = [row[2] for row in table if row[0] == "left_subclavian"][0] * radius_scale
     s_isthmus = s_lsa + 1.5 * 2 * r_lsa
-    diaphragm_z = -160.0
     below = np.flatnonzero((pts[:, 2] <= diaphragm_z) & (arc > s_apex))
     if len(below) == 0:
         raise InputError("the aortic centerline does not reach the diaphragm")
@@ -1406,8 +1463,11 @@ def _build_anatomy(radius_scale: float, jitter: float, pa_gap: float, rng, *, pa
         return np.where(a < s_bct, 0, np.where(a <= s_isthmus, 1, 2)).astype(np.int8)
 
     radius = _radius_profile(arc, s_bct, s_lsa, s_isthmus, s_dia, radius_scale)
-    aorta = TubeTruth("aorta", pts, arc, radius, tan, seg_fn(arc))
+    return _AorticTube(TubeTruth("aorta", pts, arc, radius, tan, seg_fn(arc)), s_branch, s_bct, s_isthmus, seg_fn)
 
+
+def _branch_tubes(aorta: TubeTruth, s_branch: dict, radius_scale: float, branch_anatomy: str) -> dict:
+    """The supra-aortic branches, by name, starting at the arclengths ``s_branch``."""
     branches = {}
     if branch_anatomy == "default":
         for name, _, r_b, offsets in _BRANCHES:
@@ -1417,18 +1477,13 @@ def _build_anatomy(radius_scale: float, jitter: float, pa_gap: float, rng, *, pa
     else:
         for name, _, r_b, angle, lean, distal in _BRANCHES_REALISTIC:
             branches[name] = _realistic_branch(name, aorta, s_branch[name], r_b * radius_scale, angle, lean, distal)
+    return branches
 
-    pulmonary, shift = _pulmonary_shifted(aorta, heart, pa_gap)
-    pa_contact_range = None
-    if pa_contact is not None:
-        pulmonary, pa_contact_range = _pulmonary_contact(aorta, heart, pa_gap, float(pa_contact), shift, branches, seg_fn)
 
-    lungs = [
-        _Ellipsoid(np.array([-85.0, 15.0, -45.0]), np.array([60.0, 85.0, 115.0]), np.eye(3)),
-        _Ellipsoid(np.array([90.0, 20.0, -50.0]), np.array([58.0, 85.0, 110.0]), np.eye(3)),
-    ]
-    body = _EllipticCylinder(np.array([0.0, 10.0]), np.array([165.0, 120.0]))
-    # Spine: keep >= 3 mm (plus the aortic wall) between the vertebral bodies and the aorta.
+def _spine(aorta: TubeTruth):
+    """Vertebral column, bodies and posterior arch, moved posteriorly until the vertebral
+    bodies keep >= 3 mm (plus the aortic wall) from the aorta. Returns ``(column, vertebrae,
+    posterior)``."""
     semi = np.array([21.0, 17.0])
     y_spine = 68.0
     for _ in range(3):
@@ -1446,6 +1501,35 @@ def _build_anatomy(radius_scale: float, jitter: float, pa_gap: float, rng, *, pa
     vertebrae = _Vertebrae(col, z0=-150.0, pitch=28.0, height=22.0)
     canal_c = np.array([0.0, y_spine + semi[1] + 8.0])
     posterior = _Annulus(_EllipticCylinder(canal_c, np.array([15.0, 14.0])), _EllipticCylinder(canal_c, np.array([8.0, 7.0])))
+    return col, vertebrae, posterior
+
+
+def _build_anatomy(anatomy: "PhantomAnatomy", rng) -> _Anatomy:
+    """The phantom's structures for ``anatomy`` (values already checked), the centerline
+    jittered with ``rng``."""
+    radius_scale, jitter = float(anatomy.radius_scale), float(anatomy.geometry_jitter_mm)
+    pa_gap, branch_anatomy = float(anatomy.pa_gap_mm), str(anatomy.branch_anatomy)
+    control = _AORTA_CONTROL + (rng.normal(0.0, jitter, _AORTA_CONTROL.shape) if jitter else 0.0)
+    heart = _Ellipsoid(np.array([22.0, -28.0, -90.0]), np.array([58.0, 46.0, 48.0]), _rot("z", -20.0))
+    table = _BRANCHES if branch_anatomy == "default" else _BRANCHES_REALISTIC
+    diaphragm_z = -160.0
+    ao = _aortic_tube(control, heart, radius_scale, table, diaphragm_z)
+    aorta, s_bct, s_isthmus = ao.tube, ao.s_bct, ao.s_isthmus
+    branches = _branch_tubes(aorta, ao.s_branch, radius_scale, branch_anatomy)
+
+    pulmonary, shift = _pulmonary_shifted(aorta, heart, pa_gap)
+    pa_contact_range = None
+    if anatomy.pa_contact_mm is not None:
+        pulmonary, pa_contact_range = _pulmonary_contact(
+            aorta, heart, pa_gap, float(anatomy.pa_contact_mm), shift, branches, ao.seg_fn
+        )
+
+    lungs = [
+        _Ellipsoid(np.array([-85.0, 15.0, -45.0]), np.array([60.0, 85.0, 115.0]), np.eye(3)),
+        _Ellipsoid(np.array([90.0, 20.0, -50.0]), np.array([58.0, 85.0, 110.0]), np.eye(3)),
+    ]
+    body = _EllipticCylinder(np.array([0.0, 10.0]), np.array([165.0, 120.0]))
+    col, vertebrae, posterior = _spine(aorta)
     seg_ranges = {
         "ascending": (0.0, float(s_bct)),
         "arch": (float(s_bct), float(s_isthmus)),
@@ -1535,15 +1619,16 @@ def _shape_eval(obj, blocks: _Blocks, band, lipschitz):
     return d
 
 
-def _paint(I, lab, d, obj, pts, value, code, edges, band):
-    """Compose one analytic layer in place: ``I <- I (1 - f) + value f``."""
+def _paint(I, lab, d, layer: "_Layer", pts, edges, band):
+    """Compose one analytic layer in place: ``I <- I (1 - f) + value f``, its label where
+    ``d < 0``."""
     inside = d < -band
-    I[inside] = value
+    I[inside] = layer.value
     near = np.flatnonzero(np.abs(d) <= band)
     if len(near):
-        f = box_fraction(d[near], obj.normal(pts[near]), edges)
-        I[near] = I[near] * (1.0 - f) + value * f
-    lab[d < 0] = code
+        f = box_fraction(d[near], layer.shape.normal(pts[near]), edges)
+        I[near] = I[near] * (1.0 - f) + layer.value * f
+    lab[d < 0] = layer.code
 
 
 def _tube_eval(tube: TubeTruth, blocks: _Blocks, band, margin):
@@ -1647,174 +1732,292 @@ def _calc_eval(calcs, blocks: _Blocks, edges, band):
             np.bincount(inv, inside.astype(float), len(u)) > 0)
 
 
-def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noise_sigma, rng):
-    """Voxel values, aortic occupancy and labels, slab by slab along axis 0 (bounded memory);
-    each structure is evaluated only inside its bounding box and, there, only in the culling
-    blocks that straddle its wall."""
-    edges = affine[:3, :3]
-    inv = np.linalg.inv(affine)
-    band = 0.5 * float(np.linalg.norm(edges, axis=0).sum()) + 0.05
-    img = np.empty(shape, np.float32)
-    afrac = np.zeros(shape, np.float32)
-    labels = np.zeros(shape, np.uint8)
-    n0 = shape[0]
-    sp = np.linalg.norm(edges, axis=0)
-    slab = int(max(1, min(n0, 2_000_000 // (shape[1] * shape[2]))))
-    blk = np.maximum(1, np.round(_CULL_MM / sp)).astype(int)  # culling blocks ~3.5 mm wide
-    blk[0] = min(blk[0], slab)
+def _lipschitz(obj) -> float:
+    """Bound on the Lipschitz constant of a shape's first-order distance estimate."""
+    semi = getattr(obj, "semi", None)
+    if semi is None:
+        cyl = getattr(obj, "column", None) or getattr(obj, "outer", obj)
+        semi = cyl.semi_xy
+    return float(np.max(semi) / np.min(semi)) + 0.25
 
-    def lip(obj):  # bound on the Lipschitz constant of the first-order distance estimates
-        semi = getattr(obj, "semi", None)
-        if semi is None:
-            cyl = getattr(obj, "column", None) or getattr(obj, "outer", obj)
-            semi = cyl.semi_xy
-        return float(np.max(semi) / np.min(semi)) + 0.25
 
-    layers = [(anat.body, iv.soft_tissue, LABELS["body"])]
-    layers += [(lung, iv.lung, LABELS["lung"]) for lung in anat.lungs]
-    layers += [
-        (anat.spine_column, iv.disc, LABELS["bone"]),
-        (anat.vertebrae, iv.vertebral_body, LABELS["bone"]),
-        (anat.posterior, iv.posterior_arch, LABELS["bone"]),
-        (anat.myocardium, iv.myocardium, LABELS["myocardium"]),
-    ]
-    boxes = [_index_bbox(*(np.asarray(b) + np.array([[-band], [band]])), inv, shape) for b in (L[0].bbox() for L in layers)]
-    branches = list(anat.branches.values())
-    pul = list(anat.pulmonary.values())
-    tubes = [anat.aorta, *branches, *pul]
-    calcs = anat.calcifications
-    dis = anat.dissection
-    extra = [(c.centre - c.radius, c.centre + c.radius) for c in calcs]
-    lo_v = np.min([t.bbox(anat.wall)[0] for t in tubes] + [anat.heart.bbox()[0]] + [e[0] for e in extra], axis=0) - band
-    hi_v = np.max([t.bbox(anat.wall)[1] for t in tubes] + [anat.heart.bbox()[1]] + [e[1] for e in extra], axis=0) + band
-    if dis is not None:
-        dis_lo, dis_hi = dis.bbox(band + 1.0)
-    vbox = _index_bbox(lo_v, hi_v, inv, shape)
+class _RenderGrid:
+    """The voxel grid as rendered: slabs of ``slab`` slices along axis 0 (bounded memory),
+    culling blocks ``blk`` (voxels per axis, ~``_CULL_MM`` wide) and the partial-volume band
+    ``band`` (mm: half the voxel's edge sum, plus a margin)."""
 
-    def block(box, k0, k1):
+    def __init__(self, affine, shape):
+        self.affine, self.shape = affine, shape
+        self.edges = affine[:3, :3]
+        self.inv = np.linalg.inv(affine)
+        self.band = 0.5 * float(np.linalg.norm(self.edges, axis=0).sum()) + 0.05
+        sp = np.linalg.norm(self.edges, axis=0)
+        self.slab = int(max(1, min(shape[0], 2_000_000 // (shape[1] * shape[2]))))
+        blk = np.maximum(1, np.round(_CULL_MM / sp)).astype(int)  # culling blocks ~3.5 mm wide
+        blk[0] = min(blk[0], self.slab)
+        self.blk = blk
+
+    def block(self, box, k0, k1):
+        """The part of an index box in slab ``[k0, k1)``: ``(slab slices, (lo0, hi0))``, or None."""
         a, b = box
         lo0, hi0 = max(a[0], k0), min(b[0], k1)
         if hi0 <= lo0 or b[1] <= a[1] or b[2] <= a[2]:
             return None
         return (slice(lo0 - k0, hi0 - k0), slice(a[1], b[1]), slice(a[2], b[2])), (lo0, hi0)
 
-    def blocks_of(bk):
+    def blocks_of(self, bk) -> "_Blocks":
         (_, s1, s2), (lo0, hi0) = bk
-        origin = affine[:3, :3] @ np.array([lo0, s1.start, s2.start], float) + affine[:3, 3]
-        return _Blocks(origin, (hi0 - lo0, s1.stop - s1.start, s2.stop - s2.start), blk, edges)
+        origin = self.affine[:3, :3] @ np.array([lo0, s1.start, s2.start], float) + self.affine[:3, 3]
+        return _Blocks(origin, (hi0 - lo0, s1.stop - s1.start, s2.stop - s2.start), self.blk, self.edges)
 
-    for k0 in range(0, n0, slab):
-        k1 = min(k0 + slab, n0)
+
+class _Layer(NamedTuple):
+    """One analytic tissue layer: a shape (``distance``, ``normal``, ``bbox``), its value and label."""
+
+    shape: Any
+    value: float
+    code: int
+
+
+def _tissue_layers(anat: _Anatomy, iv: PhantomIntensities) -> list[_Layer]:
+    """The tissues around the vessels, painted in this order (later ones over earlier)."""
+    layers = [_Layer(anat.body, iv.soft_tissue, LABELS["body"])]
+    layers += [_Layer(lung, iv.lung, LABELS["lung"]) for lung in anat.lungs]
+    layers += [
+        _Layer(anat.spine_column, iv.disc, LABELS["bone"]),
+        _Layer(anat.vertebrae, iv.vertebral_body, LABELS["bone"]),
+        _Layer(anat.posterior, iv.posterior_arch, LABELS["bone"]),
+        _Layer(anat.myocardium, iv.myocardium, LABELS["myocardium"]),
+    ]
+    return layers
+
+
+def _layer_boxes(layers, grid: _RenderGrid) -> list:
+    """Index box of each layer's wall band."""
+    band = grid.band
+    return [_index_bbox(*(np.asarray(b) + np.array([[-band], [band]])), grid.inv, grid.shape)
+            for b in (layer.shape.bbox() for layer in layers)]
+
+
+def _paint_tissues(I, lab, layers, boxes, grid: _RenderGrid, k0: int, k1: int) -> None:
+    """Paint the tissue layers (index ``boxes``) into slab ``[k0, k1)`` (``I``, ``lab``: the
+    slab, in place)."""
+    band = grid.band
+    for layer, box in zip(layers, boxes):
+        bk = grid.block(box, k0, k1)
+        if bk is None:
+            continue
+        sub = bk[0]
+        blocks = grid.blocks_of(bk)
+        d = _shape_eval(layer.shape, blocks, band, _lipschitz(layer.shape))
+        Is = I[sub].reshape(-1)
+        ls = lab[sub].reshape(-1)
+        _paint(Is, ls, d, layer, blocks.points, grid.edges, band)
+        I[sub] = Is.reshape(I[sub].shape)
+        lab[sub] = ls.reshape(lab[sub].shape)
+
+
+def _vessel_box(anat: _Anatomy, grid: _RenderGrid):
+    """Index box of everything the vessel pass paints: tubes with their walls, the heart blood
+    pool and the plaques."""
+    band = grid.band
+    tubes = [anat.aorta, *anat.branches.values(), *anat.pulmonary.values()]
+    extra = [(c.centre - c.radius, c.centre + c.radius) for c in anat.calcifications]
+    lo_v = np.min([t.bbox(anat.wall)[0] for t in tubes] + [anat.heart.bbox()[0]] + [e[0] for e in extra], axis=0) - band
+    hi_v = np.max([t.bbox(anat.wall)[1] for t in tubes] + [anat.heart.bbox()[1]] + [e[1] for e in extra], axis=0) + band
+    return _index_bbox(lo_v, hi_v, grid.inv, grid.shape)
+
+
+class _VesselGroups(NamedTuple):
+    """Culled distances of one grid box: tube unions (:func:`_group`) of the aorta, the
+    branches, the pulmonary tree and all of them, and the heart blood pool's distance."""
+
+    aorta: tuple
+    branches: tuple
+    pulmonary: tuple
+    all: tuple
+    heart: np.ndarray
+
+
+def _vessel_groups(anat: _Anatomy, blocks: _Blocks, band: float) -> _VesselGroups:
+    ev_ao = _tube_eval(anat.aorta, blocks, band, anat.wall)
+    ev_br = [_tube_eval(t, blocks, band, anat.wall) for t in anat.branches.values()]
+    ev_pa = [_tube_eval(t, blocks, band, anat.wall) for t in anat.pulmonary.values()]
+    g_ao, g_br, g_pa = _group([ev_ao]), _group(ev_br), _group(ev_pa)
+    g_all = _group([ev_ao, *ev_br, *ev_pa])
+    d_heart_all = _shape_eval(anat.heart, blocks, band, _lipschitz(anat.heart))
+    return _VesselGroups(g_ao, g_br, g_pa, g_all, d_heart_all)
+
+
+class _PlaqueFill(NamedTuple):
+    """Plaques at the evaluated voxels: summed occupancy ``f``, occupancy-weighted value
+    ``fv``, and the positions whose voxel centre lies inside one."""
+
+    f: np.ndarray
+    fv: np.ndarray
+    inside: np.ndarray
+
+
+def _plaques_at(rel, calc) -> _PlaqueFill:
+    """:func:`_calc_eval`'s result ``calc`` spread onto the evaluated voxels ``rel``."""
+    c_idx, c_f, c_fv, c_in = calc
+    pos = np.searchsorted(rel, c_idx)
+    f_c = np.zeros(len(rel))
+    fv_c = np.zeros(len(rel))
+    f_c[pos], fv_c[pos] = c_f, c_fv
+    return _PlaqueFill(f_c, fv_c, pos[c_in])
+
+
+class _Occupancy(NamedTuple):
+    """Per evaluated voxel: lumen fractions of the aorta, the branches, the pulmonary tree
+    and the heart blood pool."""
+
+    aorta: np.ndarray
+    branches: np.ndarray
+    pulmonary: np.ndarray
+    heart: np.ndarray
+
+
+def _occupancy(groups: _VesselGroups, anat: _Anatomy, rel, p, grid: _RenderGrid) -> _Occupancy:
+    edges, band = grid.edges, grid.band
+    d_heart = groups.heart[rel]
+    f_heart = np.where(d_heart < -band, 1.0, 0.0)
+    hn = np.flatnonzero(np.abs(d_heart) <= band)
+    if len(hn):
+        f_heart[hn] = box_fraction(d_heart[hn], anat.heart.normal(p[hn]), edges)
+    f_ao = _tube_fraction(groups.aorta, rel, p, edges, band)
+    f_br = _tube_fraction(groups.branches, rel, p, edges, band)
+    f_pa = _tube_fraction(groups.pulmonary, rel, p, edges, band)
+    return _Occupancy(f_ao, f_br, f_pa, f_heart)
+
+
+def _dissection_parts(dis: "Dissection", groups: _VesselGroups, rel, p, grid: _RenderGrid):
+    """``(false-lumen fraction, flap fraction, lumen part)`` at the evaluated voxels near the
+    aorta within the flap's box (zero elsewhere)."""
+    band = grid.band
+    dis_lo, dis_hi = dis.bbox(band + 1.0)
+    ff = np.zeros(len(rel))
+    fl = np.zeros(len(rel))
+    part = np.zeros(len(rel), np.int8)
+    cand = np.flatnonzero((groups.aorta[0][rel] < band) & np.all((p >= dis_lo) & (p <= dis_hi), axis=1))
+    if len(cand):
+        ff[cand], fl[cand], part[cand] = dis.fractions(p[cand], grid.edges)
+    return ff, fl, part
+
+
+def _blood_fill(iv: PhantomIntensities, occ: _Occupancy, dis, dis_parts, plaques: _PlaqueFill | None):
+    """``(occupancy, mean value)`` of the blood (and plaques) per evaluated voxel.
+
+    Overlapping members of one group: ``1 - prod(1 - f)`` (exact where they are disjoint or
+    nested); the aortic group (aorta, branches, heart) and the pulmonary tree outside the heart
+    are disjoint, so their occupancies add, as do the plaques'. The aortic group's false lumen
+    and flap take other values."""
+    f_ao, f_br, f_pa, f_heart = occ
+    f_a = 1.0 - (1.0 - f_ao) * (1.0 - f_br) * (1.0 - f_heart)
+    f_p = f_pa * (1.0 - f_heart)
+    if plaques is None and dis is None:
+        fb = np.minimum(f_a + f_p, 1.0)
+        vb = (iv.blood * f_a + iv.pulmonary_blood * f_p) / np.maximum(f_a + f_p, 1e-12)
+        return fb, vb
+    num = iv.blood * f_a + iv.pulmonary_blood * f_p
+    tot = f_a + f_p
+    if dis is not None:
+        ff, fl, _ = dis_parts
+        lum = f_ao * (1.0 - f_heart)
+        v_false = iv.soft_tissue + dis.false_lumen_factor * (iv.blood - iv.soft_tissue)
+        num = num - (iv.blood - v_false) * lum * ff - (iv.blood - iv.soft_tissue) * lum * fl
+    if plaques is not None:
+        num = num + plaques.fv
+        tot = tot + plaques.f
+    return np.minimum(tot, 1.0), num / np.maximum(tot, 1e-12)
+
+
+def _label_lumina(lr, groups: _VesselGroups, rel, part) -> None:
+    """Blood labels at the evaluated voxels (in place): heart blood pool over the vessels,
+    outside it the aorta over the branches over the pulmonary tree; dissection parts."""
+    d_heart = groups.heart[rel]
+    lr[d_heart < 0] = LABELS["heart_blood"]
+    lr[(groups.pulmonary[0][rel] < 0) & (d_heart >= 0)] = LABELS["pulmonary_artery"]
+    lr[(groups.branches[0][rel] < 0) & (d_heart >= 0)] = LABELS["branch"]
+    lr[(groups.aorta[0][rel] < 0) & (d_heart >= 0)] = LABELS["aorta"]
+    if part is not None:
+        in_ao = lr == LABELS["aorta"]
+        lr[in_ao & (part == 2)] = LABELS["false_lumen"]
+        lr[in_ao & (part == 3)] = LABELS["dissection_flap"]
+
+
+def _paint_vessels(I, lab, afrac, anat: _Anatomy, iv: PhantomIntensities, grid: _RenderGrid, bk) -> None:
+    """Paint vessel walls, blood, plaques and the flap into the slab block ``bk`` (``I``,
+    ``lab``, ``afrac``: the slab, in place), only at voxels touched by a vessel wall, a lumen,
+    a plaque or the heart blood pool."""
+    sub = bk[0]
+    blocks = grid.blocks_of(bk)
+    edges, band = grid.edges, grid.band
+    groups = _vessel_groups(anat, blocks, band)
+    touched = (groups.all[0] < anat.wall + band) | (groups.heart < band)
+    calc = _calc_eval(anat.calcifications, blocks, edges, band) if anat.calcifications else None
+    if calc is not None:
+        touched[calc[0]] = True
+    rel = np.flatnonzero(touched)
+    if not len(rel):
+        return
+    p = blocks.points[rel]
+    Is = I[sub].reshape(-1)
+    ls = lab[sub].reshape(-1)
+    Ir, lr = Is[rel], ls[rel]
+    # vessel walls (soft tissue) under the blood
+    fw = _tube_fraction(groups.all, rel, p, edges, band, offset=anat.wall)
+    Ir = Ir * (1 - fw) + iv.soft_tissue * fw
+    lr[groups.all[0][rel] < anat.wall] = LABELS["vessel_wall"]
+    plaques = None
+    if calc is not None:
+        plaques = _plaques_at(rel, calc)
+        lr[plaques.inside] = LABELS["calcification"]
+    occ = _occupancy(groups, anat, rel, p, grid)
+    dis = anat.dissection
+    dis_parts = _dissection_parts(dis, groups, rel, p, grid) if dis is not None else None
+    fb, vb = _blood_fill(iv, occ, dis, dis_parts, plaques)
+    Ir = Ir * (1 - fb) + vb * fb
+    _label_lumina(lr, groups, rel, None if dis_parts is None else dis_parts[2])
+    Is[rel], ls[rel] = Ir, lr
+    I[sub] = Is.reshape(I[sub].shape)
+    lab[sub] = ls.reshape(lab[sub].shape)
+    af = np.zeros(len(Is), np.float32)
+    af[rel] = occ.aorta * (1.0 - occ.heart)
+    afrac[sub] = af.reshape(I[sub].shape)
+
+
+def _add_noise(I, modality: str, noise_sigma: float, rng):
+    """``I`` with noise of deviation ``noise_sigma``: Rician for MR, Gaussian for CT."""
+    if noise_sigma <= 0:
+        return I
+    n_a = rng.standard_normal(I.shape, dtype=np.float32) * noise_sigma
+    if modality == "MR":
+        n_b = rng.standard_normal(I.shape, dtype=np.float32) * noise_sigma
+        return np.sqrt((I + n_a) ** 2 + n_b**2)
+    return I + n_a
+
+
+def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noise_sigma, rng):
+    """Voxel values, aortic occupancy and labels, slab by slab along axis 0 (bounded memory);
+    each structure is evaluated only inside its bounding box and, there, only in the culling
+    blocks that straddle its wall."""
+    grid = _RenderGrid(affine, shape)
+    img = np.empty(shape, np.float32)
+    afrac = np.zeros(shape, np.float32)
+    labels = np.zeros(shape, np.uint8)
+    layers = _tissue_layers(anat, iv)
+    boxes = _layer_boxes(layers, grid)
+    vbox = _vessel_box(anat, grid)
+    for k0 in range(0, shape[0], grid.slab):
+        k1 = min(k0 + grid.slab, shape[0])
         I = np.full((k1 - k0,) + shape[1:], iv.air)
         lab = np.zeros(I.shape, np.uint8)
-
-        for (obj, value, code), box in zip(layers, boxes):
-            bk = block(box, k0, k1)
-            if bk is None:
-                continue
-            sub = bk[0]
-            blocks = blocks_of(bk)
-            d = _shape_eval(obj, blocks, band, lip(obj))
-            Is = I[sub].reshape(-1)
-            ls = lab[sub].reshape(-1)
-            _paint(Is, ls, d, obj, blocks.points, value, code, edges, band)
-            I[sub] = Is.reshape(I[sub].shape)
-            lab[sub] = ls.reshape(lab[sub].shape)
-
-        bk = block(vbox, k0, k1)
+        _paint_tissues(I, lab, layers, boxes, grid, k0, k1)
+        bk = grid.block(vbox, k0, k1)
         if bk is not None:
-            sub = bk[0]
-            blocks = blocks_of(bk)
-            ev_ao = _tube_eval(anat.aorta, blocks, band, anat.wall)
-            ev_br = [_tube_eval(t, blocks, band, anat.wall) for t in branches]
-            ev_pa = [_tube_eval(t, blocks, band, anat.wall) for t in pul]
-            g_ao, g_br, g_pa = _group([ev_ao]), _group(ev_br), _group(ev_pa)
-            g_all = _group([ev_ao, *ev_br, *ev_pa])
-            d_heart_all = _shape_eval(anat.heart, blocks, band, lip(anat.heart))
-            # only voxels touched by a vessel wall, a lumen or the heart blood pool
-            touched = (g_all[0] < anat.wall + band) | (d_heart_all < band)
-            if calcs:
-                c_idx, c_f, c_fv, c_in = _calc_eval(calcs, blocks, edges, band)
-                touched[c_idx] = True
-            rel = np.flatnonzero(touched)
-            if len(rel):
-                p = blocks.points[rel]
-                d_heart = d_heart_all[rel]
-                Is = I[sub].reshape(-1)
-                ls = lab[sub].reshape(-1)
-                Ir, lr = Is[rel], ls[rel]
-                # vessel walls (soft tissue) under the blood
-                fw = _tube_fraction(g_all, rel, p, edges, band, offset=anat.wall)
-                Ir = Ir * (1 - fw) + iv.soft_tissue * fw
-                lr[g_all[0][rel] < anat.wall] = LABELS["vessel_wall"]
-                if calcs:
-                    pos = np.searchsorted(rel, c_idx)
-                    f_c = np.zeros(len(rel))
-                    fv_c = np.zeros(len(rel))
-                    f_c[pos], fv_c[pos] = c_f, c_fv
-                    lr[pos[c_in]] = LABELS["calcification"]
-                # blood: aortic group (aorta, branches, heart) and pulmonary tree outside the heart
-                f_heart = np.where(d_heart < -band, 1.0, 0.0)
-                hn = np.flatnonzero(np.abs(d_heart) <= band)
-                if len(hn):
-                    f_heart[hn] = box_fraction(d_heart[hn], anat.heart.normal(p[hn]), edges)
-                f_ao = _tube_fraction(g_ao, rel, p, edges, band)
-                f_br = _tube_fraction(g_br, rel, p, edges, band)
-                f_pa = _tube_fraction(g_pa, rel, p, edges, band)
-                # overlapping members of one group: 1 - prod(1 - f) (exact where they are disjoint
-                # or nested); the two groups are disjoint, so their occupancies add.
-                f_a = 1.0 - (1.0 - f_ao) * (1.0 - f_br) * (1.0 - f_heart)
-                f_p = f_pa * (1.0 - f_heart)
-                if not calcs and dis is None:
-                    fb = np.minimum(f_a + f_p, 1.0)
-                    vb = (iv.blood * f_a + iv.pulmonary_blood * f_p) / np.maximum(f_a + f_p, 1e-12)
-                else:
-                    # disjoint occupancies add: aortic group (less its false lumen and flap,
-                    # which take other values), pulmonary tree, calcified plaques
-                    num = iv.blood * f_a + iv.pulmonary_blood * f_p
-                    tot = f_a + f_p
-                    part = None
-                    if dis is not None:
-                        ff = np.zeros(len(rel))
-                        fl = np.zeros(len(rel))
-                        part = np.zeros(len(rel), np.int8)
-                        cand = np.flatnonzero(
-                            (g_ao[0][rel] < band) & np.all((p >= dis_lo) & (p <= dis_hi), axis=1)
-                        )
-                        if len(cand):
-                            ff[cand], fl[cand], part[cand] = dis.fractions(p[cand], edges)
-                        lum = f_ao * (1.0 - f_heart)
-                        v_false = iv.soft_tissue + dis.false_lumen_factor * (iv.blood - iv.soft_tissue)
-                        num = num - (iv.blood - v_false) * lum * ff - (iv.blood - iv.soft_tissue) * lum * fl
-                    if calcs:
-                        num = num + fv_c
-                        tot = tot + f_c
-                    fb = np.minimum(tot, 1.0)
-                    vb = num / np.maximum(tot, 1e-12)
-                Ir = Ir * (1 - fb) + vb * fb
-                lr[d_heart < 0] = LABELS["heart_blood"]
-                lr[(g_pa[0][rel] < 0) & (d_heart >= 0)] = LABELS["pulmonary_artery"]
-                lr[(g_br[0][rel] < 0) & (d_heart >= 0)] = LABELS["branch"]
-                lr[(g_ao[0][rel] < 0) & (d_heart >= 0)] = LABELS["aorta"]
-                if dis is not None:
-                    in_ao = lr == LABELS["aorta"]
-                    lr[in_ao & (part == 2)] = LABELS["false_lumen"]
-                    lr[in_ao & (part == 3)] = LABELS["dissection_flap"]
-                Is[rel], ls[rel] = Ir, lr
-                I[sub] = Is.reshape(I[sub].shape)
-                lab[sub] = ls.reshape(lab[sub].shape)
-                af = np.zeros(len(Is), np.float32)
-                af[rel] = f_ao * (1.0 - f_heart)
-                afrac[k0:k1][sub] = af.reshape(I[sub].shape)
-
-        if noise_sigma > 0:
-            n_a = rng.standard_normal(I.shape, dtype=np.float32) * noise_sigma
-            if modality == "MR":
-                n_b = rng.standard_normal(I.shape, dtype=np.float32) * noise_sigma
-                I = np.sqrt((I + n_a) ** 2 + n_b**2)
-            else:
-                I = I + n_a
-        img[k0:k1] = I
+            _paint_vessels(I, lab, afrac[k0:k1], anat, iv, grid, bk)
+        img[k0:k1] = _add_noise(I, modality, noise_sigma, rng)
         labels[k0:k1] = lab
     return img, afrac, labels
 
@@ -1822,28 +2025,127 @@ def _render(anat: _Anatomy, affine, shape, iv: PhantomIntensities, modality, noi
 # =============================================================================================
 # Public API
 # =============================================================================================
-def _add_pathology(anat: _Anatomy, iv: PhantomIntensities, n_calc: int, calc_seed: int, dissection: bool,
-                   thickness: float, factor: float, extent, twist: float) -> None:
-    """Place the calcified plaques and build the dissection on ``anat`` (in place)."""
+DEFAULT_SHAPE = (120, 160, 160)
+DEFAULT_SPACING = (2.0, 1.6, 1.6)
+DEFAULT_CENTRE = (0.0, 5.0, -40.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhantomAnatomy:
+    """The phantom's anatomy and pathology (``anatomy`` of :func:`make_phantom`); the defaults
+    are the standard phantom. Values are checked on construction (:class:`InputError`).
+
+    Attributes:
+        centre_lps: LPS mm position of the grid's centre.
+        radius_scale: factor on the aortic and branch radii, in [0.5, 1.5].
+        geometry_jitter_mm: standard deviation (mm) of random offsets of the aortic centerline's
+            control points, in [0, 6] (anatomical variation).
+        pa_gap_mm: wall-to-wall distance between the pulmonary arteries and the aorta, in
+            (0, 10] (the default 0.6 mm is well below the voxel size: partial-volume contact).
+        pa_contact_mm: ``None`` (default): the pulmonary tree touches the ascending aorta at
+            one closest point. A length in [10, 45] mm (anatomically 20--40): the pulmonary
+            trunk is pressed against the ascending aorta at the gap ``pa_gap_mm`` over that
+            much aortic arclength (:attr:`PhantomTruth.pa_contact_range`; see the module
+            docstring). With ``geometry_jitter_mm`` some aortas leave no room for a smooth
+            trunk (``InputError``).
+        branch_anatomy: ``"default"`` (today's branches) or ``"realistic"``: supra-aortic
+            branches with published ostial diameters, spacing and take-off angles (see the
+            module docstring).
+        calcifications: number of calcified plaques (0--200) in the wall of the arch and the
+            descending aorta (above the diaphragm), radius 0.8--2 mm, touching the lumen from
+            outside (:attr:`PhantomTruth.calcifications`); the lumen is unchanged.
+        calcification_seed: seed of the plaques' positions, sizes and values (default: the
+            phantom's ``seed``; an independent stream of it).
+        dissection: split the descending aorta's lumen by an intimal flap into a true lumen
+            (smaller, bright) and a false lumen (larger, darker); :attr:`PhantomTruth.dissection`.
+        flap_thickness_mm: the flap's thickness, in [0.5, 3] mm (anatomically 1--2).
+        false_lumen_factor: the false lumen's enhancement over soft tissue as a fraction of the
+            true lumen's, in [0.2, 0.95] (anatomically 0.4--0.8).
+        dissection_extent_mm: ``(a, b)`` the flap's extent in mm of aortic arclength below the
+            start of the descending segment (the isthmus); it must end above the diaphragm
+            (checked when the phantom is built).
+        dissection_twist_deg: the flap's total spiral turn about the centerline, in
+            [-720, 720] degrees.
+    """
+
+    centre_lps: Sequence[float] = DEFAULT_CENTRE
+    radius_scale: float = 1.0
+    geometry_jitter_mm: float = 0.0
+    pa_gap_mm: float = 0.6
+    pa_contact_mm: float | None = None
+    branch_anatomy: str = "default"
+    calcifications: int = 0
+    calcification_seed: int | None = None
+    dissection: bool = False
+    flap_thickness_mm: float = 1.5
+    false_lumen_factor: float = 0.6
+    dissection_extent_mm: tuple[float, float] = (15.0, 150.0)
+    dissection_twist_deg: float = 120.0
+
+    def __post_init__(self):
+        if np.asarray(self.centre_lps, dtype=np.float64).shape != (3,):
+            raise InputError("centre_lps must be three coordinates (mm)")
+        if not (0.5 <= self.radius_scale <= 1.5):
+            raise InputError(f"radius_scale must lie in [0.5, 1.5], got {self.radius_scale}")
+        if not (0.0 <= self.geometry_jitter_mm <= 6.0):
+            raise InputError(f"geometry_jitter_mm must lie in [0, 6] mm, got {self.geometry_jitter_mm}")
+        if not (0.0 < self.pa_gap_mm <= 10.0):
+            raise InputError(f"pa_gap_mm must lie in (0, 10] mm, got {self.pa_gap_mm}")
+        if self.pa_contact_mm is not None and not (10.0 <= self.pa_contact_mm <= 45.0):
+            raise InputError(f"pa_contact_mm must lie in [10, 45] mm, got {self.pa_contact_mm}")
+        if self.branch_anatomy not in BRANCH_ANATOMIES:
+            raise InputError(f"branch_anatomy must be one of {BRANCH_ANATOMIES}, got {self.branch_anatomy!r}")
+        if not (0 <= self.calcifications <= 200):
+            raise InputError(f"calcifications must lie in [0, 200], got {self.calcifications}")
+        if self.dissection:
+            self._check_dissection()
+
+    def _check_dissection(self):
+        if not (0.5 <= self.flap_thickness_mm <= 3.0):
+            raise InputError(f"flap_thickness_mm must lie in [0.5, 3] mm, got {self.flap_thickness_mm}")
+        if not (0.2 <= self.false_lumen_factor <= 0.95):
+            raise InputError(f"false_lumen_factor must lie in [0.2, 0.95], got {self.false_lumen_factor}")
+        if not (-720.0 <= self.dissection_twist_deg <= 720.0):
+            raise InputError(f"dissection_twist_deg must lie in [-720, 720], got {self.dissection_twist_deg}")
+
+    def parameters(self) -> dict[str, Any]:
+        """The fields as plain Python values (part of :attr:`PhantomTruth.parameters`)."""
+        return dict(
+            centre_lps=tuple(np.asarray(self.centre_lps, dtype=np.float64).tolist()),
+            radius_scale=float(self.radius_scale), geometry_jitter_mm=float(self.geometry_jitter_mm),
+            pa_gap_mm=float(self.pa_gap_mm),
+            pa_contact_mm=None if self.pa_contact_mm is None else float(self.pa_contact_mm),
+            branch_anatomy=str(self.branch_anatomy), calcifications=int(self.calcifications),
+            calcification_seed=self.calcification_seed, dissection=bool(self.dissection),
+            flap_thickness_mm=float(self.flap_thickness_mm), false_lumen_factor=float(self.false_lumen_factor),
+            dissection_extent_mm=tuple(float(v) for v in self.dissection_extent_mm),
+            dissection_twist_deg=float(self.dissection_twist_deg),
+        )
+
+
+def _descending_end(anat: _Anatomy) -> float:
+    """Arclength of the descending aorta at the diaphragm (the aorta's end if it stays above)."""
+    a = anat.aorta
+    below = np.flatnonzero((a.points[:, 2] <= anat.diaphragm_z) & (a.segment == 2))
+    return float(a.arclength[below[0]]) if len(below) else a.length
+
+
+def _add_pathology(anat: _Anatomy, iv: PhantomIntensities, anatomy: PhantomAnatomy, seed: int) -> None:
+    """Place the calcified plaques and build the dissection on ``anat`` (in place); the
+    plaques' stream is ``anatomy.calcification_seed``, or ``seed`` when that is None."""
     a = anat.aorta
     s_desc0 = anat.segment_ranges["descending"][0]
-    below = np.flatnonzero((a.points[:, 2] <= anat.diaphragm_z) & (a.segment == 2))
-    s_dia = float(a.arclength[below[0]]) if len(below) else a.length
-    if not (0 <= n_calc <= 200):
-        raise InputError(f"calcifications must lie in [0, 200], got {n_calc}")
+    s_dia = _descending_end(anat)
+    n_calc = int(anatomy.calcifications)
+    calc_seed = int(seed if anatomy.calcification_seed is None else anatomy.calcification_seed)
     if n_calc:
         rng = np.random.default_rng([calc_seed, 2])
         avoid = [*anat.branches.values(), *anat.pulmonary.values()]
         s_range = (anat.segment_ranges["arch"][0], s_dia)
         shapes = [anat.heart, anat.vertebrae, anat.posterior]
         anat.calcifications = _place_calcifications(a, avoid, shapes, s_range, n_calc, rng, iv.calcification)
-    if dissection:
-        if not (0.5 <= thickness <= 3.0):
-            raise InputError(f"flap_thickness_mm must lie in [0.5, 3] mm, got {thickness}")
-        if not (0.2 <= factor <= 0.95):
-            raise InputError(f"false_lumen_factor must lie in [0.2, 0.95], got {factor}")
-        if not (-720.0 <= twist <= 720.0):
-            raise InputError(f"dissection_twist_deg must lie in [-720, 720], got {twist}")
+    if anatomy.dissection:
+        extent = anatomy.dissection_extent_mm
         e0, e1 = (float(v) for v in extent)
         s1, s2 = s_desc0 + e0, s_desc0 + e1
         if not (0.0 <= e0 and e1 - e0 >= 20.0 and s2 <= s_dia):
@@ -1851,12 +2153,98 @@ def _add_pathology(anat: _Anatomy, iv: PhantomIntensities, n_calc: int, calc_see
                 f"dissection_extent_mm must be (a, b) with 0 <= a, b - a >= 20 and b <= {s_dia - s_desc0:.0f} "
                 f"(the diaphragm), got {extent}"
             )
-        anat.dissection = Dissection.build(a, (s1, s2), thickness, factor, twist)
+        anat.dissection = Dissection.build(
+            a, (s1, s2), float(anatomy.flap_thickness_mm), float(anatomy.false_lumen_factor),
+            float(anatomy.dissection_twist_deg),
+        )
 
 
-DEFAULT_SHAPE = (120, 160, 160)
-DEFAULT_SPACING = (2.0, 1.6, 1.6)
-DEFAULT_CENTRE = (0.0, 5.0, -40.0)
+def _checked_grid(shape, spacing, noise) -> tuple[tuple[int, ...], np.ndarray]:
+    """``(shape, spacing)`` as a tuple of ints and a float array, checked."""
+    shape = tuple(int(v) for v in shape)
+    if len(shape) != 3 or min(shape) < 8:
+        raise InputError(f"shape must be three sizes >= 8, got {shape}")
+    if int(np.prod(shape)) > 64_000_000:
+        raise InputError(f"shape {shape} is too large (> 64 M voxels)")
+    sp = np.asarray(spacing, dtype=np.float64)
+    if sp.shape != (3,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0) or np.any(sp > 10):
+        raise InputError(f"spacing must be three positive sizes <= 10 mm, got {spacing}")
+    if not (0.0 <= noise <= 1.0):
+        raise InputError(f"noise must lie in [0, 1], got {noise}")
+    return shape, sp
+
+
+def _evaluated_path(anat: _Anatomy, affine, shape, sp) -> tuple[float, float]:
+    """Arclength range whose cross-section is clear of the heart and inside the grid, down to
+    the diaphragm."""
+    aorta = anat.aorta
+    inv = np.linalg.inv(affine)
+    cidx = aorta.points @ inv[:3, :3].T + inv[:3, 3]
+    margin = aorta.radius[:, None] / sp[None, :] + 0.5
+    inside = np.all((cidx >= margin) & (cidx <= np.asarray(shape) - 1 - margin), axis=1)
+    clear = anat.heart.distance(aorta.points) >= aorta.radius
+    ok = inside & clear & ~((aorta.points[:, 2] < anat.diaphragm_z) & (aorta.segment == 2))
+    if not np.any(ok):
+        raise InputError("the field of view misses the aorta; enlarge shape/spacing or move centre_lps")
+    first = int(np.argmax(ok))
+    run_end = first + (int(np.argmin(ok[first:])) if not np.all(ok[first:]) else len(ok) - first)
+    return (float(aorta.arclength[first]), float(aorta.arclength[run_end - 1]))
+
+
+def _tracking_seed(anat: _Anatomy, path, affine, directions):
+    """Seed: 20 mm of arclength above the path's distal end (descending). On a grid whose
+    slices are axial, moved along the centerline onto the nearest slice's plane, so that it
+    is a voxel-exact point of one axial image. Returns ``(seed_lps, seed_index)``."""
+    aorta = anat.aorta
+    inv = np.linalg.inv(affine)
+    s_seed = max(path[1] - 20.0, anat.segment_ranges["descending"][0])
+    seed_lps = aorta.point_at(s_seed)
+    if abs(directions[2, 0]) > 1 - 1e-9:
+        k = np.round(seed_lps @ inv[0, :3] + inv[0, 3])
+        z_k = float((affine[:3, :3] @ np.array([k, 0.0, 0.0]) + affine[:3, 3])[2])
+        near = (np.abs(aorta.arclength - s_seed) < 10.0) & (aorta.segment == 2)
+        zs, ss = aorta.points[near, 2], aorta.arclength[near]
+        if zs.min() <= z_k <= zs.max():
+            order = np.argsort(zs)
+            seed_lps = aorta.point_at(float(np.interp(z_k, zs[order], ss[order])))
+    return seed_lps, seed_lps @ inv[:3, :3].T + inv[:3, 3]
+
+
+def _path_mask(aorta: TubeTruth, aorta_mask, affine, path) -> np.ndarray:
+    """``aorta_mask`` restricted to voxels whose closest centerline arclength is on ``path``."""
+    path_mask = np.zeros(aorta_mask.shape, bool)
+    if np.any(aorta_mask):
+        ii = np.argwhere(aorta_mask)
+        pv = ii @ affine[:3, :3].T + affine[:3, 3]
+        _, s_vox, _ = aorta.query(pv, refine_band=(np.inf, -np.inf))  # coarse s (+-1.5 mm)
+        near_end = np.flatnonzero((np.abs(s_vox - path[0]) < 4.0) | (np.abs(s_vox - path[1]) < 4.0))
+        s_vox[near_end] = aorta.query(pv[near_end])[1]
+        path_mask[tuple(ii.T)] = (s_vox >= path[0]) & (s_vox <= path[1])
+    return path_mask
+
+
+def _grid_affine(shape, sp, directions, centre) -> np.ndarray:
+    """The grid's affine: axes along ``directions`` scaled by the spacing, centred on ``centre``."""
+    affine = np.eye(4)
+    affine[:3, :3] = directions * sp
+    affine[:3, 3] = centre - affine[:3, :3] @ ((np.asarray(shape) - 1) / 2.0)
+    return affine
+
+
+def _anatomy_truth(anat: _Anatomy) -> dict[str, Any]:
+    """The :class:`PhantomTruth` fields that describe the anatomy alone."""
+    return dict(
+        aorta=anat.aorta,
+        branches=anat.branches,
+        pulmonary=anat.pulmonary,
+        heart={"centre": anat.heart.centre, "semi_axes": anat.heart.semi, "rotation": anat.heart.rotation},
+        segment_ranges=anat.segment_ranges,
+        diaphragm_z=anat.diaphragm_z,
+        pa_gap_mm=anat.pa_gap,
+        pa_contact_range=anat.pa_contact_range,
+        calcifications=anat.calcifications,
+        dissection=anat.dissection,
+    )
 
 
 def make_phantom(
@@ -1867,19 +2255,7 @@ def make_phantom(
     noise: float = 0.05,
     seed: int = 0,
     *,
-    centre_lps: Sequence[float] = DEFAULT_CENTRE,
-    radius_scale: float = 1.0,
-    geometry_jitter_mm: float = 0.0,
-    pa_gap_mm: float = 0.6,
-    pa_contact_mm: float | None = None,
-    branch_anatomy: str = "default",
-    calcifications: int = 0,
-    calcification_seed: int | None = None,
-    dissection: bool = False,
-    flap_thickness_mm: float = 1.5,
-    false_lumen_factor: float = 0.6,
-    dissection_extent_mm: tuple[float, float] = (15.0, 150.0),
-    dissection_twist_deg: float = 120.0,
+    anatomy: PhantomAnatomy = PhantomAnatomy(),
 ) -> tuple[Volume, PhantomTruth]:
     """Render the synthetic thoracic phantom and its analytic truth.
 
@@ -1896,35 +2272,7 @@ def make_phantom(
         noise: noise standard deviation as a fraction of the blood--soft-tissue contrast
             (0: noise free).
         seed: random seed (geometry jitter and noise use independent streams of it).
-        centre_lps: LPS mm position of the grid's centre.
-        radius_scale: factor on the aortic and branch radii, in [0.5, 1.5].
-        geometry_jitter_mm: standard deviation (mm) of random offsets of the aortic centerline's
-            control points, in [0, 6] (anatomical variation).
-        pa_gap_mm: wall-to-wall distance between the pulmonary arteries and the aorta
-            (the default 0.6 mm is well below the voxel size: partial-volume contact).
-        pa_contact_mm: ``None`` (default): the pulmonary tree touches the ascending aorta at
-            one closest point. A length in [10, 45] mm (anatomically 20--40): the pulmonary
-            trunk is pressed against the ascending aorta at the gap ``pa_gap_mm`` over that
-            much aortic arclength (:attr:`PhantomTruth.pa_contact_range`; see the module
-            docstring). With ``geometry_jitter_mm`` some aortas leave no room for a smooth
-            trunk (``InputError``).
-        branch_anatomy: ``"default"`` (today's branches) or ``"realistic"``: supra-aortic
-            branches with published ostial diameters, spacing and take-off angles (see the
-            module docstring).
-        calcifications: number of calcified plaques (0--200) in the wall of the arch and the
-            descending aorta (above the diaphragm), radius 0.8--2 mm, touching the lumen from
-            outside (:attr:`PhantomTruth.calcifications`); the lumen is unchanged.
-        calcification_seed: seed of the plaques' positions, sizes and values (default:
-            ``seed``; an independent stream of it).
-        dissection: split the descending aorta's lumen by an intimal flap into a true lumen
-            (smaller, bright) and a false lumen (larger, darker); :attr:`PhantomTruth.dissection`.
-        flap_thickness_mm: the flap's thickness, in [0.5, 3] mm (anatomically 1--2).
-        false_lumen_factor: the false lumen's enhancement over soft tissue as a fraction of the
-            true lumen's, in [0.2, 0.95] (anatomically 0.4--0.8).
-        dissection_extent_mm: ``(a, b)`` the flap's extent in mm of aortic arclength below the
-            start of the descending segment (the isthmus); it must end above the diaphragm.
-        dissection_twist_deg: the flap's total spiral turn about the centerline, in
-            [-720, 720] degrees.
+        anatomy: the grid's centre, the anatomy and the pathology (:class:`PhantomAnatomy`).
 
     Returns:
         ``(volume, truth)``: the image (float32, :class:`Volume` with the grid's affine) and
@@ -1934,140 +2282,68 @@ def make_phantom(
         InputError: bad shape/spacing/orientation/modality/parameters, or a field of view
             that misses the aorta's evaluated path.
     """
-    shape = tuple(int(v) for v in shape)
-    if len(shape) != 3 or min(shape) < 8:
-        raise InputError(f"shape must be three sizes >= 8, got {shape}")
-    if int(np.prod(shape)) > 64_000_000:
-        raise InputError(f"shape {shape} is too large (> 64 M voxels)")
-    sp = np.asarray(spacing, dtype=np.float64)
-    if sp.shape != (3,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0) or np.any(sp > 10):
-        raise InputError(f"spacing must be three positive sizes <= 10 mm, got {spacing}")
+    shape, sp = _checked_grid(shape, spacing, noise)
     modality = str(modality).upper()
     iv = PhantomIntensities.for_modality(modality)
-    if not (0.0 <= noise <= 1.0):
-        raise InputError(f"noise must lie in [0, 1], got {noise}")
     directions = phantom_orientation(orientation)
-    centre = np.asarray(centre_lps, dtype=np.float64)
-    if centre.shape != (3,):
-        raise InputError("centre_lps must be three coordinates (mm)")
+    if not isinstance(anatomy, PhantomAnatomy):
+        raise InputError(f"anatomy must be a PhantomAnatomy, got {type(anatomy).__name__}")
+    centre = np.asarray(anatomy.centre_lps, dtype=np.float64)
     rng_geom = np.random.default_rng([int(seed), 0])
     rng_noise = np.random.default_rng([int(seed), 1])
-    anat = _build_anatomy(
-        float(radius_scale), float(geometry_jitter_mm), float(pa_gap_mm), rng_geom,
-        pa_contact=None if pa_contact_mm is None else float(pa_contact_mm), branch_anatomy=str(branch_anatomy),
-    )
+    anat = _build_anatomy(anatomy, rng_geom)
+    _add_pathology(anat, iv, anatomy, seed)
 
-    _add_pathology(
-        anat, iv, int(calcifications), int(seed if calcification_seed is None else calcification_seed),
-        bool(dissection), float(flap_thickness_mm), float(false_lumen_factor), dissection_extent_mm,
-        float(dissection_twist_deg),
-    )
-
-    affine = np.eye(4)
-    affine[:3, :3] = directions * sp
-    affine[:3, 3] = centre - affine[:3, :3] @ ((np.asarray(shape) - 1) / 2.0)
+    affine = _grid_affine(shape, sp, directions, centre)
     noise_sigma = float(noise) * (iv.blood - iv.soft_tissue)
     img, afrac, labels = _render(anat, affine, shape, iv, modality, noise_sigma, rng_noise)
+    path = _evaluated_path(anat, affine, shape, sp)
+    seed_lps, seed_index = _tracking_seed(anat, path, affine, directions)
 
-    aorta = anat.aorta
-    # Evaluated path: cross-section clear of the heart and inside the grid, down to the diaphragm.
-    inv = np.linalg.inv(affine)
-    cidx = aorta.points @ inv[:3, :3].T + inv[:3, 3]
-    margin = aorta.radius[:, None] / sp[None, :] + 0.5
-    inside = np.all((cidx >= margin) & (cidx <= np.asarray(shape) - 1 - margin), axis=1)
-    clear = anat.heart.distance(aorta.points) >= aorta.radius
-    ok = inside & clear & ~((aorta.points[:, 2] < anat.diaphragm_z) & (aorta.segment == 2))
-    if not np.any(ok):
-        raise InputError("the field of view misses the aorta; enlarge shape/spacing or move centre_lps")
-    first = int(np.argmax(ok))
-    run_end = first + (int(np.argmin(ok[first:])) if not np.all(ok[first:]) else len(ok) - first)
-    path = (float(aorta.arclength[first]), float(aorta.arclength[run_end - 1]))
-
-    # Seed: 20 mm of arclength above the path's distal end (descending). On a grid whose
-    # slices are axial, moved along the centerline onto the nearest slice's plane, so that it
-    # is a voxel-exact point of one axial image.
-    s_seed = max(path[1] - 20.0, anat.segment_ranges["descending"][0])
-    seed_lps = aorta.point_at(s_seed)
-    if abs(directions[2, 0]) > 1 - 1e-9:
-        k = np.round(seed_lps @ inv[0, :3] + inv[0, 3])
-        z_k = float((affine[:3, :3] @ np.array([k, 0.0, 0.0]) + affine[:3, 3])[2])
-        near = (np.abs(aorta.arclength - s_seed) < 10.0) & (aorta.segment == 2)
-        zs, ss = aorta.points[near, 2], aorta.arclength[near]
-        if zs.min() <= z_k <= zs.max():
-            order = np.argsort(zs)
-            seed_lps = aorta.point_at(float(np.interp(z_k, zs[order], ss[order])))
-    seed_index = seed_lps @ inv[:3, :3].T + inv[:3, 3]
-
-    # True masks at voxel centres.
     vol = Volume(img, affine, modality=modality, manufacturer="aortaiga phantom",
                  series_description=f"aortaiga thoracic phantom {modality}",
                  meta={"source": "aortaiga.imaging.phantom"})
-    aorta_mask = np.isin(labels, LUMEN_LABELS)
-    path_mask = np.zeros(shape, bool)
-    if np.any(aorta_mask):
-        ii = np.argwhere(aorta_mask)
-        pv = ii @ affine[:3, :3].T + affine[:3, 3]
-        _, s_vox, _ = aorta.query(pv, refine_band=(np.inf, -np.inf))  # coarse s (+-1.5 mm)
-        near_end = np.flatnonzero((np.abs(s_vox - path[0]) < 4.0) | (np.abs(s_vox - path[1]) < 4.0))
-        s_vox[near_end] = aorta.query(pv[near_end])[1]
-        path_mask[tuple(ii.T)] = (s_vox >= path[0]) & (s_vox <= path[1])
-
+    aorta_mask = np.isin(labels, LUMEN_LABELS)  # true masks at voxel centres
+    parameters = dict(
+        shape=shape, spacing=tuple(sp.tolist()), orientation=orientation if isinstance(orientation, str) else "matrix",
+        modality=modality, noise=float(noise), seed=int(seed), **anatomy.parameters(),
+    )
     truth = PhantomTruth(
-        aorta=aorta,
-        branches=anat.branches,
-        pulmonary=anat.pulmonary,
-        heart={"centre": anat.heart.centre, "semi_axes": anat.heart.semi, "rotation": anat.heart.rotation},
-        segment_ranges=anat.segment_ranges,
+        **_anatomy_truth(anat),
         path_range=path,
-        diaphragm_z=anat.diaphragm_z,
         seed_lps=seed_lps,
         seed_index=seed_index,
-        pa_gap_mm=anat.pa_gap,
         shape=shape,
         affine=affine,
         aorta_fraction=afrac,
         aorta_mask=aorta_mask,
-        path_mask=path_mask,
+        path_mask=_path_mask(anat.aorta, aorta_mask, affine, path),
         labels=labels,
         intensities=iv,
         noise_sigma=noise_sigma,
         modality=modality,
-        parameters=dict(
-            shape=shape, spacing=tuple(sp.tolist()), orientation=orientation if isinstance(orientation, str) else "matrix",
-            modality=modality, noise=float(noise), seed=int(seed), centre_lps=tuple(centre.tolist()),
-            radius_scale=float(radius_scale), geometry_jitter_mm=float(geometry_jitter_mm), pa_gap_mm=float(pa_gap_mm),
-            pa_contact_mm=None if pa_contact_mm is None else float(pa_contact_mm), branch_anatomy=str(branch_anatomy),
-            calcifications=int(calcifications), calcification_seed=calcification_seed, dissection=bool(dissection),
-            flap_thickness_mm=float(flap_thickness_mm), false_lumen_factor=float(false_lumen_factor),
-            dissection_extent_mm=tuple(float(v) for v in dissection_extent_mm),
-            dissection_twist_deg=float(dissection_twist_deg),
-        ),
-        pa_contact_range=anat.pa_contact_range,
-        calcifications=anat.calcifications,
-        dissection=anat.dissection,
+        parameters=parameters,
     )
     return vol, truth
 
 
 def write_phantom_series(folder: str | os.PathLike, *, shuffle_names: bool = True, **kwargs) -> tuple[list[Path], PhantomTruth]:
-    """Render a phantom (:func:`make_phantom` keyword arguments) and write it as a DICOM series
-    with :func:`aortaiga.imaging.dicom_write.write_dicom_series` (one file per slice along
-    array axis 0, shuffled file names by default).
+    """Render a phantom (:func:`make_phantom`'s arguments, by keyword, ``anatomy`` included)
+    and write it as a DICOM series with :func:`aortaiga.imaging.dicom_write.write_dicom_series`
+    (one file per slice along array axis 0, shuffled file names by default).
 
     Returns:
         ``(paths, truth)``: the written files and the phantom's truth.
     """
-    from .dicom_write import write_dicom_series  # H4's writer (imported late: optional module)
+    from .dicom_write import DicomWriteOptions, write_dicom_series
 
     volume, truth = make_phantom(**kwargs)
-    paths = write_dicom_series(
-        volume,
-        folder,
-        modality=truth.modality,
-        orientation=None,  # the phantom's own grid (axial, coronal, sagittal or oblique)
+    options = DicomWriteOptions(
         series_description=volume.series_description,
         shuffle_names=shuffle_names,
         seed=truth.parameters["seed"],
         manufacturer=volume.manufacturer,
     )
+    # orientation None: the phantom's own grid (axial, coronal, sagittal or oblique)
+    paths = write_dicom_series(volume, folder, truth.modality, None, options=options)
     return [Path(p) for p in paths], truth
