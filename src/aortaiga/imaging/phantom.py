@@ -141,6 +141,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
@@ -204,7 +205,21 @@ _STEP_MM = 0.25  # polyline sampling: chord sagitta step^2 * kappa / 8 < 3e-4 mm
 # =============================================================================================
 @dataclasses.dataclass(frozen=True)
 class PhantomIntensities:
-    """Noise-free voxel values of each tissue (MR: arbitrary units; CT: Hounsfield units)."""
+    """Noise-free voxel values of each tissue (MR: arbitrary units; CT: Hounsfield units).
+
+    Attributes:
+        air: outside the body.
+        soft_tissue: the body, vessel walls and the dissection flap.
+        lung: the lungs.
+        disc: the spinal column between the vertebral bodies.
+        vertebral_body: the vertebral bodies.
+        posterior_arch: the vertebrae's posterior arches.
+        myocardium: the heart's wall.
+        blood: the aorta, its branches and the heart blood pool.
+        pulmonary_blood: the pulmonary arteries.
+        calcification: range of the calcified plaques' values, one drawn per plaque (MR: signal
+            voids, darker than the wall; CT: 600--1500 HU).
+    """
 
     air: float
     soft_tissue: float
@@ -215,8 +230,6 @@ class PhantomIntensities:
     myocardium: float
     blood: float
     pulmonary_blood: float
-    #: range of the calcified plaques' values, one drawn per plaque (MR: signal voids, darker
-    #: than the wall; CT: 600--1500 HU)
     calcification: tuple[float, float] = (600.0, 1500.0)
 
     @classmethod
@@ -2030,6 +2043,11 @@ DEFAULT_SPACING = (2.0, 1.6, 1.6)
 DEFAULT_CENTRE = (0.0, 5.0, -40.0)
 
 
+_ANATOMY_NUMBERS = ("radius_scale", "geometry_jitter_mm", "pa_gap_mm", "pa_contact_mm", "calcifications",
+                    "calcification_seed", "flap_thickness_mm", "false_lumen_factor", "dissection_twist_deg")
+_ANATOMY_OPTIONAL = ("pa_contact_mm", "calcification_seed")  # None: the default behaviour
+
+
 @dataclasses.dataclass(frozen=True)
 class PhantomAnatomy:
     """The phantom's anatomy and pathology (``anatomy`` of :func:`make_phantom`); the defaults
@@ -2048,7 +2066,7 @@ class PhantomAnatomy:
             much aortic arclength (:attr:`PhantomTruth.pa_contact_range`; see the module
             docstring). With ``geometry_jitter_mm`` some aortas leave no room for a smooth
             trunk (``InputError``).
-        branch_anatomy: ``"default"`` (today's branches) or ``"realistic"``: supra-aortic
+        branch_anatomy: ``"default"`` (the standard phantom's branches) or ``"realistic"``: supra-aortic
             branches with published ostial diameters, spacing and take-off angles (see the
             module docstring).
         calcifications: number of calcified plaques (0--200) in the wall of the arch and the
@@ -2083,8 +2101,16 @@ class PhantomAnatomy:
     dissection_twist_deg: float = 120.0
 
     def __post_init__(self):
-        if np.asarray(self.centre_lps, dtype=np.float64).shape != (3,):
+        try:
+            centre = np.asarray(self.centre_lps, dtype=np.float64)
+        except (TypeError, ValueError):
+            centre = np.zeros(0)
+        if centre.shape != (3,):
             raise InputError("centre_lps must be three coordinates (mm)")
+        for name in _ANATOMY_NUMBERS:
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Real) and not (value is None and name in _ANATOMY_OPTIONAL):
+                raise InputError(f"{name} must be a number, got {value!r}")
         if not (0.5 <= self.radius_scale <= 1.5):
             raise InputError(f"radius_scale must lie in [0.5, 1.5], got {self.radius_scale}")
         if not (0.0 <= self.geometry_jitter_mm <= 6.0):
