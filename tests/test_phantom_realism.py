@@ -148,7 +148,8 @@ def _trunk_gap(truth_or_anat):
      (30.0, 0.6, 1.0, 3.0, 2), (40.0, 1.0, 1.0, 3.0, 8), (30.0, 2.0, 0.8, 0.0, 0)],
 )
 def test_pa_contact_geometry(length, gap, scale, jitter, seed):
-    anat = ph._build_anatomy(scale, jitter, gap, np.random.default_rng([seed, 0]), pa_contact=length)
+    anatomy = PhantomAnatomy(radius_scale=scale, geometry_jitter_mm=jitter, pa_gap_mm=gap, pa_contact_mm=length)
+    anat = ph._build_anatomy(anatomy, np.random.default_rng([seed, 0]))
     s_a, s_b = anat.pa_contact_range
     assert s_b - s_a == pytest.approx(length, abs=1e-9)
     g, s = _trunk_gap(anat)
@@ -186,7 +187,8 @@ def test_pa_contact_geometry(length, gap, scale, jitter, seed):
 def test_pa_contact_refuses_a_folding_trunk():
     # with this jittered aorta the bifurcation lies over a sharp bend: no smooth trunk fits
     with pytest.raises(InputError, match="fold"):
-        ph._build_anatomy(1.0, 3.0, 0.6, np.random.default_rng([9, 0]), pa_contact=20.0)
+        ph._build_anatomy(PhantomAnatomy(geometry_jitter_mm=3.0, pa_gap_mm=0.6, pa_contact_mm=20.0),
+                          np.random.default_rng([9, 0]))
 
 
 def test_pa_contact_image(base_mr):
@@ -400,7 +402,7 @@ def test_dissection_labels_and_lumen(modality, base_ct, base_mr):
 @pytest.fixture(scope="module")
 def dissection_crop():
     """0.8 mm crop of the mid descending aorta with the flap (MR, noise free)."""
-    anat = ph._build_anatomy(1.0, 0.0, 0.6, np.random.default_rng([0, 0]))
+    anat = ph._build_anatomy(PhantomAnatomy(), np.random.default_rng([0, 0]))
     desc0 = anat.segment_ranges["descending"][0]
     centre = anat.aorta.point_at(desc0 + 80.0)
     kw = dict(shape=(40, 48, 48), spacing=(0.8, 0.8, 0.8), noise=0.0, centre_lps=tuple(centre))

@@ -1257,8 +1257,9 @@ class _AorticCylinder:
         v = p - self.c(sp)
         return sp, float(math.atan2(v @ e2, v @ e1)), float(np.linalg.norm(v) - self.rho(sp))
 
-    def points(self, ss, phi, delta):
-        """LPS points of the coordinates ``(ss, phi, delta)`` (arrays of one length)."""
+    def points_and_radials(self, ss, phi, delta):
+        """``(points, radial unit vectors)`` of the coordinates ``(ss, phi, delta)`` (arrays of one
+        length)."""
         _, e1, e2 = self.frame(ss)
         radial = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
         return self.c(ss) + (self.rho(ss) + delta)[:, None] * radial, radial
@@ -1272,7 +1273,7 @@ def _contact_start(cyl: _AorticCylinder, heart: _Ellipsoid, s_bct: float, s_touc
     """Start ``s_a`` of the contact: where both cross-sections have cleared the heart blood pool
     by 1 mm, or half the length before the default tree's closest point, whichever is later."""
     grid = np.arange(0.0, s_bct, _STEP_MM)
-    t, e1, _ = cyl.frame(grid)
+    _, e1, _ = cyl.frame(grid)
     q = cyl.c(grid) + cyl.rho(grid)[:, None] * e1
     clear = (heart.distance(cyl.c(grid)) >= cyl.aorta.radius_at(grid) + 1.0) & (heart.distance(q) >= cyl.r_pt + 1.0)
     if not np.any(clear):
@@ -1341,7 +1342,7 @@ def _trunk_axis(cyl: _AorticCylinder, heart: _Ellipsoid, ends: _TrunkEnds):
     phi[up] = _wrap_angle(phi_x) * u * u * (3.0 - 2.0 * u)
     hi = ss > s_b
     delta[hi] = delta_x * ((ss[hi] - s_b) / (s_x - s_b)) ** 2
-    fine, radial = cyl.points(ss, phi, delta)
+    fine, radial = cyl.points_and_radials(ss, phi, delta)
     # Where another part of the aorta is closer than the normal-plane foot (its bend towards the
     # arch) or the spline differs from the polyline truth, move out radially by the deficit:
     # raw on the contact (there it is ~1e-4 mm), smoothed beyond it (running maximum over 4 mm,
