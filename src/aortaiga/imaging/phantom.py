@@ -1640,7 +1640,7 @@ def _paint(I, lab, d, layer: "_Layer", pts, edges, band):
     I[inside] = layer.value
     near = np.flatnonzero(np.abs(d) <= band)
     if len(near):
-        f = box_fraction(d[near], layer.shape.normal(pts[near]), edges)
+        f = box_fraction(d[near], layer.solid.normal(pts[near]), edges)
         I[near] = I[near] * (1.0 - f) + layer.value * f
     lab[d < 0] = layer.code
 
@@ -1786,9 +1786,9 @@ class _RenderGrid:
 
 
 class _Layer(NamedTuple):
-    """One analytic tissue layer: a shape (``distance``, ``normal``, ``bbox``), its value and label."""
+    """One analytic tissue layer: a solid (``distance``, ``normal``, ``bbox``), its value and label."""
 
-    shape: Any
+    solid: Any
     value: float
     code: int
 
@@ -1810,7 +1810,7 @@ def _layer_boxes(layers, grid: _RenderGrid) -> list:
     """Index box of each layer's wall band."""
     band = grid.band
     return [_index_bbox(*(np.asarray(b) + np.array([[-band], [band]])), grid.inv, grid.shape)
-            for b in (layer.shape.bbox() for layer in layers)]
+            for b in (layer.solid.bbox() for layer in layers)]
 
 
 def _paint_tissues(I, lab, layers, boxes, grid: _RenderGrid, k0: int, k1: int) -> None:
@@ -1823,7 +1823,7 @@ def _paint_tissues(I, lab, layers, boxes, grid: _RenderGrid, k0: int, k1: int) -
             continue
         sub = bk[0]
         blocks = grid.blocks_of(bk)
-        d = _shape_eval(layer.shape, blocks, band, _lipschitz(layer.shape))
+        d = _shape_eval(layer.solid, blocks, band, _lipschitz(layer.solid))
         Is = I[sub].reshape(-1)
         ls = lab[sub].reshape(-1)
         _paint(Is, ls, d, layer, blocks.points, grid.edges, band)
