@@ -1645,10 +1645,29 @@ def _paint(I, lab, d, layer: "_Layer", pts, edges, band):
     lab[d < 0] = layer.code
 
 
-def _tube_eval(tube: TubeTruth, blocks: _Blocks, band, margin):
+class _TubeDistance(NamedTuple):
     """Signed distance to a tube on a culled grid: ``d`` per voxel (``inf`` outside reach,
-    ``-inf`` in blocks wholly inside), and, for the refined voxels (sorted indices ``idx``),
-    the foot point and axis tangent. Returns ``(d, idx, foot, tangent)``."""
+    ``-inf`` in blocks wholly inside), and, for the refined voxels (sorted flat indices
+    ``idx``), the foot point and axis tangent."""
+
+    d: np.ndarray
+    idx: np.ndarray
+    foot: np.ndarray
+    tangent: np.ndarray
+
+
+class _TubeUnion(NamedTuple):
+    """A union of tubes: ``d`` the least distance per voxel, ``owner`` the index (into
+    ``members``) of the tube that attains it."""
+
+    d: np.ndarray
+    owner: np.ndarray
+    members: list
+
+
+def _tube_eval(tube: TubeTruth, blocks: _Blocks, band, margin) -> _TubeDistance:
+    """A tube's :class:`_TubeDistance` on the grid of ``blocks``; exact only within ``band``
+    of the lumen's wall and of the outer wall ``margin`` farther out."""
     pts = blocks.points
     d = np.full(len(pts), np.inf)
     reach = float(tube.radius.max() + margin + band + blocks.r_b + 1.0)
@@ -1659,33 +1678,32 @@ def _tube_eval(tube: TubeTruth, blocks: _Blocks, band, margin):
     inb = np.flatnonzero(np.all((c >= lo) & (c <= hi), axis=1))
     dc = np.full(len(c), np.inf)
     if len(inb) == 0:
-        return d, inb, np.zeros((0, 3)), np.zeros((0, 3))
+        return _TubeDistance(d, inb, np.zeros((0, 3)), np.zeros((0, 3)))
     dc[inb] = tube.query(c[inb], upper=reach, refine_band=(-band - r, margin + band + r))[0]
     cls = blocks.classify(dc, -band, margin + band)
     d[cls < 0] = -np.inf
     sel = np.flatnonzero(cls == 0)
     if len(sel) == 0:
-        return d, sel, np.zeros((0, 3)), np.zeros((0, 3))
+        return _TubeDistance(d, sel, np.zeros((0, 3)), np.zeros((0, 3)))
     dd, ss, ff = tube.query(pts[sel], upper=float(tube.radius.max() + margin + band + 1.0), refine_band=(-band, margin + band))
     d[sel] = dd
     ok = np.isfinite(dd)
     sel, ss, ff = sel[ok], ss[ok], ff[ok]
-    return d, sel, ff, tube.tangent_at(ss)
+    return _TubeDistance(d, sel, ff, tube.tangent_at(ss))
 
 
-def _group(evals):
-    """Union of tubes: ``(d_min, owner, evals)`` with ``owner`` the index of the tube that
-    attains the minimum."""
-    d = evals[0][0].copy()
+def _group(evals: list[_TubeDistance]) -> _TubeUnion:
+    """The union of tubes."""
+    d = evals[0].d.copy()
     owner = np.zeros(len(d), np.int8)
     for k, e in enumerate(evals[1:], start=1):
-        better = e[0] < d
-        d[better] = e[0][better]
+        better = e.d < d
+        d[better] = e.d[better]
         owner[better] = k
-    return d, owner, evals
+    return _TubeUnion(d, owner, evals)
 
 
-def _tube_fraction(group, rel, p, edges, band, offset=0.0):
+def _tube_fraction(group: _TubeUnion, rel, p, edges, band, offset=0.0):
     """Occupancy of ``{d < offset}`` at voxels ``rel`` (points ``p``) for a union of tubes
     (box model plus the mean circumferential-curvature correction
     ``sum_i (t . a_i)^2 / 12 / (2 rho)``)."""
@@ -1846,10 +1864,10 @@ class _VesselGroups(NamedTuple):
     """Culled distances of one grid box: tube unions (:func:`_group`) of the aorta, the
     branches, the pulmonary tree and all of them, and the heart blood pool's distance."""
 
-    aorta: tuple
-    branches: tuple
-    pulmonary: tuple
-    all: tuple
+    aorta: _TubeUnion
+    branches: _TubeUnion
+    pulmonary: _TubeUnion
+    all: _TubeUnion
     heart: np.ndarray
 
 
@@ -1913,7 +1931,7 @@ def _dissection_parts(dis: "Dissection", groups: _VesselGroups, rel, p, grid: _R
     ff = np.zeros(len(rel))
     fl = np.zeros(len(rel))
     part = np.zeros(len(rel), np.int8)
-    cand = np.flatnonzero((groups.aorta[0][rel] < band) & np.all((p >= dis_lo) & (p <= dis_hi), axis=1))
+    cand = np.flatnonzero((groups.aorta.d[rel] < band) & np.all((p >= dis_lo) & (p <= dis_hi), axis=1))
     if len(cand):
         ff[cand], fl[cand], part[cand] = dis.fractions(p[cand], grid.edges)
     return ff, fl, part
@@ -1951,9 +1969,9 @@ def _label_lumina(lr, groups: _VesselGroups, rel, part) -> None:
     outside it the aorta over the branches over the pulmonary tree; dissection parts."""
     d_heart = groups.heart[rel]
     lr[d_heart < 0] = LABELS["heart_blood"]
-    lr[(groups.pulmonary[0][rel] < 0) & (d_heart >= 0)] = LABELS["pulmonary_artery"]
-    lr[(groups.branches[0][rel] < 0) & (d_heart >= 0)] = LABELS["branch"]
-    lr[(groups.aorta[0][rel] < 0) & (d_heart >= 0)] = LABELS["aorta"]
+    lr[(groups.pulmonary.d[rel] < 0) & (d_heart >= 0)] = LABELS["pulmonary_artery"]
+    lr[(groups.branches.d[rel] < 0) & (d_heart >= 0)] = LABELS["branch"]
+    lr[(groups.aorta.d[rel] < 0) & (d_heart >= 0)] = LABELS["aorta"]
     if part is not None:
         in_ao = lr == LABELS["aorta"]
         lr[in_ao & (part == 2)] = LABELS["false_lumen"]
@@ -1968,7 +1986,7 @@ def _paint_vessels(I, lab, afrac, anat: _Anatomy, iv: PhantomIntensities, grid: 
     blocks = grid.blocks_of(bk)
     edges, band = grid.edges, grid.band
     groups = _vessel_groups(anat, blocks, band)
-    touched = (groups.all[0] < anat.wall + band) | (groups.heart < band)
+    touched = (groups.all.d < anat.wall + band) | (groups.heart < band)
     calc = _calc_eval(anat.calcifications, blocks, edges, band) if anat.calcifications else None
     if calc is not None:
         touched[calc[0]] = True
@@ -1982,7 +2000,7 @@ def _paint_vessels(I, lab, afrac, anat: _Anatomy, iv: PhantomIntensities, grid: 
     # vessel walls (soft tissue) under the blood
     fw = _tube_fraction(groups.all, rel, p, edges, band, offset=anat.wall)
     Ir = Ir * (1 - fw) + iv.soft_tissue * fw
-    lr[groups.all[0][rel] < anat.wall] = LABELS["vessel_wall"]
+    lr[groups.all.d[rel] < anat.wall] = LABELS["vessel_wall"]
     plaques = None
     if calc is not None:
         plaques = _plaques_at(rel, calc)
