@@ -1200,14 +1200,9 @@ def _pulmonary_shifted(aorta: TubeTruth, heart: _Ellipsoid, pa_gap: float):
         pul = _pulmonary_tree(shift)
         best = (np.inf, None, None)
         for t in pul.values():
-            outside = heart.distance(t.points) > 0.0
-            if not np.any(outside):
-                continue
-            d, _, foot = aorta.query(t.points[outside])
-            g = d - t.radius[outside]
-            k = int(np.argmin(g))
-            if g[k] < best[0]:
-                best = (g[k], t.points[outside][k], foot[k])
+            g, p_tube, p_foot, _ = _pa_min_gap(aorta, heart, t)
+            if g < best[0]:
+                best = (g, p_tube, p_foot)
         gap, p_pt, p_ao = best
         direction = _unit(p_pt - p_ao)
         shift = shift + (pa_gap - gap) * direction
