@@ -335,6 +335,7 @@ class _Verdict(NamedTuple):
 
 
 def _verdict(c: _Cues) -> _Verdict:
+    """Weigh the cues: the votes, and whether the header's z is doubtful (see module docstring)."""
     share, ext, fov, cover = c.share, c.ext, c.fov, c.cover
     ext_vote = ext / ext.sum() if ext.sum() > 0 else np.full(3, 1.0 / 3.0)
     cover_vote = cover / cover.sum() if cover.sum() > 0.05 else np.full(3, 1.0 / 3.0)
@@ -363,6 +364,7 @@ def _verdict(c: _Cues) -> _Verdict:
 
 
 def _evidence(c: _Cues, v: _Verdict, seconds: float) -> dict:
+    """:attr:`OrientationFinding.evidence`: the cues and votes, rounded, JSON-ready."""
     return {
         "tube_share": [round(float(x), 3) for x in c.share],
         "tube_share_raw": [round(float(x), 3) for x in c.raw],

@@ -1793,6 +1793,7 @@ class _RenderGrid:
         return (slice(lo0 - k0, hi0 - k0), slice(a[1], b[1]), slice(a[2], b[2])), (lo0, hi0)
 
     def blocks_of(self, bk) -> "_Blocks":
+        """The culling blocks of a slab block from :meth:`block`."""
         (_, s1, s2), (lo0, hi0) = bk
         origin = self.affine[:3, :3] @ np.array([lo0, s1.start, s2.start], float) + self.affine[:3, 3]
         return _Blocks(origin, (hi0 - lo0, s1.stop - s1.start, s2.stop - s2.start), self.blk, self.edges)
@@ -1867,6 +1868,7 @@ class _VesselGroups(NamedTuple):
 
 
 def _vessel_groups(anat: _Anatomy, blocks: _Blocks, band: float) -> _VesselGroups:
+    """The vessels' and the heart blood pool's distances on the grid of ``blocks``."""
     ev_ao = _tube_eval(anat.aorta, blocks, band, anat.wall)
     ev_br = [_tube_eval(t, blocks, band, anat.wall) for t in anat.branches.values()]
     ev_pa = [_tube_eval(t, blocks, band, anat.wall) for t in anat.pulmonary.values()]
@@ -1906,6 +1908,7 @@ class _Occupancy(NamedTuple):
 
 
 def _occupancy(groups: _VesselGroups, anat: _Anatomy, rel, p, grid: _RenderGrid) -> _Occupancy:
+    """Lumen fractions at the evaluated voxels ``rel`` (LPS points ``p``, ``(len(rel), 3)``)."""
     edges, band = grid.edges, grid.band
     d_heart = groups.heart[rel]
     f_heart = np.where(d_heart < -band, 1.0, 0.0)
