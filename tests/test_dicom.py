@@ -467,6 +467,10 @@ def test_writer_rejects_bad_input(tmp_path):
         write_dicom_series(vol.with_array(np.full(vol.shape, np.nan)), tmp_path)
     with pytest.raises(InputError, match="32 x 32"):
         write_dicom_series(vol, tmp_path, options=DicomWriteOptions(transfer_syntax="jpeg2000 lossless"))
+    with pytest.raises(InputError, match="transfer_syntax"):
+        DicomWriteOptions(transfer_syntax="jpeg-ls")
+    with pytest.raises(InputError, match="DicomWriteOptions"):
+        write_dicom_series(vol, tmp_path, options={"seed": 1})
 
 
 @pytest.mark.parametrize("name", ["MR_small_RLE.dcm", "MR_small_jp2klossless.dcm"])

@@ -398,6 +398,10 @@ def test_bad_input():
         make_phantom(anatomy=PhantomAnatomy(radius_scale=3.0))
     with pytest.raises(InputError, match="noise"):
         make_phantom(noise=-0.1)
+    with pytest.raises(InputError, match="pa_gap_mm must be a number"):
+        PhantomAnatomy(pa_gap_mm="close")
+    with pytest.raises(InputError, match="PhantomAnatomy"):
+        make_phantom(anatomy={"radius_scale": 1.2})
 
 
 # ---------------------------------------------------------------------------------------------
