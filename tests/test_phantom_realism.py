@@ -283,7 +283,8 @@ def _ball_occupancy_brute(vol, idx, centre, r, m=10):
 @pytest.mark.parametrize("modality", ["CT", "MR"])
 def test_calcifications(modality, base_ct, base_mr):
     v0, t0 = base_ct if modality == "CT" else base_mr
-    vol, truth = make_phantom(modality=modality, **SMALL, anatomy=PhantomAnatomy(calcifications=25, calcification_seed=4))
+    vol, truth = make_phantom(modality=modality, **SMALL,
+                              anatomy=PhantomAnatomy(calcifications=25, calcification_seed=4))
     # the lumen is unchanged, bit for bit
     assert np.array_equal(truth.aorta_fraction, t0.aorta_fraction)
     assert np.array_equal(truth.aorta_mask, t0.aorta_mask)
