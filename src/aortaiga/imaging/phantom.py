@@ -2202,8 +2202,8 @@ def _add_pathology(anat: _Anatomy, iv: PhantomIntensities, anatomy: PhantomAnato
         )
 
 
-def _checked_grid(shape, spacing, noise) -> tuple[tuple[int, ...], np.ndarray]:
-    """``(shape, spacing)`` as a tuple of ints and a float array, checked."""
+def _checked_acquisition(shape, spacing, noise) -> tuple[tuple[int, ...], np.ndarray]:
+    """``(shape, spacing)`` as a tuple of ints and a float array, checked with the noise level."""
     shape = tuple(int(v) for v in shape)
     if len(shape) != 3 or min(shape) < 8:
         raise InputError(f"shape must be three sizes >= 8, got {shape}")
@@ -2325,7 +2325,7 @@ def make_phantom(
         InputError: bad shape/spacing/orientation/modality/parameters, or a field of view
             that misses the aorta's evaluated path.
     """
-    shape, sp = _checked_grid(shape, spacing, noise)
+    shape, sp = _checked_acquisition(shape, spacing, noise)
     modality = str(modality).upper()
     iv = PhantomIntensities.for_modality(modality)
     directions = phantom_orientation(orientation)
