@@ -73,9 +73,12 @@ __all__ = [
     # tracking and branches
     "SectionRecord",
     "TrackingResult",
+    "TrackOptions",
+    "TrackStop",
     "track_aorta",
     "track_aorta_reference",
     "SUPRA_AORTIC_NAMES",
+    "BranchOptions",
     "BranchOstium",
     "find_branch_ostia",
     # surfaces and image fields

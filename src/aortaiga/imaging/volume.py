@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .._plane_sampling import apply_affine  # one definition, shared with the plane sampler
 from ..errors import InputError
 
 __all__ = ["Volume", "apply_affine"]
@@ -94,13 +95,3 @@ class Volume:
     def with_array(self, array: np.ndarray, **meta) -> "Volume":
         """The same grid with other voxel values (e.g. a mask or an enhanced image)."""
         return dataclasses.replace(self, array=np.asarray(array), meta={**self.meta, **meta})
-
-
-def apply_affine(M: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``points @ M[:3, :3].T + M[:3, 3]`` for ``(N, 3)`` points, by broadcasting: a tall
-    (N, 3) x (3, 3) BLAS product is slow when BLAS threads compete for the cores."""
-    p = np.asarray(points, dtype=np.float64)
-    out = np.empty(p.shape, dtype=np.float64)
-    for i in range(3):
-        out[:, i] = p[:, 0] * M[i, 0] + p[:, 1] * M[i, 1] + p[:, 2] * M[i, 2] + M[i, 3]
-    return out
