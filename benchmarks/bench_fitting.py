@@ -25,7 +25,12 @@ from scipy.interpolate import make_interp_spline
 from scipy.spatial import cKDTree
 
 import aortaiga  # noqa: F401
-from aortaiga.fitting import approximate_closed, fit_orthogonal_closed, interpolate_closed
+from aortaiga.fitting import (
+    FitOptions,
+    approximate_closed,
+    fit_orthogonal_closed,
+    interpolate_closed,
+)
 from aortaiga.splines.basis import design_matrix
 
 
@@ -82,10 +87,10 @@ def main():
         ("interpolate_closed uniform (reference)", lambda: interpolate_closed(D, 3, "uniform")),
         ("interpolate_closed chord", lambda: interpolate_closed(D, 3, "chord")),
         ("approximate_closed n=12 chord (Cholesky, default)", lambda: approximate_closed(D, 12)),
-        ("approximate_closed n=12 chord (QR)", lambda: approximate_closed(D, 12, linear_solver=lx.QR())),
+        ("approximate_closed n=12 chord (QR)", lambda: approximate_closed(D, 12, options=FitOptions(linear_solver=lx.QR()))),
         ("approximate_closed n=12 + smoothing", lambda: approximate_closed(D, 12, smoothing=1e-6)),
-        ("approximate_closed n=12 optx GaussNewton", lambda: approximate_closed(D, 12, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10))),
-        ("approximate_closed n=12 optx LevenbergMarquardt", lambda: approximate_closed(D, 12, solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))),
+        ("approximate_closed n=12 optx GaussNewton", lambda: approximate_closed(D, 12, options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))),
+        ("approximate_closed n=12 optx LevenbergMarquardt", lambda: approximate_closed(D, 12, options=FitOptions(solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)))),
     ]:
         first, steady, best = timed(fn, R)
         rows.append((name, first, steady))
@@ -110,7 +115,7 @@ def main():
 
     for par in ("uniform", "chord"):
         first, steady, _ = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par), max(3, R // 10))
-        lsq = approximate_closed(E, 12, parametrization=par, n_project=4)
+        lsq = approximate_closed(E, 12, parametrization=par, options=FitOptions(n_project=4))
         odf = fit_orthogonal_closed(E, 12, parametrization=par)
         tl, to = true_max(lsq), true_max(odf)
         print(f"fit_orthogonal_closed {par:8s} 100x40: compile+first {first:6.2f} s steady {steady * 1e3:7.1f} ms "

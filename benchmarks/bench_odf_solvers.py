@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 import aortaiga  # noqa: F401
 from aortaiga.errors import FittingError
-from aortaiga.fitting import approximate_closed, fit_orthogonal_closed
+from aortaiga.fitting import FitOptions, OdfOptions, approximate_closed, fit_orthogonal_closed
 from aortaiga.splines.basis import design_matrix
 
 A_MM, B_MM = 15.0, 12.0
@@ -79,16 +79,14 @@ def main():
         "Chord (root of the gradient)": optx.Chord(rtol=tol, atol=tol),
     }
     for par in args.parametrizations.split(","):
-        lsq = approximate_closed(E, 12, parametrization=par, n_project=4)
-        ref = fit_orthogonal_closed(E, 12, parametrization=par, max_steps=4000,
-                                    solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11))
+        lsq = approximate_closed(E, 12, parametrization=par, options=FitOptions(n_project=4))
+        ref = fit_orthogonal_closed(E, 12, parametrization=par, options=OdfOptions(max_steps=4000, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
         print(f"[{par}] LSQ: max distance to the true ellipse, median {np.median(true_max(lsq)):.3f} mm")
         for name, solver in solvers.items():
             if args.solvers != "all" and name.split()[0] not in args.solvers.split(","):
                 continue
             try:
-                fit, first, steady = timed(lambda: fit_orthogonal_closed(
-                    E, 12, parametrization=par, solver=solver, max_steps=1000))
+                fit, first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par, options=OdfOptions(solver=solver, max_steps=1000)))
             except FittingError as exc:
                 print(f"[{par}] {name:44s} FAILED: {str(exc)[:90]}", flush=True)
                 continue
@@ -98,8 +96,7 @@ def main():
                   f"steps {int(np.median(st))}/{int(st.max())}  true max (median) "
                   f"{np.median(true_max(fit)):.3f} mm  |P - P_ref| {dp:.1e} mm", flush=True)
         for mu in [float(x) for x in args.anchors.split(",") if x]:
-            fit, first, steady = timed(lambda: fit_orthogonal_closed(
-                E, 12, parametrization=par, anchor_weight=mu, max_steps=1000))
+            fit, first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par, options=OdfOptions(anchor_weight=mu, max_steps=1000)))
             st = np.asarray(fit.num_steps)
             print(f"[{par}] alternation anchor_weight={mu:<6g} steady {steady * 1e3:8.1f} ms  steps "
                   f"{int(np.median(st))}/{int(st.max())}  true max (median) {np.median(true_max(fit)):.3f} mm  "

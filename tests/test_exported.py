@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 
 from aortaiga import _exported
-from aortaiga.fitting import approximate_closed, approximate_open, interpolate_closed, interpolate_open
+from aortaiga.fitting import (
+    FitOptions,
+    OpenFitOptions,
+    approximate_closed,
+    approximate_open,
+    interpolate_closed,
+    interpolate_open,
+)
 
 
 @pytest.fixture
@@ -35,10 +42,10 @@ def _fits(rng):
     secs = _sections(rng)
     line = np.cumsum(rng.normal(size=(90, 3)), axis=0)
     return [
-        interpolate_closed(secs, 3, "uniform", bucket=True),
-        approximate_closed(secs, 8, bucket=True),
-        interpolate_open(line[:30], 3, bucket=True),
-        approximate_open(line, 12, smoothing=1e-3, bucket=True),
+        interpolate_closed(secs, 3, "uniform", options=FitOptions(bucket=True)),
+        approximate_closed(secs, 8, options=FitOptions(bucket=True)),
+        interpolate_open(line[:30], 3, options=FitOptions(bucket=True)),
+        approximate_open(line, 12, smoothing=1e-3, options=OpenFitOptions(bucket=True)),
         approximate_open(line, 12),  # exact shapes
     ]
 
@@ -81,19 +88,19 @@ def test_a_new_process_reads_the_stored_programs(tmp_path):
 
 def test_corrupt_or_stale_files_are_exported_again(export_dir):
     line = np.cumsum(np.random.default_rng(2).normal(size=(50, 3)), axis=0)
-    ref = np.asarray(approximate_open(line, 9, bucket=True).control_points)
+    ref = np.asarray(approximate_open(line, 9, options=OpenFitOptions(bucket=True)).control_points)
     (path,) = export_dir.glob("*.jaxexport")
     path.write_bytes(b"not a program")
     _exported._programs.clear()
     n = _exported.stats["exported"]
-    np.testing.assert_array_equal(np.asarray(approximate_open(line, 9, bucket=True).control_points), ref)
+    np.testing.assert_array_equal(np.asarray(approximate_open(line, 9, options=OpenFitOptions(bucket=True)).control_points), ref)
     assert _exported.stats["exported"] == n + 1
     # another source digest (aortaiga or a traced library changed): another key, another file
     digest = _exported._digest
     try:
         _exported._digest = "changed"
         _exported._programs.clear()
-        approximate_open(line, 9, bucket=True)
+        approximate_open(line, 9, options=OpenFitOptions(bucket=True))
         assert len(list(export_dir.glob("*.jaxexport"))) == 2
     finally:
         _exported._digest = digest
@@ -114,5 +121,5 @@ def test_one_stored_program_serves_a_bucket(export_dir):
     rng = np.random.default_rng(4)
     before = len(_exported._programs)
     for m, n in ((100, 25), (113, 29), (127, 32)):  # one bucket of points and of control points
-        approximate_open(np.cumsum(rng.normal(size=(m, 3)), axis=0), n, bucket=True)
+        approximate_open(np.cumsum(rng.normal(size=(m, 3)), axis=0), n, options=OpenFitOptions(bucket=True))
     assert len(_exported._programs) == before + 1

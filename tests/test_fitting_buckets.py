@@ -12,7 +12,14 @@ from hypothesis import strategies as st
 from scipy.interpolate import make_lsq_spline
 
 import aortaiga  # noqa: F401
-from aortaiga.fitting import approximate_closed, approximate_open, interpolate_closed, interpolate_open
+from aortaiga.fitting import (
+    FitOptions,
+    OpenFitOptions,
+    approximate_closed,
+    approximate_open,
+    interpolate_closed,
+    interpolate_open,
+)
 from aortaiga.fitting import closed as closed_mod
 from aortaiga.fitting import open as open_mod
 from aortaiga.fitting._bucket import batch_bucket, bucket_size
@@ -59,9 +66,10 @@ def test_padded_open_least_squares_equals_exact_shapes(seed, m, fix_ends, smooth
     n = int(rng.integers(5, m // 2))
     prm = np.r_[0.0, np.sort(rng.uniform(0.01, 0.99, m - 2)), 1.0] if given_params else None
     w = rng.uniform(0.5, 2.0, m)
-    kw = dict(parameters=prm, weights=w, fix_ends=fix_ends, smoothing=1e-3 if smooth else None)
-    eager = approximate_open(x, n, 3, bucket=True, **kw)
-    traced = jax.jit(lambda pts: approximate_open(pts, n, 3, **kw))(x)
+    kw = dict(parameters=prm, weights=w, smoothing=1e-3 if smooth else None)
+    eager = approximate_open(x, n, 3, **kw, options=OpenFitOptions(fix_ends=fix_ends, bucket=True))
+    traced = jax.jit(lambda pts: approximate_open(pts, n, 3, **kw,
+                                                  options=OpenFitOptions(fix_ends=fix_ends)))(x)
     # Padding changes only the order of the sums in the normal equations, so the two solutions
     # differ by about cond * eps; the smoothing term raises the condition to ~1e4 (a few 1e-12
     # of the path's size were seen), the plain least squares stay well below 1e-12.
@@ -78,7 +86,7 @@ def test_padded_open_least_squares_equals_exact_shapes(seed, m, fix_ends, smooth
 def test_padded_open_interpolation_equals_exact_shapes(seed, m, b, parametrization):
     rng = np.random.default_rng(seed)
     x = np.stack([_path(rng, m) for _ in range(b)])
-    eager = interpolate_open(x, 3, parametrization, bucket=True)
+    eager = interpolate_open(x, 3, parametrization, options=FitOptions(bucket=True))
     traced = jax.jit(lambda pts: interpolate_open(pts, 3, parametrization))(x)
     _same(eager, traced, rtol=1e-10)
     assert float(np.max(eager.residual_max)) < 1e-9
@@ -93,8 +101,8 @@ def test_padded_closed_batches_equal_exact_shapes(seed, b):
     r = rng.uniform(8, 16, (b, 1))
     D = np.stack([r * np.cos(th), 0.8 * r * np.sin(th), np.zeros((b, 20))], axis=-1)
     D = D + rng.normal(0, 0.05, D.shape)
-    _same(interpolate_closed(D, 3, "chord", bucket=True), jax.jit(lambda d: interpolate_closed(d, 3, "chord"))(D), 1e-10)
-    _same(approximate_closed(D, 12, bucket=True), jax.jit(lambda d: approximate_closed(d, 12))(D))
+    _same(interpolate_closed(D, 3, "chord", options=FitOptions(bucket=True)), jax.jit(lambda d: interpolate_closed(d, 3, "chord"))(D), 1e-10)
+    _same(approximate_closed(D, 12, options=FitOptions(bucket=True)), jax.jit(lambda d: approximate_closed(d, 12))(D))
 
 
 def test_one_compilation_serves_a_bucket(monkeypatch):
@@ -107,13 +115,13 @@ def test_one_compilation_serves_a_bucket(monkeypatch):
     before = open_mod._approx_batch._cached._cache_size()
     # m in (96, 128] and n in (24, 32]: one bucket each (the helix is a fresh shape here)
     for m, n in ((100, 25), (113, 29), (127, 32)):
-        approximate_open(_path(rng, m), n, 3, fix_ends=False, bucket=True)
+        approximate_open(_path(rng, m), n, 3, options=OpenFitOptions(fix_ends=False, bucket=True))
     assert open_mod._approx_batch._cached._cache_size() == before + 1
     before = closed_mod._interp_batch._cached._cache_size()
     th = np.linspace(0, 2 * np.pi, 17, endpoint=False)
     for b in (57, 60, 64):  # batch sizes in (56, 64]
         ring = np.stack([np.cos(th), np.sin(th), np.zeros(17)], -1) * 10.0
-        interpolate_closed(np.broadcast_to(ring, (b, 17, 3)) + rng.normal(0, 0.01, (b, 17, 3)), 3, bucket=True)
+        interpolate_closed(np.broadcast_to(ring, (b, 17, 3)) + rng.normal(0, 0.01, (b, 17, 3)), 3, options=FitOptions(bucket=True))
     assert closed_mod._interp_batch._cached._cache_size() == before + 1
 
 
@@ -126,4 +134,4 @@ def test_padding_does_not_hide_a_failed_fit():
     x = _path(rng, 40)
     w = np.r_[np.ones(8), np.zeros(24), np.ones(8)]
     with pytest.raises(FittingError, match="solve failed"):
-        approximate_open(x, 20, 3, weights=w, fix_ends=False, bucket=True)
+        approximate_open(x, 20, 3, weights=w, options=OpenFitOptions(fix_ends=False, bucket=True))

@@ -14,7 +14,7 @@ from scipy.interpolate import BSpline, make_interp_spline
 
 import aortaiga  # noqa: F401
 from aortaiga.errors import FittingError
-from aortaiga.fitting import approximate_closed, closed_lsq_system, interpolate_closed
+from aortaiga.fitting import FitOptions, approximate_closed, closed_lsq_system, interpolate_closed
 from aortaiga.splines.basis import design_matrix
 from aortaiga.splines.knots import uniform_periodic_knot_vector
 
@@ -205,10 +205,9 @@ def test_smoothing_lowers_bending_energy():
 def test_optimistix_solvers_agree_with_direct_solve():
     pts = _section(np.random.default_rng(4), m=M)
     direct = approximate_closed(pts, 8, smoothing=1e-6)
-    qr = approximate_closed(pts, 8, smoothing=1e-6, linear_solver=lx.QR())
-    gn = approximate_closed(pts, 8, smoothing=1e-6, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10))
-    lm = approximate_closed(pts, 8, smoothing=1e-6,
-                            solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
+    qr = approximate_closed(pts, 8, smoothing=1e-6, options=FitOptions(linear_solver=lx.QR()))
+    gn = approximate_closed(pts, 8, smoothing=1e-6, options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))
+    lm = approximate_closed(pts, 8, smoothing=1e-6, options=FitOptions(solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)))
     for other in (qr, gn, lm):
         np.testing.assert_allclose(other.control_points, direct.control_points, rtol=0, atol=1e-8)
     assert int(gn.num_steps) >= 1 and int(direct.num_steps) == 0
@@ -260,7 +259,7 @@ def test_gradients_through_the_solves_match_finite_differences():
         return jnp.sum(jnp.sin(C / 7.0))
 
     def loss_gn(x):  # optimistix Gauss-Newton with the implicit adjoint
-        f = approximate_closed(x, 8, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10))
+        f = approximate_closed(x, 8, options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))
         return jnp.sum(f.control_points**2) / 1e3
 
     _fd_check(loss_interp, pts, idx)

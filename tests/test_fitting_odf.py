@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 import aortaiga  # noqa: F401
 from aortaiga.errors import FittingError
-from aortaiga.fitting import approximate_closed, fit_orthogonal_closed
+from aortaiga.fitting import FitOptions, OdfOptions, approximate_closed, fit_orthogonal_closed
 from aortaiga.splines.basis import design_matrix
 
 A_MM, B_MM = 15.0, 12.0  # ellipse 30 x 24 mm
@@ -37,7 +37,7 @@ def _true_max_distance(fit, i):
 def test_odf_lowers_geometric_residual_and_distance_to_truth():
     pts = _noisy_ellipses(3, 6)
     for par in ("uniform", "chord"):
-        lsq = approximate_closed(pts, 12, parametrization=par, n_project=4)
+        lsq = approximate_closed(pts, 12, parametrization=par, options=FitOptions(n_project=4))
         odf = fit_orthogonal_closed(pts, 12, parametrization=par)
         assert np.all(np.asarray(odf.success))
         assert np.all(np.asarray(odf.distance_rms) < np.asarray(lsq.distance_rms))
@@ -53,7 +53,7 @@ def test_odf_lowers_geometric_residual_and_distance_to_truth():
 def test_odf_bad_input():
     pts = _noisy_ellipses(1, 1)[0]
     with pytest.raises(FittingError, match="tangential_weight"):
-        fit_orthogonal_closed(pts, 12, tangential_weight=0.0)
+        fit_orthogonal_closed(pts, 12, options=OdfOptions(tangential_weight=0.0))
     with pytest.raises(FittingError, match="cannot determine"):
         fit_orthogonal_closed(pts[:10], 12)
     bad = pts.copy()

@@ -9,7 +9,13 @@ from scipy.interpolate import BSpline, make_interp_spline, make_lsq_spline
 
 import aortaiga  # noqa: F401
 from aortaiga.errors import FittingError
-from aortaiga.fitting import approximate_open, approximation_knots, averaging_knots, interpolate_open
+from aortaiga.fitting import (
+    OpenFitOptions,
+    approximate_open,
+    approximation_knots,
+    averaging_knots,
+    interpolate_open,
+)
 
 M = 16
 
@@ -40,7 +46,7 @@ def test_least_squares_matches_scipy_and_book_knots():
     rng = np.random.default_rng(3)
     pts = _centerline(rng, m=2 * M)
     n = 9
-    fit = approximate_open(pts, n, 3, fix_ends=False)
+    fit = approximate_open(pts, n, 3, options=OpenFitOptions(fix_ends=False))
     t = np.asarray(fit.parameters)
     U = np.asarray(fit.knots)
     # eqs. 9.68-9.69 by hand (0-based: d = m / (n - p))
@@ -108,7 +114,7 @@ def test_smoothing_energy_matches_scipy_normal_equations(order, bucket):
     rng = np.random.default_rng(11 + order)
     pts = _centerline(rng, m=2 * M)
     n, lam = 10, 3e-7 if order == 3 else 1e-4
-    fit = approximate_open(pts, n, 3, fix_ends=False, smoothing=lam, smoothing_order=order, bucket=bucket)
+    fit = approximate_open(pts, n, 3, smoothing=lam, options=OpenFitOptions(fix_ends=False, smoothing_order=order, bucket=bucket))
     t, U = np.asarray(fit.parameters), np.asarray(fit.knots)
     A = BSpline.design_matrix(t, U, 3).toarray()
     x, w = np.polynomial.legendre.leggauss(3)
@@ -131,16 +137,16 @@ def test_third_derivative_energy_leaves_quadratics_unbiased(seed, lam):
     t = np.sort(np.r_[0.0, rng.uniform(0, 1, 30), 1.0])
     coef = rng.normal(scale=20.0, size=(3, 3))
     pts = coef[0] + t[:, None] * coef[1] + t[:, None] ** 2 * coef[2]
-    fit = approximate_open(pts, 8, 3, parameters=t, fix_ends=False, smoothing=lam, smoothing_order=3)
+    fit = approximate_open(pts, 8, 3, parameters=t, smoothing=lam, options=OpenFitOptions(fix_ends=False, smoothing_order=3))
     ref = BSpline(np.asarray(fit.knots), np.asarray(fit.control_points), 3)(t)
     np.testing.assert_allclose(ref, pts, rtol=0, atol=1e-8 * (1 + np.abs(pts).max()))
-    bent = approximate_open(pts, 8, 3, parameters=t, fix_ends=False, smoothing=lam, smoothing_order=2)
+    bent = approximate_open(pts, 8, 3, parameters=t, smoothing=lam, options=OpenFitOptions(fix_ends=False, smoothing_order=2))
     assert float(bent.residual_max) > float(fit.residual_max)
 
 
 def test_smoothing_order_checked():
     pts = _centerline(np.random.default_rng(6))
     with pytest.raises(FittingError, match="smoothing_order"):
-        approximate_open(pts, 6, 3, smoothing=1.0, smoothing_order=4)
+        approximate_open(pts, 6, 3, smoothing=1.0, options=OpenFitOptions(smoothing_order=4))
     with pytest.raises(FittingError, match="smoothing_order"):
-        approximate_open(pts, 6, 3, smoothing=1.0, smoothing_order=0)
+        approximate_open(pts, 6, 3, smoothing=1.0, options=OpenFitOptions(smoothing_order=0))

@@ -12,7 +12,7 @@ import pytest
 
 import aortaiga  # noqa: F401
 from aortaiga.errors import FittingError
-from aortaiga.fitting import interpolate_closed, loft
+from aortaiga.fitting import LoftOptions, interpolate_closed, loft
 from aortaiga.splines.basis import design_matrix
 
 from test_fitting_loft import _torus_sections
@@ -31,7 +31,7 @@ def _data(seed=1):
 
 def _loss(D, G, align, traced_checks=True):
     """sum over a grid of surface points X(u_a, v_b) . G_ab (mm)."""
-    s = loft(interpolate_closed(D), align=align, traced_checks=traced_checks)
+    s = loft(interpolate_closed(D), align=align, options=LoftOptions(traced_checks=traced_checks))
     p_u, p_v = s.degrees
     n_u = s.control_points.shape[0] - p_u
     lo, hi = s.knots[0][p_u], s.knots[0][n_u + p_u]

@@ -14,7 +14,7 @@ import pytest
 
 import aortaiga  # noqa: F401
 from aortaiga.errors import FittingError
-from aortaiga.fitting import approximate_closed, fit_orthogonal_closed
+from aortaiga.fitting import OdfOptions, approximate_closed, fit_orthogonal_closed
 
 from test_fitting_odf import _noisy_ellipses, _true_max_distance
 
@@ -47,8 +47,7 @@ FAMILIES = {
 def sections():
     pts = _noisy_ellipses(3, 6)  # 6 x 40 unevenly spaced points, 0.1 mm noise
     lsq = approximate_closed(pts, 12, parametrization="uniform")
-    ref = fit_orthogonal_closed(pts, 12, parametrization="uniform", max_steps=4000, anchor_weight=MU,
-                                solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11))
+    ref = fit_orthogonal_closed(pts, 12, parametrization="uniform", options=OdfOptions(max_steps=4000, anchor_weight=MU, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
     return pts, lsq, ref
 
 
@@ -57,8 +56,7 @@ def sections():
                                   for n in FAMILIES])
 def test_solver_family_beats_least_squares_and_agrees_with_alternation(sections, name):
     pts, lsq, ref = sections
-    fit = fit_orthogonal_closed(pts, 12, parametrization="uniform", solver=FAMILIES[name],
-                                max_steps=1000, anchor_weight=MU)
+    fit = fit_orthogonal_closed(pts, 12, parametrization="uniform", options=OdfOptions(solver=FAMILIES[name], max_steps=1000, anchor_weight=MU))
     assert np.all(np.asarray(fit.success))
     t_lsq = np.array([_true_max_distance(lsq, i) for i in range(6)])
     t_fit = np.array([_true_max_distance(fit, i) for i in range(6)])
@@ -74,9 +72,7 @@ def test_solver_family_beats_least_squares_and_agrees_with_alternation(sections,
 
 def test_alternation_fixed_point_does_not_depend_on_tangential_weight(sections):
     pts, _, ref = sections
-    slow = fit_orthogonal_closed(pts, 12, parametrization="uniform", tangential_weight=0.5,
-                                 max_steps=4000, anchor_weight=MU,
-                                 solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11))
+    slow = fit_orthogonal_closed(pts, 12, parametrization="uniform", options=OdfOptions(tangential_weight=0.5, max_steps=4000, anchor_weight=MU, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
     assert np.abs(np.asarray(slow.control_points) - np.asarray(ref.control_points)).max() < 1e-7
     # the floor only slows it down: the step weight never goes below the reduced curvature
     assert np.all(np.asarray(slow.num_steps) >= np.asarray(ref.num_steps))
@@ -92,8 +88,7 @@ def test_gradient_through_implicit_adjoint_matches_finite_differences():
     G = jnp.asarray(np.random.default_rng(2).normal(size=(15, 2)))
 
     def loss(D):
-        fit = fit_orthogonal_closed(D, 12, parametrization="chord", solver=solver,
-                                    max_steps=200)
+        fit = fit_orthogonal_closed(D, 12, parametrization="chord", options=OdfOptions(solver=solver, max_steps=200))
         return jnp.sum(fit.control_points * G)
 
     g = jax.jit(jax.grad(loss))(D0)
@@ -109,19 +104,18 @@ def test_gradient_through_implicit_adjoint_matches_finite_differences():
 def test_solvers_that_cannot_pose_this_problem_raise_fitting_error():
     pts = _noisy_ellipses(5, 1)[0]
     with pytest.raises(FittingError, match="one scalar unknown"):
-        fit_orthogonal_closed(pts, 12, solver=optx.Bisection(rtol=1e-8, atol=1e-8))
+        fit_orthogonal_closed(pts, 12, options=OdfOptions(solver=optx.Bisection(rtol=1e-8, atol=1e-8)))
     with pytest.raises(FittingError, match="one scalar unknown"):
-        fit_orthogonal_closed(pts, 12, solver=optx.GoldenSearch(rtol=1e-8, atol=1e-8))
+        fit_orthogonal_closed(pts, 12, options=OdfOptions(solver=optx.GoldenSearch(rtol=1e-8, atol=1e-8)))
     with pytest.raises(FittingError, match="must be an optimistix solver"):
-        fit_orthogonal_closed(pts, 12, solver=lx.LU())
+        fit_orthogonal_closed(pts, 12, options=OdfOptions(solver=lx.LU()))
     with pytest.raises(FittingError, match="must be an optimistix solver"):
-        fit_orthogonal_closed(pts, 12, solver="GaussNewton")
+        fit_orthogonal_closed(pts, 12, options=OdfOptions(solver="GaussNewton"))
     # Newton's method on grad = 0 from a start where the reduced Hessian is indefinite
     # (uniform parameters of uneven points, default anchor) diverges: reported, not returned
     bad_start = _noisy_ellipses(3, 1)[0]
     with pytest.raises(FittingError, match="did not converge"):
-        fit_orthogonal_closed(bad_start, 12, parametrization="uniform",
-                              solver=optx.Newton(rtol=TOL, atol=TOL), max_steps=1000)
+        fit_orthogonal_closed(bad_start, 12, parametrization="uniform", options=OdfOptions(solver=optx.Newton(rtol=TOL, atol=TOL), max_steps=1000))
 
 
 @pytest.mark.slow
@@ -130,8 +124,9 @@ def test_smoothing_and_weights_reach_the_same_minimiser():
     # alternation's step the same way (measured difference 1e-10 mm at these tolerances)
     pts = _noisy_ellipses(3, 3)
     w = np.random.default_rng(0).uniform(0.5, 2.0, (3, 40))
-    kw = dict(parametrization="chord", smoothing=1e-5, weights=w, max_steps=4000)
-    ref = fit_orthogonal_closed(pts, 16, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11),
-                                **kw)
-    fit = fit_orthogonal_closed(pts, 16, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10), **kw)
+    kw = dict(parametrization="chord", smoothing=1e-5, weights=w)
+    ref = fit_orthogonal_closed(pts, 16, **kw, options=OdfOptions(
+        max_steps=4000, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
+    fit = fit_orthogonal_closed(pts, 16, **kw, options=OdfOptions(
+        max_steps=4000, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))
     assert np.abs(np.asarray(fit.control_points) - np.asarray(ref.control_points)).max() < 1e-8

@@ -739,7 +739,7 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
     from ._atomic import atomic_write_text
     from ._budget import check_reconstruct
     from .errors import InputError, SeedError, TrackingError
-    from .fitting import interpolate_closed, loft
+    from .fitting import FitOptions, LoftOptions, interpolate_closed, loft
     from .geometry import fit_centerline, label_segments, sample_sections
     from .geometry.sections import FLAG_BORDER, FLAG_NOT_STAR, FLAG_OUTSIDE
     from .iga.files import write_bezier, write_nurbs
@@ -899,8 +899,8 @@ def _reconstruct(dicom_dir, outputs, *, seed_lps, seed_voxel, first_slice, last_
     # bucket=True: the section count changes with every scan; padded shapes let a new scan
     # reuse the compiled fits from the persistent cache (aortaiga.fitting._bucket).
     fits = interpolate_closed(np.asarray(sections.points), degree=degree, parametrization="uniform",
-                              bucket=True)
-    surface = loft(fits, degree_v=degree, align="none", bucket=True)
+                              options=FitOptions(bucket=True))
+    surface = loft(fits, degree_v=degree, align="none", options=LoftOptions(bucket=True))
     done("loft")
     lofted, refinement = surface, None
     if refine_image:

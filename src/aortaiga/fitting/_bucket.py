@@ -21,7 +21,7 @@ import numpy as np
 
 from .._config import device_array
 
-__all__ = ["bucket_size", "batch_bucket", "pad_batch", "take_batch"]
+__all__ = ["bucket_size", "batch_bucket", "pad_batch", "pad_points", "take_batch"]
 
 
 def bucket_size(n: int, minimum: int = 8) -> int:
@@ -51,6 +51,21 @@ def pad_batch(x, size: int) -> np.ndarray:
         return x
     reps = np.broadcast_to(x[-1:], (size - x.shape[0],) + x.shape[1:])
     return np.concatenate([x, reps], axis=0)
+
+
+def pad_points(points, parameters, weights, size: int, batch_size: int):
+    """Concrete points ``(b, m, dim)`` (and parameters / weights ``(b, m)``, or ``None``)
+    padded on the host to ``size`` points - copies of the last point, parameter 1, weight 0 -
+    and to ``batch_size`` members (:func:`pad_batch`); returned as device arrays."""
+    b, m = points.shape[:2]
+    D = np.asarray(points)
+    D = np.concatenate([D, np.broadcast_to(D[:, -1:], (b, size - m, D.shape[2]))], axis=1)
+    out = [D]
+    for x, fill in ((parameters, 1.0), (weights, 0.0)):
+        if x is not None:
+            x = np.concatenate([np.asarray(x), np.full((b, size - m), fill)], axis=1)
+        out.append(x)
+    return tuple(None if x is None else device_array(pad_batch(x, batch_size)) for x in out)
 
 
 def take_batch(tree, b: int):

@@ -18,6 +18,9 @@ caller is responsible for valid inputs.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -210,6 +213,81 @@ def prepare_smoothing(smoothing, what: str):
     return device_array(smoothing, dtype=np.float64)
 
 
+def _check_count(value, name: str, minimum: int, what: str) -> int:
+    """``value`` as an int ``>= minimum`` (a ``FittingError`` naming ``name`` otherwise)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise FittingError(f"{what}: {name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """How the linear curve fits are solved (:func:`~aortaiga.fitting.interpolate_open`,
+    :func:`~aortaiga.fitting.approximate_open`, :func:`~aortaiga.fitting.interpolate_closed`,
+    :func:`~aortaiga.fitting.approximate_closed`); what is fitted (points, degree, smoothing,
+    weights) is given to the fit itself.
+
+    Attributes:
+        solver: ``None`` (default) for a direct lineax solve, or any optimistix least-squares
+            solver, e.g. ``optx.GaussNewton(rtol, atol)``, which then minimises the same
+            residual with the implicit adjoint and ``throw=False``.
+        linear_solver: lineax solver of the direct solve; default ``lineax.LU()`` for the
+            square interpolation systems and ``lineax.Cholesky()`` of the normal equations for
+            least squares (measured fastest, see docs/performance.md); ``lineax.QR()`` factors
+            the stacked matrix instead.
+        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
+            (least squares only; default 0: the distances are then the residuals, an upper
+            bound; 3-4 steps give the geometric distances to round-off from this start, at
+            about 3x the fit's cost).
+        bucket: pad the batch, point and control-point counts up to shape buckets
+            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
+            with different sizes share one compilation, also across processes through the
+            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
+            the default is exact shapes. Ignored under tracing.
+    """
+
+    solver: object = None
+    linear_solver: object = None
+    n_project: int = 0
+    bucket: bool = False
+
+    def __post_init__(self):
+        _check_count(self.n_project, "n_project", 0, type(self).__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class OpenFitOptions(FitOptions):
+    """:class:`FitOptions` of :func:`~aortaiga.fitting.approximate_open`, with the choices
+    only an open least-squares fit has.
+
+    Attributes:
+        solver, linear_solver, n_project, bucket: as :class:`FitOptions`.
+        fix_ends: the curve starts at the first and ends at the last point exactly (The NURBS
+            Book A9.7; default); ``False`` fits them like the others.
+        smoothing_order: ``k`` of the energy ``int_0^1 |C^(k)(u)|^2 du`` that ``smoothing``
+            weights, ``1 <= k <= degree`` (default 2, the bending energy; 3 the change of
+            curvature, see :func:`~aortaiga.fitting.approximate_open`).
+    """
+
+    fix_ends: bool = True
+    smoothing_order: int = 2
+
+
+
+def fit_options(options, cls: type, what: str):
+    """``options`` (``None``: the defaults) as an instance of ``cls``; a :class:`FitOptions`
+    given where ``cls`` is a subclass keeps its fields and takes the subclass's defaults for
+    the rest. Anything else is a ``FittingError``."""
+    if options is None:
+        return cls()
+    if isinstance(options, cls):
+        return options
+    if isinstance(options, FitOptions) and issubclass(cls, FitOptions):
+        return cls(**{f.name: getattr(options, f.name) for f in dataclasses.fields(FitOptions)})
+    raise FittingError(f"{what}: options must be a {cls.__name__} (or None), got "
+                       f"{type(options).__name__}")
+
+
 # --- parametrization ---------------------------------------------------------------------
 def _chords(points: jax.Array, parametrization: str, closed: bool, mask=None) -> jax.Array:
     """Per-interval lengths used for the parameters: shape ``(..., m)`` closed (the last one is
@@ -265,8 +343,12 @@ def open_parameters(points, parametrization: str) -> jax.Array:
 
 
 def periodic_knots_jax(breakpoints: jax.Array, degree: int) -> jax.Array:
-    """JAX (traceable) version of :func:`aortaiga.splines.knots.periodic_knot_vector`:
-    breakpoints ``(..., s + 1)`` of one period -> knots ``(..., s + 2p + 1)``."""
+    """Periodic knots from breakpoints ``(..., s + 1)`` of one period -> ``(..., s + 2p + 1)``.
+
+    The same knots as :func:`aortaiga.splines.knots.periodic_knot_vector`, kept here as the
+    fits' one builder because they differ in kind: that one checks and builds one concrete
+    vector with NumPy on the host, this one is traceable (``jit``/``grad``, traced
+    breakpoints) and takes leading batch axes."""
     p = int(degree)
     s = breakpoints.shape[-1] - 1
     period = breakpoints[..., -1:] - breakpoints[..., :1]
@@ -292,41 +374,39 @@ def span_quadrature(breakpoints: jax.Array, n_gauss: int) -> tuple[jax.Array, ja
     return q, wq
 
 
-def project_points(knots, degree: int, control_points, points, t0, periodic: bool,
-                   n_iter: int = 8, anchor=None, anchor_weight=0.0, anchor_scale=None,
-                   step_tol: float | None = None):
-    """Foot-point projection of points onto a curve: Newton on ``C'(t).(C(t) - D) = 0``.
+class Anchor(NamedTuple):
+    """An anchored foot-point problem for :func:`project_points`: minimise
+    ``|C(t) - D|^2 + weight s^2 (t - parameters)^2`` instead of ``|C(t) - D|^2``.
 
-    Args:
-        knots: knot vector; degree: ``p``; periodic: closed curve (then ``control_points`` are
-            the ``n - p`` distinct ones and parameters wrap) or open (parameters are clamped to
-            the domain).
-        control_points: ``(n_f, dim)``; points: ``(m, dim)``; t0: start parameters ``(m,)``
-            (e.g. those of a fit, which are close).
-        n_iter: Newton steps (static). A step is limited to half a mean knot span so a point
-            cannot jump to a distant part of the curve, and the curvature term of the Newton
-            Hessian is bounded below by half the Gauss-Newton term (a descent direction).
-        anchor, anchor_weight: optional reference parameters ``(m,)`` and weight ``mu``: then
-            ``|C(t) - D|^2 + mu s^2 (t - anchor)^2`` is minimised instead, ``s`` the mean speed
-            ``|C'|`` of the curve (so ``mu`` is dimensionless).
-        anchor_scale: optional fixed value of ``s^2`` (mm^2 per parameter unit^2); by default
-            ``s^2`` is the mean ``|C'(t)|^2`` of the current iterate, which makes the anchored
-            objective depend on the curve's speed (a fixed value makes it one fixed function
-            of the curve and the parameters, see :mod:`aortaiga.fitting.odf`).
-        step_tol: ``None``: exactly ``n_iter`` steps (reverse-differentiable). A float: at
-            most ``n_iter`` steps, stopping once no parameter moves by more than ``step_tol``
-            mean knot spans (a ``while_loop``: not reverse-differentiable, for callers that
-            supply the derivative themselves, e.g. by the implicit function theorem).
-
-    Returns:
-        ``(t, distance)``, shapes ``(m,)``: foot parameters (closed: not wrapped) and
-        ``|C(t) - D|`` in mm.
+    Attributes:
+        parameters: reference parameters ``(m,)``.
+        weight: ``mu >= 0``, dimensionless: ``s^2`` is the squared speed ``|C'|^2``.
+        scale: a fixed ``s^2`` (mm^2 per parameter unit^2), or ``None`` (default) for the mean
+            ``|C'(t)|^2`` of the current iterate, which makes the anchored objective depend on
+            the curve's speed (a fixed value makes it one fixed function of the curve and the
+            parameters, see :mod:`aortaiga.fitting.odf`).
     """
+
+    parameters: jax.Array
+    weight: jax.Array | float
+    scale: jax.Array | float | None = None
+
+
+def foot_step_bound(knots, degree: int, n_control: int, periodic: bool):
+    """``(lo, hi, max_step)``: the curve's domain and the largest Newton step of a foot-point
+    projection, half a mean knot span (``n_control``: distinct control points)."""
     p = int(degree)
-    n_f = control_points.shape[0]
-    n = n_f + p if periodic else n_f
+    n = n_control + p if periodic else n_control
     lo, hi = knots[p], knots[n]
-    max_step = 0.5 * (hi - lo) / (n - p)
+    return lo, hi, 0.5 * (hi - lo) / (n - p)
+
+
+def newton_foot_step(knots, degree: int, control_points, points, periodic: bool,
+                     anchor: Anchor | None):
+    """``step(i, t) -> t'``: one safeguarded Newton step of the (anchored) foot-point problem
+    of :func:`project_points`, in the form of a ``fori_loop`` body."""
+    p = int(degree)
+    lo, hi, max_step = foot_step_bound(knots, p, control_points.shape[0], periodic)
 
     def body(_, t):
         B = design_matrix(knots, p, t, n_derivs=2, periodic=periodic)  # (3, m, n_f)
@@ -336,28 +416,39 @@ def project_points(knots, degree: int, control_points, points, t0, periodic: boo
         gn = jnp.sum(c1 * c1, axis=-1)
         h = jnp.maximum(gn + jnp.sum(c2 * r, axis=-1), 0.5 * gn)
         if anchor is not None:
-            mu = anchor_weight * (jnp.mean(gn) if anchor_scale is None else anchor_scale)
-            g = g + mu * (t - anchor)
+            mu = anchor.weight * (jnp.mean(gn) if anchor.scale is None else anchor.scale)
+            g = g + mu * (t - anchor.parameters)
             h = h + mu
         t = t + jnp.clip(-g / h, -max_step, max_step)
         return t if periodic else jnp.clip(t, lo, hi)
 
-    if step_tol is None:
-        t = jax.lax.fori_loop(0, int(n_iter), body, t0)
-    else:
-        tol = float(step_tol) * (hi - lo) / (n - p)
+    return body
 
-        def cond(state):
-            i, _, moved = state
-            return (i < int(n_iter)) & (moved > tol)
 
-        def step(state):
-            i, t, _ = state
-            t_new = body(i, t)
-            return i + 1, t_new, jnp.max(jnp.abs(t_new - t))
+def project_points(knots, degree: int, control_points, points, t0, periodic: bool,
+                   n_iter: int = 8, anchor: Anchor | None = None):
+    """Foot-point projection of points onto a curve: Newton on ``C'(t).(C(t) - D) = 0``.
 
-        _, t, _ = jax.lax.while_loop(cond, step, (0, t0, jnp.asarray(jnp.inf, t0.dtype)))
-    c = design_matrix(knots, p, t, periodic=periodic) @ control_points
+    Args:
+        knots: knot vector; degree: ``p``; periodic: closed curve (then ``control_points`` are
+            the ``n - p`` distinct ones and parameters wrap) or open (parameters are clamped to
+            the domain).
+        control_points: ``(n_f, dim)``; points: ``(m, dim)``; t0: start parameters ``(m,)``
+            (e.g. those of a fit, which are close).
+        n_iter: Newton steps (static; reverse-differentiable). A step is limited to half a
+            mean knot span so a point cannot jump to a distant part of the curve, and the
+            curvature term of the Newton Hessian is bounded below by half the Gauss-Newton
+            term (a descent direction).
+        anchor: optional :class:`Anchor`: then ``|C(t) - D|^2 + mu s^2 (t - anchor)^2`` is
+            minimised instead.
+
+    Returns:
+        ``(t, distance)``, shapes ``(m,)``: foot parameters (closed: not wrapped) and
+        ``|C(t) - D|`` in mm.
+    """
+    body = newton_foot_step(knots, degree, control_points, points, periodic, anchor)
+    t = jax.lax.fori_loop(0, int(n_iter), body, t0)
+    c = design_matrix(knots, int(degree), t, periodic=periodic) @ control_points
     return t, norm_safe(c - points)
 
 
@@ -472,12 +563,21 @@ class CurveFit(eqx.Module):
         return [self.curve(tuple(int(i) for i in ix)) for ix in np.ndindex(*self.batch_shape)]
 
 
-def run_batch(fn, args, degree: int, periodic: bool) -> CurveFit:
-    """``fn(*args)`` (a jitted batch fit returning a :class:`CurveFit`), through the stored
-    exported programs of :mod:`aortaiga._exported` when they are switched on."""
+def run_batch(fn, arrays: tuple, config: tuple, degree: int, periodic: bool) -> CurveFit:
+    """``fn(*arrays, config)`` (a jitted batch fit returning a :class:`CurveFit`; ``config`` a
+    NamedTuple of its static settings), through the stored exported programs of
+    :mod:`aortaiga._exported` when they are switched on. The settings travel as separate
+    plain arguments there, so that each one is part of a stored program's key."""
     from .. import _exported
 
-    return _exported.call(fn, tuple(args), CurveFit(*([0] * 9), int(degree), bool(periodic)))
+    k = len(arrays)
+
+    def call(*args):
+        return fn(*args[:k], type(config)(*args[k:]))
+
+    call.__module__, call.__qualname__ = fn.__module__, fn.__qualname__
+    return _exported.call(call, tuple(arrays) + tuple(config),
+                          CurveFit(*([0] * 9), int(degree), bool(periodic)))
 
 
 def raise_if_failed(fit: CurveFit, what: str) -> CurveFit:

@@ -16,13 +16,16 @@ rejected as ambiguous; pass ``repeated_first=True/False`` to say which is meant.
 
 All functions take leading batch axes: ``points`` of shape ``B + (m, dim)`` is fitted in one
 jitted, vmapped call. :func:`approximate_closed` also takes a list of sections with different
-point counts; they are padded to a common length (rounded up to a multiple of 8, so similar
-batches share one compilation) and masked out of the fit.
+point counts; they are padded to a common length (the point-count bucket of
+:func:`aortaiga.fitting._bucket.bucket_size`, so similar batches share one compilation) and
+masked out of the fit.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -36,12 +39,14 @@ from ..splines.knots import uniform_periodic_knot_vector
 from ._bucket import batch_bucket, bucket_size, pad_batch, take_batch
 from ._common import (
     CurveFit,
+    FitOptions,
     as_points,
     full_rank,
     check_degree,
     check_parametrization,
     check_points_host,
     closed_parameters,
+    fit_options,
     is_concrete,
     masked_residual_stats,
     norm_safe,
@@ -113,14 +118,34 @@ def project_closed(knots, degree: int, control_points, points, t0, n_iter: int =
     return project_points(knots, degree, control_points, points, t0, periodic=True, n_iter=n_iter)
 
 
+def _fit_batch(fn, batched: tuple, shared: tuple, cfg, options: FitOptions) -> CurveFit:
+    """``fn(*batched, *shared, cfg)``: ``batched`` arrays share the flat batch axis 0 and are
+    padded to the batch bucket first when ``options.bucket`` asks for it
+    (:mod:`aortaiga.fitting._bucket`); the padded members are dropped from the fit."""
+    b = batched[0].shape[0]
+    if options.bucket and all(is_concrete(x) for x in batched) and batch_bucket(b) != b:
+        batched = tuple(device_array(pad_batch(x, batch_bucket(b))) for x in batched)
+    fit = run_batch(fn, tuple(batched) + tuple(shared), cfg, cfg.p, True)
+    return take_batch(fit, b) if fit.control_points.shape[0] != b else fit
+
+
 # --- interpolation ---------------------------------------------------------------------------
-def _interp_one(D, p, parametrization, placement, solver, linear_solver):
+class _InterpConfig(NamedTuple):
+    """Static settings of a batched closed interpolation (see :class:`FitOptions`)."""
+
+    p: int
+    solver: object
+    linear_solver: object
+
+
+def _interp_one(D, parametrization, placement, cfg: _InterpConfig):
+    p = cfg.p
     m = D.shape[0]
     period = float(m)
     t = closed_parameters(D, parametrization, period)
     U = periodic_knots_jax(closed_breakpoints(t, period, p, placement), p)
     A = design_matrix(U, p, t, periodic=True)  # (m, m), cyclic banded
-    P, ok, steps = solve_linear(A, D, solver, linear_solver)
+    P, ok, steps = solve_linear(A, D, cfg.solver, cfg.linear_solver)
     resid = norm_safe(A @ P - D)
     rmax, rms = masked_residual_stats(resid, None)
     net = jnp.concatenate([P, P[:p]], axis=0)
@@ -128,8 +153,8 @@ def _interp_one(D, p, parametrization, placement, solver, linear_solver):
 
 
 @eqx.filter_jit
-def _interp_batch(D, p, parametrization, placement, solver, linear_solver):
-    return jax.vmap(lambda d: _interp_one(d, p, parametrization, placement, solver, linear_solver))(D)
+def _interp_batch(D, parametrization, placement, cfg: _InterpConfig):
+    return jax.vmap(lambda d: _interp_one(d, parametrization, placement, cfg))(D)
 
 
 def _prepare_closed(points, degree, repeated_first, what, min_points):
@@ -153,7 +178,7 @@ def _prepare_closed(points, degree, repeated_first, what, min_points):
 
 def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform", *,
                        knot_placement: str = "data", repeated_first: bool | None = None,
-                       solver=None, linear_solver=None, bucket: bool = False) -> CurveFit:
+                       options: FitOptions | None = None) -> CurveFit:
     """Closed (periodic, C^{p-1}) B-spline through every point.
 
     Args:
@@ -165,16 +190,9 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
             odd ``p``), ``"chord"`` or ``"centripetal"``; the period is always ``m``.
         knot_placement: ``"data"`` or ``"averaging"``, see :func:`closed_breakpoints`.
         repeated_first: see the module docstring.
-        solver: ``None`` (default) for a direct lineax solve of the cyclic banded ``m x m``
-            collocation system (LU with partial pivoting; no inverse is formed); or any
-            optimistix least-squares solver, e.g. ``optx.GaussNewton(rtol, atol)``, which then
-            minimises the residual ``A P - D`` with the implicit adjoint.
-        linear_solver: lineax solver of the direct solve (default ``lineax.LU()``).
-        bucket: pad the batch, point and control-point counts up to shape buckets
-            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
-            with different sizes share one compilation, also across processes through the
-            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
-            the default is exact shapes. Ignored under tracing.
+        options: :class:`~aortaiga.fitting.FitOptions` (solver, shape buckets); the direct
+            solve of the cyclic banded ``m x m`` collocation system is a lineax LU with
+            partial pivoting (no inverse is formed).
 
     Returns:
         :class:`CurveFit` with ``m`` segments, ``m`` distinct control points (net ``m + p``)
@@ -184,20 +202,18 @@ def interpolate_closed(points, degree: int = 3, parametrization: str = "uniform"
         FittingError: NaN, fewer than ``p + 1`` points, duplicate consecutive points, all
             points collinear, ambiguous closure, or a failed solve.
     """
+    what = "interpolate_closed"
     p = check_degree(degree)
     check_parametrization(parametrization)
+    options = fit_options(options, FitOptions, what)
     if knot_placement not in KNOT_PLACEMENTS:
         raise FittingError(f"knot_placement must be one of {KNOT_PLACEMENTS}, got {knot_placement!r}")
-    flat, batch = _prepare_closed(points, p, repeated_first, "interpolate_closed", p + 1)
+    flat, batch = _prepare_closed(points, p, repeated_first, what, p + 1)
     placement = np.asarray(KNOT_PLACEMENTS.index(knot_placement), dtype=np.int32)
-    b = flat.shape[0]
-    if bucket and is_concrete(flat) and batch_bucket(b) != b:  # see aortaiga.fitting._bucket
-        flat = device_array(pad_batch(flat, batch_bucket(b)))
-    fit = run_batch(_interp_batch, (flat, p, parametrization_index(parametrization), placement,
-                                    solver, linear_solver), p, True)
-    if fit.control_points.shape[0] != b:
-        fit = take_batch(fit, b)
-    return raise_if_failed(unflatten_batch(fit, batch), "interpolate_closed")
+    cfg = _InterpConfig(p, options.solver, options.linear_solver)
+    fit = _fit_batch(_interp_batch, (flat,), (parametrization_index(parametrization), placement),
+                     cfg, options)
+    return raise_if_failed(unflatten_batch(fit, batch), what)
 
 
 # --- least squares ---------------------------------------------------------------------------
@@ -227,16 +243,28 @@ def closed_lsq_system(D, w, t, knots, degree: int, smoothing, n_unique: int):
     return jnp.concatenate(rows, axis=0), jnp.concatenate(rhs, axis=0), A
 
 
-def _approx_one(D, w, mask, smoothing, n, p, parametrization, solver, linear_solver, n_project):
+class _ApproxConfig(NamedTuple):
+    """Static settings of a batched closed least-squares fit: ``n`` distinct control points,
+    degree ``p`` and the :class:`FitOptions` solvers."""
+
+    n: int
+    p: int
+    solver: object
+    linear_solver: object
+    n_project: int
+
+
+def _approx_one(D, w, mask, smoothing, parametrization, cfg: _ApproxConfig):
+    n, p = cfg.n, cfg.p
     knots = jnp.asarray(uniform_periodic_knot_vector(n, p))  # t_i = i - p on [0, n]
     t = closed_parameters(D, parametrization, float(n), mask)
     M, R, A = closed_lsq_system(D, w, t, knots, p, smoothing, n)
-    P, ok, steps = solve_linear(M, R, solver, linear_solver)
+    P, ok, steps = solve_linear(M, R, cfg.solver, cfg.linear_solver)
     if smoothing is None:
         ok = ok & full_rank(M)
     resid = norm_safe(A @ P - D)
     rmax, rms = masked_residual_stats(resid, w)
-    _, dist = project_closed(knots, p, P, D, t, n_project)
+    _, dist = project_closed(knots, p, P, D, t, cfg.n_project)
     dist = jnp.minimum(dist, resid)
     dmax, drms = masked_residual_stats(dist, w)
     net = jnp.concatenate([P, P[:p]], axis=0)
@@ -244,10 +272,9 @@ def _approx_one(D, w, mask, smoothing, n, p, parametrization, solver, linear_sol
 
 
 @eqx.filter_jit
-def _approx_batch(D, w, mask, smoothing, n, p, parametrization, solver, linear_solver, n_project):
-    f = lambda d, ww, mm: _approx_one(d, ww, mm, smoothing, n, p, parametrization, solver,
-                                      linear_solver, n_project)
-    return jax.vmap(f)(D, w, mask)
+def _approx_batch(D, w, mask, smoothing, parametrization, cfg: _ApproxConfig):
+    return jax.vmap(lambda d, ww, mm: _approx_one(d, ww, mm, smoothing, parametrization, cfg))(
+        D, w, mask)
 
 
 def _pad_sections(sections: Sequence, repeated_first, p, what):
@@ -264,8 +291,7 @@ def _pad_sections(sections: Sequence, repeated_first, p, what):
     dims = {a.shape[1] for a in host}
     if len(dims) != 1:
         raise ShapeError(f"{what}: sections have different coordinate counts {sorted(dims)}")
-    big = max(a.shape[0] for a in host)
-    big = int(8 * np.ceil(big / 8))  # bucket: batches of similar sizes share a compilation
+    big = bucket_size(max(a.shape[0] for a in host))  # similar batches share a compilation
     out = np.zeros((len(host), big, dims.pop()))
     mask = np.zeros((len(host), big), dtype=bool)
     for i, a in enumerate(host):
@@ -277,8 +303,8 @@ def _pad_sections(sections: Sequence, repeated_first, p, what):
 
 def approximate_closed(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
                        smoothing: float | None = None, weights=None,
-                       repeated_first: bool | None = None, solver=None, linear_solver=None,
-                       n_project: int = 0, bucket: bool = False) -> CurveFit:
+                       repeated_first: bool | None = None,
+                       options: FitOptions | None = None) -> CurveFit:
     """Closed least-squares B-spline with ``n_control`` distinct control points.
 
     The curve has ``n_control`` uniform segments on ``[0, n_control]`` (knots
@@ -296,20 +322,9 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             ``None`` (default) leaves it out.
         weights: optional per-point weights ``B + (m,)``, ``>= 0``.
         repeated_first: see the module docstring.
-        solver: ``None`` for the direct lineax solve (Cholesky of the normal equations of the
-            stacked ``(m + q) x n`` matrix; measured fastest, see docs/performance.md), or any
-            optimistix least-squares solver (the same residual, implicit adjoint,
-            ``throw=False``).
-        linear_solver: lineax solver of the direct solve (default ``lineax.Cholesky()``;
-            ``lineax.QR()`` factors the stacked matrix instead).
-        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
-            (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
-            the geometric distances to round-off from this start, at about 3x the fit's cost).
-        bucket: pad the batch, point and control-point counts up to shape buckets
-            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
-            with different sizes share one compilation, also across processes through the
-            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
-            the default is exact shapes. Ignored under tracing.
+        options: :class:`~aortaiga.fitting.FitOptions` (solver, foot-point steps of the
+            distances, shape buckets); the direct solve is a lineax Cholesky of the normal
+            equations of the stacked ``(m + q) x n`` matrix.
 
     Returns:
         :class:`CurveFit`: residuals at the data parameters and geometric distances.
@@ -319,12 +334,13 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             negative smoothing or weights, or a failed (singular) solve - e.g. when the data
             leave a knot span without points and no smoothing is given.
     """
+    what = "approximate_closed"
     p = check_degree(degree)
     check_parametrization(parametrization)
+    options = fit_options(options, FitOptions, what)
     n = int(n_control)
     if n < p + 1:
         raise FittingError(f"n_control={n} is too small for degree {p}: need at least {p + 1}")
-    what = "approximate_closed"
     if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2 and \
             len({np.shape(s)[0] for s in points}) > 1:
         flat, mask = _pad_sections(points, repeated_first, p, what)
@@ -344,12 +360,7 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             f"{what}: {int(counts.min())} points cannot determine {n} control points; use "
             "n_control <= number of points, or add smoothing"
         )
-    b = flat.shape[0]
-    if bucket and is_concrete(flat) and is_concrete(w) and batch_bucket(b) != b:  # see _bucket
-        size = batch_bucket(b)
-        flat, w, mask = (device_array(pad_batch(x, size)) for x in (flat, w, mask))
-    fit = run_batch(_approx_batch, (flat, w, mask, lam, n, p, parametrization_index(parametrization),
-                                    solver, linear_solver, int(n_project)), p, True)
-    if fit.control_points.shape[0] != b:
-        fit = take_batch(fit, b)
+    cfg = _ApproxConfig(n, p, options.solver, options.linear_solver, int(options.n_project))
+    fit = _fit_batch(_approx_batch, (flat, w, mask), (lam, parametrization_index(parametrization)),
+                     cfg, options)
     return raise_if_failed(unflatten_batch(fit, batch), what)

@@ -37,6 +37,7 @@ section curve at ``v = v_i`` when interpolating.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -49,11 +50,11 @@ from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.host import design_matrix_host
 from ..splines.spline import NURBS
-from ._common import CurveFit, is_concrete
+from ._common import CurveFit, FitOptions, OpenFitOptions, is_concrete
 from .closed import interpolate_closed
 from .open import approximate_open, interpolate_open
 
-__all__ = ["loft", "ALIGNMENTS"]
+__all__ = ["loft", "LoftOptions", "ALIGNMENTS"]
 
 ALIGNMENTS = ("angle", "shift", "none")
 
@@ -211,69 +212,32 @@ def _fail(checks, xp, pred, message: str) -> None:
         checks.append((pred, message))
 
 
-def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: int | None = None,
-         n_control_u: int | None = None, align: str = "angle", v_parametrization: str = "chord",
-         smoothing_v: float | None = None, traced_checks: bool = True,
-         bucket: bool = False) -> NURBS:
-    """Loft closed 3-D section curves (ordered along the vessel) into one NURBS surface.
+@dataclasses.dataclass(frozen=True)
+class LoftOptions:
+    """How :func:`loft` runs (not what it builds).
 
-    Differentiable: ``jax.grad`` (and ``jax.jit``) of a loss of the surface with respect to the
-    sections' control points (hence, through :func:`~aortaiga.fitting.interpolate_closed`,
-    the data points) goes through the alignment and the column fit. The discrete decisions
-    (orientation sign, whole-span shift, the bracket of each angle-resampling parameter) are
-    piecewise constant and taken from the values (stop-gradient under tracing); the continuous
-    ones (centroids, normals, the carried frame, the resampling parameters, solved by Newton
-    with an implicit-function derivative) are differentiated.
-
-    Args:
-        curves: ``S >= 2`` closed (periodic) non-rational NURBS curves in mm (LPS), ordered
-            along the vessel, or a batched closed :class:`~aortaiga.fitting.CurveFit`.
-        degree_v: degree along the vessel (lowered to ``S - 1`` if there are too few sections).
-        n_control_v: ``None`` interpolates the control-point columns (``n_v = S``); an int
-            ``n_v < S`` approximates them (clamped least squares with the ends fixed).
-        n_control_u: distinct control points around (``align="angle"``); default: the most
-            any section has. Ignored for ``"shift"``/``"none"``.
-        align: ``"angle"``, ``"shift"`` or ``"none"`` (module docstring).
-        v_parametrization: ``"uniform"``, ``"chord"`` or ``"centripetal"`` (averaged over the
-            columns).
-        smoothing_v: bending-energy weight of the v approximation (only with ``n_control_v``).
-        bucket: passed to the fits (see :func:`~aortaiga.fitting.interpolate_open`): shape
-            buckets for cold-start tools.
+    Attributes:
         traced_checks: only matters under JAX tracing (``jit``/``grad``/``vmap``), where the
-            host checks below cannot run: ``True`` (default) runs the geometric checks
-            (winding, crossing, star shape, knot compatibility) with ``equinox.error_if``,
-            which raises a runtime error carrying the same message when a check fails (under
+            host checks cannot run: ``True`` (default) runs the geometric checks (winding,
+            crossing, star shape, knot compatibility) with ``equinox.error_if``, which raises
+            a runtime error carrying the same message when a check fails (under
             ``equinox.filter_jit`` equinox's ``RuntimeError``; under plain ``jax.jit`` XLA
             wraps it, on CPU as ``ValueError("INTERNAL: CpuCallback error ...")``); it
             inserts a host callback, so a jitted function containing it is not kept in JAX's
-            persistent compilation cache. ``False`` leaves them out (the caller
-            answers for valid sections). Concrete (eager) calls always check on the host and
-            raise :class:`~aortaiga.errors.FittingError`.
-
-    Returns:
-        NURBS surface: ``knots = (U periodic, V clamped)``, ``degrees = (p_u, p_v)``,
-        ``periodic = (True, False)``, control net ``(n_u + p_u, n_v, 3)``. Write it with the
-        ``aortaiga.nurbs`` writer of :mod:`aortaiga.splines`.
-
-    Raises:
-        FittingError: fewer than 2 sections, sections of different orientation, crossing
-            sections, incompatible sections with ``align="shift"/"none"``, a section that is not
-            star-shaped about its centroid with ``align="angle"``.
+            persistent compilation cache. ``False`` leaves them out (the caller answers for
+            valid sections). Concrete (eager) calls always check on the host and raise
+            :class:`~aortaiga.errors.FittingError`.
+        bucket: shape buckets for the section and column fits (see
+            :class:`~aortaiga.fitting.FitOptions`), for cold-start tools.
     """
-    if align not in ALIGNMENTS:
-        raise FittingError(f"align must be one of {ALIGNMENTS}, got {align!r}")
-    secs = _sections(curves)
-    S = len(secs)
-    # NumPy on concrete sections (the eager path, unchanged), jax.numpy under tracing
-    xp = np if all(isinstance(s[1], np.ndarray) for s in secs) else jnp
-    checks = None if (xp is np or not traced_checks) else []
-    samples = _map_sections(lambda sec: _samples(sec, xp), secs, xp)
-    centres = xp.stack([s.mean(axis=0) for s in samples])
-    normals = xp.stack([_newell_normal(s - c, xp) for s, c in zip(samples, centres)])
-    areas = xp.linalg.norm(normals, axis=-1)
-    _fail(checks, xp, xp.any(areas <= 1e-12 * xp.max(areas)),
-          "loft: section " + (f"{int(np.argmin(areas))} " if xp is np else "") + "encloses no area")
-    normals = normals / areas[:, None]
+
+    traced_checks: bool = True
+    bucket: bool = False
+
+
+def _check_winding(normals, centres, checks, xp):
+    """The signed alignment ``(S,)`` of each section normal with the vessel direction, after
+    checking that the sections lie across the vessel and are all wound the same way."""
     # vessel direction at every section (forward/backward differences of the centroids)
     direc = xp.gradient(centres, axis=0)
     dn = xp.linalg.norm(direc, axis=-1)
@@ -297,93 +261,131 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
                        "loft: some sections are wound the other way round the vessel than the rest "
                        "(different orientation); reverse their point order so every section has "
                        "the same orientation"))
+    return side
+
+
+def _section_planes(secs, checks, xp):
+    """``(samples, centres (S, 3), unit normals (S, 3))`` of the sections, after the area,
+    winding and crossing checks (module docstring, step 2)."""
+    samples = _map_sections(lambda sec: _samples(sec, xp), secs, xp)
+    centres = xp.stack([s.mean(axis=0) for s in samples])
+    normals = xp.stack([_newell_normal(s - c, xp) for s, c in zip(samples, centres)])
+    areas = xp.linalg.norm(normals, axis=-1)
+    _fail(checks, xp, xp.any(areas <= 1e-12 * xp.max(areas)),
+          "loft: section " + (f"{int(np.argmin(areas))} " if xp is np else "") + "encloses no area")
+    normals = normals / areas[:, None]
+    side = _check_winding(normals, centres, checks, xp)
     sgn = xp.sign(_stop(side[0], xp))
     ahead = normals * sgn  # unit normals pointing along the vessel
-    for i in range(S - 1):
+    for i in range(len(secs) - 1):
         a = (samples[i + 1] - centres[i]) @ ahead[i]
         b = (samples[i] - centres[i + 1]) @ ahead[i + 1]
         _fail(checks, xp, (xp.min(a) <= 0) | (xp.max(b) >= 0),
               f"loft: sections {i} and {i + 1} cross or touch (or are out of order along the "
               "vessel); sections must be ordered and must not intersect")
+    return samples, centres, normals
 
-    # reference directions: section 0's first point, carried along by the rotations taking one
-    # section normal to the next (discrete rotation-minimising frame: no twist)
+
+def _carried_frames(samples, centres, normals, xp) -> list:
+    """Reference directions: section 0's first point, carried along by the rotations taking
+    one section normal to the next (discrete rotation-minimising frame: no twist)."""
     frames = []
     e1 = samples[0][0] - centres[0]
-    for i in range(S):
+    for i in range(len(normals)):
         if i:
             e1 = _rotation_between(normals[i - 1], normals[i], xp) @ e1
         e1 = e1 - (e1 @ normals[i]) * normals[i]
         e1 = e1 / xp.linalg.norm(e1)
         frames.append(e1)
+    return frames
 
-    if align == "angle":
-        p_u = max(s[2] for s in secs)
-        n_u = int(n_control_u) if n_control_u is not None else max(s[1].shape[0] for s in secs)
-        if n_u < p_u + 1:
-            raise FittingError(f"loft: n_control_u={n_u} is too small for degree {p_u}")
-        names = [f"loft (section {i})" for i in range(S)]
-        if xp is np:
-            pts = [_angle_resample(sec, centres[i], normals[i], frames[i], n_u, names[i])[0]
-                   for i, sec in enumerate(secs)]
-        else:
-            out = _map_sections(
-                lambda sec, c, nrm, e: _angle_resample(sec, c, nrm, e, n_u, "loft", jnp),
-                secs, xp, centres, normals, frames)
-            if isinstance(out, list):  # sections of different shapes
-                out = (jnp.stack([o[0] for o in out]), jnp.stack([o[1] for o in out]))
-            pts, monotone = out
-            if checks is not None:
-                checks.append((~jnp.all(monotone), _not_star_shaped("loft: a section")))
-        fit = interpolate_closed(xp.stack(pts), p_u, "uniform", repeated_first=False, bucket=bucket)
-        U = fit.knots[0]
-        nets = fit.control_points[:, :n_u]
-        if xp is np:
-            U, nets = np.asarray(U), np.asarray(nets)
+
+def _align_by_angle(secs, planes, frames, n_control_u, checks, xp, bucket: bool):
+    """``(U, nets (S, n_u, 3), n_u)``: every section resampled at equal polar angles from its
+    carried frame and interpolated on one uniform periodic knot vector."""
+    _, centres, normals = planes
+    S = len(secs)
+    p_u = max(s[2] for s in secs)
+    n_u = int(n_control_u) if n_control_u is not None else max(s[1].shape[0] for s in secs)
+    if n_u < p_u + 1:
+        raise FittingError(f"loft: n_control_u={n_u} is too small for degree {p_u}")
+    names = [f"loft (section {i})" for i in range(S)]
+    if xp is np:
+        pts = [_angle_resample(sec, centres[i], normals[i], frames[i], n_u, names[i])[0]
+               for i, sec in enumerate(secs)]
     else:
-        knots0, P0, p_u = secs[0]
-        for i, (k, P, p) in enumerate(secs):
-            message = (f"loft: section {i} has another degree or knot vector than section 0; use "
-                       "align='angle' (refits all sections on a common knot vector)")
-            if p != p_u or k.shape != knots0.shape:
-                raise FittingError(message)
-            same = xp.allclose(k, knots0, rtol=0,
-                               atol=1e-12 * xp.maximum(1.0, xp.abs(knots0).max()))
-            _fail(checks, xp, xp.logical_not(same), message)
-        U = knots0
-        nets = xp.stack([s[1] for s in secs])
-        n_u = nets.shape[1]
-        if align == "shift":
-            uniform = xp.allclose(xp.diff(U), xp.diff(U)[0], rtol=1e-12, atol=0)
-            _fail(checks, xp, xp.logical_not(uniform),
-                  "loft: align='shift' needs uniform periodic knots")
-            # start each section at the span boundary whose curve point lies nearest (in polar
-            # angle) to the section's reference direction; a shift by whole spans of uniform
-            # periodic knots changes the parametrization, not the curve.
-            lo, T = U[p_u], U[n_u + p_u] - U[p_u]
-            t_k = lo + T * xp.arange(n_u) / n_u
-            shifted = []
-            B = None if xp is np else design_matrix(U, p_u, t_k, periodic=True)  # shared U
-            for i in range(S):
-                c = (_eval(U, p_u, nets[i], t_k, xp) if B is None else B @ nets[i]) - centres[i]
-                e2 = xp.cross(normals[i], frames[i])
-                ang = xp.arctan2(c @ e2, c @ frames[i])
-                k = xp.argmin(xp.abs(_stop(ang, xp)))
-                shifted.append(xp.roll(nets[i], -(int(k) if xp is np else k), axis=0))
-            nets = xp.stack(shifted)
-    if checks:
-        nets = _error_if_any(nets, checks)
-    # columns along v
+        out = _map_sections(
+            lambda sec, c, nrm, e: _angle_resample(sec, c, nrm, e, n_u, "loft", jnp),
+            secs, xp, centres, normals, frames)
+        if isinstance(out, list):  # sections of different shapes
+            out = (jnp.stack([o[0] for o in out]), jnp.stack([o[1] for o in out]))
+        pts, monotone = out
+        if checks is not None:
+            checks.append((~jnp.all(monotone), _not_star_shaped("loft: a section")))
+    fit = interpolate_closed(xp.stack(pts), p_u, "uniform", repeated_first=False,
+                             options=FitOptions(bucket=bucket))
+    U = fit.knots[0]
+    nets = fit.control_points[:, :n_u]
+    if xp is np:
+        U, nets = np.asarray(U), np.asarray(nets)
+    return U, nets, n_u
+
+
+def _shift_to_frames(U, p_u: int, nets, planes, frames, xp):
+    """Each net cyclically shifted to start at the span boundary whose curve point lies
+    nearest (in polar angle) to the section's reference direction; a shift by whole spans of
+    uniform periodic knots changes the parametrization, not the curve."""
+    _, centres, normals = planes
+    n_u = nets.shape[1]
+    lo, T = U[p_u], U[n_u + p_u] - U[p_u]
+    t_k = lo + T * xp.arange(n_u) / n_u
+    shifted = []
+    B = None if xp is np else design_matrix(U, p_u, t_k, periodic=True)  # shared U
+    for i in range(nets.shape[0]):
+        c = (_eval(U, p_u, nets[i], t_k, xp) if B is None else B @ nets[i]) - centres[i]
+        e2 = xp.cross(normals[i], frames[i])
+        ang = xp.arctan2(c @ e2, c @ frames[i])
+        k = xp.argmin(xp.abs(_stop(ang, xp)))
+        shifted.append(xp.roll(nets[i], -(int(k) if xp is np else k), axis=0))
+    return xp.stack(shifted)
+
+
+def _compatible_nets(secs, align: str, planes, frames, checks, xp):
+    """``(U, nets (S, n_u, 3), n_u)`` of sections that already share degree and knots
+    (``align="shift"``: shifted by whole spans to the carried frames)."""
+    knots0, P0, p_u = secs[0]
+    for i, (k, P, p) in enumerate(secs):
+        message = (f"loft: section {i} has another degree or knot vector than section 0; use "
+                   "align='angle' (refits all sections on a common knot vector)")
+        if p != p_u or k.shape != knots0.shape:
+            raise FittingError(message)
+        same = xp.allclose(k, knots0, rtol=0,
+                           atol=1e-12 * xp.maximum(1.0, xp.abs(knots0).max()))
+        _fail(checks, xp, xp.logical_not(same), message)
+    U = knots0
+    nets = xp.stack([s[1] for s in secs])
+    if align == "shift":
+        uniform = xp.allclose(xp.diff(U), xp.diff(U)[0], rtol=1e-12, atol=0)
+        _fail(checks, xp, xp.logical_not(uniform),
+              "loft: align='shift' needs uniform periodic knots")
+        nets = _shift_to_frames(U, p_u, nets, planes, frames, xp)
+    return U, nets, nets.shape[1]
+
+
+def _fit_columns(U, nets, degree_v, n_control_v, smoothing_v, v_parametrization, bucket, xp):
+    """The surface: the control-point columns ``nets (S, n_u, 3)`` fitted along v by one open
+    B-spline (module docstring, step 3), periodic knots ``U`` around."""
+    S, n_u = nets.shape[:2]
     p_v = min(int(degree_v), S - 1)
     if p_v < 1:
         raise FittingError("loft: degree_v must be >= 1")
     v = _v_parameters(nets, v_parametrization, xp)
     cols = device_array(nets.reshape(S, n_u * 3))  # every column coordinate is one 'dimension'
     if n_control_v is None:
-        col_fit = interpolate_open(cols, p_v, parameters=v, bucket=bucket)
+        col_fit = interpolate_open(cols, p_v, parameters=v, options=FitOptions(bucket=bucket))
     else:
         col_fit = approximate_open(cols, int(n_control_v), p_v, parameters=v,
-                                   smoothing=smoothing_v, bucket=bucket)
+                                   smoothing=smoothing_v, options=OpenFitOptions(bucket=bucket))
     n_v = col_fit.control_points.shape[0]
     # (n_u, n_v, 3); on the host for the eager path (an eager reshape would compile)
     Q = (np.asarray(col_fit.control_points) if xp is np else col_fit.control_points)
@@ -391,6 +393,66 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
     p_u = int(len(U) - n_u - 1) // 2
     Q = xp.concatenate([Q, Q[:p_u]], axis=0)
     return NURBS((device_array(U), col_fit.knots), Q, (p_u, p_v), periodic=(True, False))
+
+
+def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: int | None = None,
+         n_control_u: int | None = None, align: str = "angle", v_parametrization: str = "chord",
+         smoothing_v: float | None = None, options: LoftOptions | None = None) -> NURBS:
+    """Loft closed 3-D section curves (ordered along the vessel) into one NURBS surface.
+
+    Differentiable: ``jax.grad`` (and ``jax.jit``) of a loss of the surface with respect to the
+    sections' control points (hence, through :func:`~aortaiga.fitting.interpolate_closed`,
+    the data points) goes through the alignment and the column fit. The discrete decisions
+    (orientation sign, whole-span shift, the bracket of each angle-resampling parameter) are
+    piecewise constant and taken from the values (stop-gradient under tracing); the continuous
+    ones (centroids, normals, the carried frame, the resampling parameters, solved by Newton
+    with an implicit-function derivative) are differentiated.
+
+    Args:
+        curves: ``S >= 2`` closed (periodic) non-rational NURBS curves in mm (LPS), ordered
+            along the vessel, or a batched closed :class:`~aortaiga.fitting.CurveFit`.
+        degree_v: degree along the vessel (lowered to ``S - 1`` if there are too few sections).
+        n_control_v: ``None`` interpolates the control-point columns (``n_v = S``); an int
+            ``n_v < S`` approximates them (clamped least squares with the ends fixed).
+        n_control_u: distinct control points around (``align="angle"``); default: the most
+            any section has. Ignored for ``"shift"``/``"none"``.
+        align: ``"angle"``, ``"shift"`` or ``"none"`` (module docstring).
+        v_parametrization: ``"uniform"``, ``"chord"`` or ``"centripetal"`` (averaged over the
+            columns).
+        smoothing_v: bending-energy weight of the v approximation (only with ``n_control_v``).
+        options: :class:`LoftOptions` (checks under tracing, shape buckets).
+
+    Returns:
+        NURBS surface: ``knots = (U periodic, V clamped)``, ``degrees = (p_u, p_v)``,
+        ``periodic = (True, False)``, control net ``(n_u + p_u, n_v, 3)``. Write it with the
+        ``aortaiga.nurbs`` writer of :mod:`aortaiga.splines`.
+
+    Raises:
+        FittingError: fewer than 2 sections, sections of different orientation, crossing
+            sections, incompatible sections with ``align="shift"/"none"``, a section that is not
+            star-shaped about its centroid with ``align="angle"``.
+    """
+    if align not in ALIGNMENTS:
+        raise FittingError(f"align must be one of {ALIGNMENTS}, got {align!r}")
+    options = LoftOptions() if options is None else options
+    if not isinstance(options, LoftOptions):
+        raise FittingError(f"loft: options must be a LoftOptions (or None), got "
+                           f"{type(options).__name__}")
+    secs = _sections(curves)
+    # NumPy on concrete sections (the eager path, unchanged), jax.numpy under tracing
+    xp = np if all(isinstance(s[1], np.ndarray) for s in secs) else jnp
+    checks = None if (xp is np or not options.traced_checks) else []
+    planes = _section_planes(secs, checks, xp)
+    frames = _carried_frames(*planes, xp)
+    if align == "angle":
+        U, nets, n_u = _align_by_angle(secs, planes, frames, n_control_u, checks, xp,
+                                       options.bucket)
+    else:
+        U, nets, n_u = _compatible_nets(secs, align, planes, frames, checks, xp)
+    if checks:
+        nets = _error_if_any(nets, checks)
+    return _fit_columns(U, nets, degree_v, n_control_v, smoothing_v, v_parametrization,
+                        options.bucket, xp)
 
 
 def _error_if_any(x, checks):

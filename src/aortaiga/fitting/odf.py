@@ -85,6 +85,9 @@ optimistix's implicit adjoint at the solution.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -94,14 +97,18 @@ from ..errors import FittingError
 from ..splines.basis import design_matrix
 from ..splines.knots import uniform_periodic_knot_vector
 from ._common import (
+    Anchor,
     CurveFit,
     check_degree,
     check_parametrization,
     closed_parameters,
+    fit_options,
     parametrization_index,
     prepare_smoothing,
     prepare_weights,
     masked_residual_stats,
+    newton_foot_step,
+    foot_step_bound,
     norm_safe,
     project_points,
     raise_if_failed,
@@ -110,7 +117,7 @@ from ._common import (
 )
 from .closed import _prepare_closed, closed_lsq_system
 
-__all__ = ["fit_orthogonal_closed"]
+__all__ = ["fit_orthogonal_closed", "OdfOptions"]
 
 # optimistix solvers that only handle one scalar unknown
 _SCALAR_ONLY = (optx.Bisection, optx.GoldenSearch)
@@ -140,9 +147,93 @@ def _solver_kind(solver, what: str) -> str:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class OdfOptions:
+    """How :func:`fit_orthogonal_closed` solves its objective (module docstring).
+
+    Attributes:
+        solver: ``None`` -> ``optx.FixedPointIteration(rtol=1e-6, atol=1e-6)`` (the
+            alternation); or any optimistix fixed-point solver (alternation), least-squares
+            solver (e.g. ``optx.GaussNewton``, ``optx.LevenbergMarquardt``, ``optx.Dogleg``),
+            minimiser (``optx.BFGS``, ``optx.NonlinearCG``) or root finder (``optx.Newton``,
+            ``optx.Chord``) over the control points alone. Tolerances are the solver's (on the
+            control points in mm, or on ``(P, t)`` for the alternation).
+        linear_solver: lineax solver of the start fit and the alternation's linear steps
+            (default Cholesky).
+        n_project: Newton foot-point steps per alternation iteration (warm-started) and for
+            the final distances (default 4).
+        tangential_weight: lower bound ``alpha_min`` in ``(0, 1]`` of the tangential weight of
+            the tangent-distance step (alternation only; default 0.01). Each point's weight is
+            ``max(alpha_min, mu s^2 / (|C'(t_k)|^2 + mu s^2))``, the tangential curvature of
+            the reduced objective (a smaller one overshoots and diverges); 1 is plain
+            point-distance minimisation (slow, linear convergence). The fixed points are the
+            same for every value.
+        anchor_weight: ``mu >= 0`` (default 0.03): each point also pays ``mu s^2 (t - t0)^2``
+            for leaving its start parameter ``t0`` (``s^2`` the mean ``|C'|^2`` of the start
+            fit). This pins the parametrization, whose free sliding along the curve otherwise
+            lets the fit drift and bunch parameters; larger values keep the fit nearer the
+            start parametrization (the measured trade-off is in docs/performance.md).
+        max_steps: optimistix step limit (default 256); running out is reported as a failure.
+        n_foot: most Newton steps of the anchored foot-point problem from ``t0`` for the
+            eliminated solvers (least squares, minimisers, root finders; default 16); each
+            step moves at most half a knot span, and the iteration stops once no parameter
+            moves by more than 1e-12 spans.
+    """
+
+    solver: object = None
+    linear_solver: object = None
+    n_project: int = 4
+    tangential_weight: float = 0.01
+    anchor_weight: float = 0.03
+    max_steps: int = 256
+    n_foot: int = 16
+
+    def __post_init__(self):
+        what = type(self).__name__
+        if not (0.0 < float(self.tangential_weight) <= 1.0):
+            raise FittingError(
+                f"{what}: tangential_weight must lie in (0, 1], got {self.tangential_weight!r}")
+        if not float(self.anchor_weight) >= 0.0:
+            raise FittingError(f"{what}: anchor_weight must be >= 0, got {self.anchor_weight!r}")
+        if int(self.n_foot) < 1 or int(self.n_project) < 0:
+            raise FittingError(f"{what}: n_foot must be >= 1 and n_project >= 0")
+
+    def resolved_solver(self, what: str):
+        """The solver to run (the default alternation for ``None``), checked to be one this
+        fit can use."""
+        solver = self.solver
+        if solver is None:
+            solver = optx.FixedPointIteration(rtol=1e-6, atol=1e-6)
+        _solver_kind(solver, what)
+        return solver
+
+
 def _sqrt_safe(x):
     """``sqrt(x)`` for ``x >= 0`` with a finite derivative at 0 (``mu = 0``)."""
     return jnp.where(x > 0, jnp.sqrt(jnp.where(x > 0, x, 1.0)), 0.0)
+
+
+def _converged_foot(knots, p: int, P, D, anchor: Anchor, n_iter: int, step_tol: float):
+    """Anchored foot parameters ``(m,)`` on the closed curve ``P``: the Newton steps of
+    :func:`~aortaiga.fitting.project_points` from ``anchor.parameters``, at most ``n_iter``,
+    stopping once no parameter moves by more than ``step_tol`` mean knot spans (a
+    ``while_loop``: not reverse-differentiable; the caller supplies the derivative)."""
+    lo, hi, _ = foot_step_bound(knots, p, P.shape[0], True)
+    body = newton_foot_step(knots, p, P, D, True, anchor)
+    tol = float(step_tol) * (hi - lo) / P.shape[0]
+
+    def cond(state):
+        i, _, moved = state
+        return (i < int(n_iter)) & (moved > tol)
+
+    def step(state):
+        i, t, _ = state
+        t_new = body(i, t)
+        return i + 1, t_new, jnp.max(jnp.abs(t_new - t))
+
+    t0 = anchor.parameters
+    _, t, _ = jax.lax.while_loop(cond, step, (0, t0, jnp.asarray(jnp.inf, t0.dtype)))
+    return t
 
 
 def _anchored_foot(p: int, n_iter: int):
@@ -160,9 +251,7 @@ def _anchored_foot(p: int, n_iter: int):
     @jax.custom_jvp
     def foot(knots, P, D, t0, mu, s2):
         # stops once converged (1e-12 spans): the derivative is the IFT's, never the loop's
-        t, _ = project_points(knots, p, P, D, t0, periodic=True, n_iter=n_iter, anchor=t0,
-                              anchor_weight=mu, anchor_scale=s2, step_tol=1e-12)
-        return t
+        return _converged_foot(knots, p, P, D, Anchor(t0, mu, s2), n_iter, step_tol=1e-12)
 
     @foot.defjvp
     def foot_jvp(primals, tangents):
@@ -180,7 +269,22 @@ def _anchored_foot(p: int, n_iter: int):
     return foot
 
 
-def _tangent_distance_step(D, sw, S_rows, t, P, knots, p, n, alpha, c, linear_solver):
+class _OdfProblem(NamedTuple):
+    """One section's anchored objective (module docstring): knots, points ``D (m, dim)``,
+    square roots of the normalised weights ``sw (m,)``, start parameters ``t0 (m,)``, anchor
+    weight ``mu``, fixed speed scale ``s2`` (mm^2) and the bending-energy rows (or ``None``);
+    the ``args`` of the optimistix problems."""
+
+    knots: jax.Array
+    D: jax.Array
+    sw: jax.Array
+    t0: jax.Array
+    mu: jax.Array
+    s2: jax.Array
+    S_rows: jax.Array | None
+
+
+def _tangent_distance_step(prob: _OdfProblem, t, P, p: int, alpha, linear_solver):
     """One tangent-distance step for the control points (Blake & Isard 1998; Wang, Pottmann &
     Liu 2006, "TDM"), corrected for the anchor: with the foot parameters ``t`` on the current
     curve ``P``, unit tangents ``T_k`` and errors ``e_k = C(t_k) - D_k``, minimise
@@ -189,8 +293,10 @@ def _tangent_distance_step(D, sw, S_rows, t, P, knots, p, n, alpha, c, linear_so
     ``alpha``) and ``c_k = (1 - alpha) (T_k . e_k) / sqrt(alpha)``: the normal equations then
     read ``H_alpha (P' - P) = -grad_P F(P, t)`` (module docstring). The step is a linear
     least-squares problem in ``vec(P')`` (``n dim`` unknowns)."""
-    dim = D.shape[-1]
-    B = design_matrix(knots, p, t, n_derivs=1, periodic=True)  # (2, m, n)
+    D, sw, S_rows = prob.D, prob.sw, prob.S_rows
+    c = prob.mu * prob.s2
+    n, dim = P.shape[0], D.shape[-1]
+    B = design_matrix(prob.knots, p, t, n_derivs=1, periodic=True)  # (2, m, n)
     A, A1 = B[0], B[1]
     tan = A1 @ P
     speed2 = jnp.sum(tan**2, axis=-1)
@@ -219,9 +325,8 @@ def _tangent_distance_step(D, sw, S_rows, t, P, knots, p, n, alpha, c, linear_so
 
 def _reduced_problem(p: int, n_foot: int):
     """The eliminated problem in the control points ``P (n, dim)`` alone: returns
-    ``(residual, objective, gradient, foot)``, functions of ``(P, args)`` with
-    ``args = (knots, D, sw, t0, mu, s2, S_rows)`` (``S_rows`` the smoothing rows or
-    ``None``); ``foot(P, args)`` is ``t*(P)``."""
+    ``(residual, objective, gradient, foot)``, functions of ``(P, args)`` with ``args`` an
+    :class:`_OdfProblem`; ``foot(P, args)`` is ``t*(P)``."""
     anchored = _anchored_foot(p, n_foot)
 
     def foot(P, args):
@@ -250,49 +355,74 @@ def _reduced_problem(p: int, n_foot: int):
     return residual, objective, gradient, foot
 
 
-def _odf_one(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver, max_steps,
-             n_project, n_foot):
+class _OdfConfig(NamedTuple):
+    """Static settings of a batched orthogonal-distance fit: ``n`` distinct control points,
+    degree ``p`` and the :class:`OdfOptions` that are not traced values."""
+
+    n: int
+    p: int
+    solver: object
+    linear_solver: object
+    max_steps: int
+    n_project: int
+    n_foot: int
+
+
+def _odf_start(D, w, lam, mu, parametrization, cfg: _OdfConfig):
+    """The least-squares start fit ``P0`` and the anchored problem around it."""
+    n, p = cfg.n, cfg.p
     knots = jnp.asarray(uniform_periodic_knot_vector(n, p))
     m = D.shape[0]
     t0 = closed_parameters(D, parametrization, float(n))
     M0, R0, _ = closed_lsq_system(D, w, t0, knots, p, lam, n)
-    P0, _, _ = solve_linear(M0, R0, None, linear_solver)  # the plain least-squares start
+    P0, _, _ = solve_linear(M0, R0, None, cfg.linear_solver)  # the plain least-squares start
     S_rows = None if lam is None else M0[m:]  # the bending-energy rows (independent of t)
     sw = jnp.sqrt(w / jnp.sum(w))
     # the speed scale of the anchor, fixed at the start fit so that F is one fixed function
     s2 = jnp.mean(jnp.sum((design_matrix(knots, p, t0, n_derivs=1, periodic=True)[1] @ P0) ** 2,
                           axis=-1))
+    return P0, _OdfProblem(knots, D, sw, t0, mu, s2, S_rows)
+
+
+def _odf_solve(P0, prob: _OdfProblem, alpha, cfg: _OdfConfig):
+    """``(P, t, solution)``: the optimistix solve of the kind ``cfg.solver`` solves."""
+    p, solver = cfg.p, cfg.solver
+    knots, D, _, t0, mu, s2, _ = prob
     kind = _solver_kind(solver, "fit_orthogonal_closed")
-    common = dict(max_steps=max_steps, adjoint=optx.ImplicitAdjoint(), throw=False)
+    common = dict(max_steps=cfg.max_steps, adjoint=optx.ImplicitAdjoint(), throw=False)
     if kind == "fixed_point":
         def step(y, args):
             P, t = y
-            t_new, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project,
-                                      anchor=t0, anchor_weight=mu, anchor_scale=s2)
-            P_new, _ = _tangent_distance_step(D, sw, S_rows, t_new, P, knots, p, n, alpha,
-                                              mu * s2, linear_solver)
+            t_new, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=cfg.n_project,
+                                      anchor=Anchor(t0, mu, s2))
+            P_new, _ = _tangent_distance_step(prob, t_new, P, p, alpha, cfg.linear_solver)
             return P_new, t_new
 
         sol = optx.fixed_point(step, solver, (P0, t0), **common)
         P, t = sol.value
+        return P, t, sol
+    residual, objective, gradient, foot = _reduced_problem(p, cfg.n_foot)
+    if kind == "least_squares":
+        sol = optx.least_squares(residual, solver, P0, prob, **common)
+    elif kind == "minimise":
+        sol = optx.minimise(objective, solver, P0, prob, **common)
     else:
-        residual, objective, gradient, foot = _reduced_problem(p, n_foot)
-        args = (knots, D, sw, t0, mu, s2, S_rows)
-        if kind == "least_squares":
-            sol = optx.least_squares(residual, solver, P0, args, **common)
-        elif kind == "minimise":
-            sol = optx.minimise(objective, solver, P0, args, **common)
-        else:
-            sol = optx.root_find(gradient, solver, P0, args, **common)
-        P = sol.value
-        t = foot(P, args)
+        sol = optx.root_find(gradient, solver, P0, prob, **common)
+    return sol.value, foot(sol.value, prob), sol
+
+
+def _odf_one(D, w, lam, alpha, mu, parametrization, cfg: _OdfConfig):
+    p = cfg.p
+    P0, prob = _odf_start(D, w, lam, mu, parametrization, cfg)
+    knots = prob.knots
+    P, t, sol = _odf_solve(P0, prob, alpha, cfg)
     # report unanchored foot points: the parameters are the geometric projections
-    t, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project)
+    t, _ = project_points(knots, p, P, D, t, periodic=True, n_iter=cfg.n_project)
     ok = jnp.all(jnp.isfinite(P))
     A = design_matrix(knots, p, t, periodic=True)
     resid = norm_safe(A @ P - D)
     rmax, rms = masked_residual_stats(resid, w)
-    _, dist = project_points(knots, p, P, D, t, periodic=True, n_iter=n_project)
+    _, dist = project_points(knots, p, P, D, t, periodic=True, n_iter=cfg.n_project)
     dist = jnp.minimum(dist, resid)
     dmax, drms = masked_residual_stats(dist, w)
     ok = ok & (sol.result == optx.RESULTS.successful)
@@ -302,20 +432,14 @@ def _odf_one(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver,
 
 
 @eqx.filter_jit
-def _odf_batch(D, w, lam, alpha, mu, n, p, parametrization, solver, linear_solver, max_steps,
-               n_project, n_foot):
-    f = lambda d, ww: _odf_one(d, ww, lam, alpha, mu, n, p, parametrization, solver, linear_solver,
-                               max_steps, n_project, n_foot)
-    return jax.vmap(f)(D, w)
+def _odf_batch(D, w, lam, alpha, mu, parametrization, cfg: _OdfConfig):
+    return jax.vmap(lambda d, ww: _odf_one(d, ww, lam, alpha, mu, parametrization, cfg))(D, w)
 
 
 def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
                           parametrization: str = "chord", *, smoothing: float | None = None,
-                          weights=None, repeated_first: bool | None = None, solver=None,
-                          tangential_weight: float = 0.01, anchor_weight: float = 0.03,
-                          max_steps: int = 256,
-                          n_project: int = 4,
-                          linear_solver=None, n_foot: int = 16) -> CurveFit:
+                          weights=None, repeated_first: bool | None = None,
+                          options: OdfOptions | None = None) -> CurveFit:
     """Closed B-spline minimising the anchored geometric distance to the points (see the
     module docstring for the objective and how each solver kind solves it).
 
@@ -330,35 +454,7 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
             :func:`~aortaiga.fitting.closed.closed_lsq_system`), or ``None``.
         weights: optional per-point weights ``B + (m,)``.
         repeated_first: see :mod:`aortaiga.fitting.closed`.
-        solver: ``None`` -> ``optx.FixedPointIteration(rtol=1e-6, atol=1e-6)`` (the
-            alternation); or any optimistix fixed-point solver (alternation), least-squares
-            solver (e.g. ``optx.GaussNewton``, ``optx.LevenbergMarquardt``, ``optx.Dogleg``),
-            minimiser (``optx.BFGS``, ``optx.NonlinearCG``) or root finder (``optx.Newton``,
-            ``optx.Chord``) over the control points alone. Tolerances are the solver's (on the
-            control points in mm, or on ``(P, t)`` for the alternation).
-        tangential_weight: lower bound ``alpha_min`` in ``(0, 1]`` of the tangential weight of
-            the tangent-distance step (alternation only). Each point's weight is
-            ``max(alpha_min, mu s^2 / (|C'(t_k)|^2 + mu s^2))``, the tangential curvature of
-            the reduced objective (a smaller one overshoots and diverges); 1 is plain
-            point-distance minimisation (slow, linear convergence). The fixed points are the
-            same for every value.
-        anchor_weight: ``mu >= 0``: each point also pays ``mu s^2 (t - t0)^2`` for leaving
-            its start parameter ``t0`` (``s^2`` the mean ``|C'|^2`` of the start fit). This
-            pins the parametrization, whose free sliding along the curve otherwise lets the
-            fit drift and bunch parameters (measured, 100 sections x 40 unevenly spaced noisy
-            ellipse points, chord start: max distance to the true ellipse 0.16 mm at
-            ``mu = 0.3``, 0.19 mm at 0.03, 1.2 mm at 0 on six of them); larger values keep the
-            fit nearer the start parametrization (uniform start: 0.65 mm at 0.3, 0.34 mm at the
-            default 0.03, least squares 1.03 mm; see docs/performance.md).
-        max_steps: optimistix step limit; running out is reported as a failure.
-        n_project: Newton foot-point steps per alternation iteration (warm-started) and for
-            the final distances.
-        linear_solver: lineax solver of the start fit and the alternation's linear steps
-            (default Cholesky).
-        n_foot: most Newton steps of the anchored foot-point problem from ``t0`` for the
-            eliminated solvers (least squares, minimisers, root finders); each step moves at
-            most half a knot span, and the iteration stops once no parameter moves by more
-            than 1e-12 spans.
+        options: :class:`OdfOptions` (solver, anchor and tangential weights, step limits).
 
     Returns:
         :class:`CurveFit` whose ``parameters`` are (up to the tolerance) the foot points, so
@@ -370,10 +466,11 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
             ``optx.Bisection``), a solver that fails on this problem, or a solve that did not
             converge within ``max_steps``.
     """
+    what = "fit_orthogonal_closed"
     p = check_degree(degree)
     check_parametrization(parametrization)
+    options = fit_options(options, OdfOptions, what)
     n = int(n_control)
-    what = "fit_orthogonal_closed"
     if n < p + 1:
         raise FittingError(f"{what}: n_control={n} is too small for degree {p}: need {p + 1}")
     flat, batch = _prepare_closed(points, p, repeated_first, what, p + 1)
@@ -384,29 +481,26 @@ def fit_orthogonal_closed(points, n_control: int, degree: int = 3,
         )
     w = prepare_weights(weights, flat, batch, what)
     lam = prepare_smoothing(smoothing, what)
-    if solver is None:
-        solver = optx.FixedPointIteration(rtol=1e-6, atol=1e-6)
-    _solver_kind(solver, what)
-    if not (0.0 < float(tangential_weight) <= 1.0):
-        raise FittingError(f"{what}: tangential_weight must lie in (0, 1], got {tangential_weight!r}")
-    if not float(anchor_weight) >= 0.0:
-        raise FittingError(f"{what}: anchor_weight must be >= 0, got {anchor_weight!r}")
-    if int(n_foot) < 1 or int(n_project) < 0:
-        raise FittingError(f"{what}: n_foot must be >= 1 and n_project >= 0")
-    alpha = jnp.asarray(tangential_weight, dtype=jnp.float64)
-    mu = jnp.asarray(anchor_weight, dtype=jnp.float64)
+    solver = options.resolved_solver(what)
+    cfg = _OdfConfig(n, p, solver, options.linear_solver, int(options.max_steps),
+                     int(options.n_project), int(options.n_foot))
+    alpha = jnp.asarray(options.tangential_weight, dtype=jnp.float64)
+    mu = jnp.asarray(options.anchor_weight, dtype=jnp.float64)
     try:
-        fit = _odf_batch(flat, w, lam, alpha, mu, n, p, parametrization_index(parametrization),
-                         solver, linear_solver, int(max_steps), int(n_project), int(n_foot))
+        fit = _odf_batch(flat, w, lam, alpha, mu, parametrization_index(parametrization), cfg)
     except (TypeError, ValueError, NotImplementedError) as exc:
         if isinstance(exc, FittingError):
             raise
-        # a solver optimistix accepts in general but that cannot run this problem (e.g. one
-        # needing options or structure this residual does not provide): name it, no traceback
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise FittingError(
-            f"{what}: solver {type(solver).__name__} failed on this problem "
-            f"({type(exc).__name__}: {first}); use e.g. optx.FixedPointIteration, "
-            "optx.GaussNewton, optx.LevenbergMarquardt, optx.BFGS or optx.Newton"
-        ) from None
+        raise _solver_failed(solver, exc, what) from None
     return raise_if_failed(unflatten_batch(fit, batch), what)
+
+
+def _solver_failed(solver, exc: Exception, what: str) -> FittingError:
+    """A solver optimistix accepts in general but that cannot run this problem (e.g. one
+    needing options or structure this residual does not provide): named, no traceback."""
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return FittingError(
+        f"{what}: solver {type(solver).__name__} failed on this problem "
+        f"({type(exc).__name__}: {first}); use e.g. optx.FixedPointIteration, "
+        "optx.GaussNewton, optx.LevenbergMarquardt, optx.BFGS or optx.Newton"
+    )

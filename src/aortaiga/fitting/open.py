@@ -9,6 +9,8 @@ Parameters are uniform, chord-length or centripetal on ``[0, 1]`` (The NURBS Boo
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -17,15 +19,18 @@ import numpy as np
 from .._config import device_array, host_or_traced
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
-from ._bucket import batch_bucket, bucket_size, pad_batch
+from ._bucket import batch_bucket, bucket_size, pad_points
 from ._common import (
     CurveFit,
+    FitOptions,
+    OpenFitOptions,
     _chords,
     as_points,
     full_rank,
     check_degree,
     check_parametrization,
     check_points_host,
+    fit_options,
     is_concrete,
     masked_residual_stats,
     norm_safe,
@@ -145,10 +150,19 @@ def _params(D, prm, parametrization, count=None):
     return cum / cum[-1]
 
 
-def _interp_one(D, prm, count, p, parametrization, solver, linear_solver):
+class _InterpConfig(NamedTuple):
+    """Static settings of a batched open interpolation (see :class:`FitOptions`)."""
+
+    p: int
+    solver: object
+    linear_solver: object
+
+
+def _interp_one(D, prm, count, parametrization, cfg: _InterpConfig):
     # ``count``: the first ``count`` of the ``M`` points are data, the rest padding (bucketed
     # shapes, aortaiga.fitting._bucket). The padded unknowns get identity rows (value 0) and
     # their basis functions vanish on [0, 1], so the data's solution is exactly the unpadded one.
+    p = cfg.p
     M = D.shape[0]
     valid = jnp.arange(M) < (M if count is None else count)
     t = _params(D, prm, parametrization, count)
@@ -156,32 +170,17 @@ def _interp_one(D, prm, count, p, parametrization, solver, linear_solver):
     A = design_matrix(U, p, t)  # (M, M), banded
     A = jnp.where(valid[:, None], A, jnp.eye(M, dtype=A.dtype))
     rhs = jnp.where(valid[:, None], D, 0.0)
-    P, ok, steps = solve_linear(A, rhs, solver, linear_solver)
+    P, ok, steps = solve_linear(A, rhs, cfg.solver, cfg.linear_solver)
     resid = norm_safe(A @ P - rhs)
     rmax, rms = masked_residual_stats(resid, valid.astype(D.dtype))
     return CurveFit(P, U, t, rmax, rms, rmax, rms, ok, steps, p, False)
 
 
 @eqx.filter_jit
-def _interp_batch(D, prm, count, p, parametrization, solver, linear_solver):
+def _interp_batch(D, prm, count, parametrization, cfg: _InterpConfig):
     if prm is None:
-        return jax.vmap(lambda d: _interp_one(d, None, count, p, parametrization, solver,
-                                              linear_solver))(D)
-    return jax.vmap(lambda d, t: _interp_one(d, t, count, p, parametrization, solver,
-                                             linear_solver))(D, prm)
-
-
-def _pad_points(flat, prm, w, size: int):
-    """Concrete ``(b, m, dim)`` points (and ``(b, m)`` parameters / weights) padded on the host
-    to ``size`` points: copies of the last point, parameter 1, weight 0."""
-    m = flat.shape[1]
-    D = np.asarray(flat)
-    D = np.concatenate([D, np.broadcast_to(D[:, -1:], (D.shape[0], size - m, D.shape[2]))], axis=1)
-    if prm is not None:
-        prm = np.concatenate([np.asarray(prm), np.ones((D.shape[0], size - m))], axis=1)
-    if w is not None:
-        w = np.concatenate([np.asarray(w), np.zeros((D.shape[0], size - m))], axis=1)
-    return D, prm, w
+        return jax.vmap(lambda d: _interp_one(d, None, count, parametrization, cfg))(D)
+    return jax.vmap(lambda d, t: _interp_one(d, t, count, parametrization, cfg))(D, prm)
 
 
 def _unpad(fit: CurveFit, b: int, m: int, n: int, p: int) -> CurveFit:
@@ -197,9 +196,13 @@ def _unpad(fit: CurveFit, b: int, m: int, n: int, p: int) -> CurveFit:
     )
 
 
+def _can_bucket(options: FitOptions, *arrays) -> bool:
+    """Whether to pad to shape buckets: asked for, and every (non-``None``) input concrete."""
+    return bool(options.bucket) and all(x is None or is_concrete(x) for x in arrays)
+
+
 def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
-                     parameters=None, solver=None, linear_solver=None,
-                     bucket: bool = False) -> CurveFit:
+                     parameters=None, options: FitOptions | None = None) -> CurveFit:
     """Open (clamped) B-spline through every point, end points included.
 
     Args:
@@ -208,49 +211,47 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
         parametrization: ``"uniform"``, ``"chord"`` (default) or ``"centripetal"``.
         parameters: optional ``B + (m,)`` (or ``(m,)`` shared) parameters increasing from 0
             to 1, overriding ``parametrization`` (e.g. the averaged ones of a surface).
-        solver: ``None`` for a direct lineax LU solve of the banded ``m x m`` system, or an
-            optimistix least-squares solver (implicit adjoint).
-        linear_solver: lineax solver of the direct solve.
-        bucket: pad the batch, point and control-point counts up to shape buckets
-            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
-            with different sizes share one compilation, also across processes through the
-            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
-            the default is exact shapes. Ignored under tracing.
+        options: :class:`~aortaiga.fitting.FitOptions` (solver, shape buckets); the direct
+            solve is a lineax LU of the banded ``m x m`` system.
 
     Returns:
         :class:`CurveFit` with ``m`` control points and averaging knots (eq. 9.8) on ``[0, 1]``.
     """
+    what = "interpolate_open"
     p = check_degree(degree)
     check_parametrization(parametrization)
-    flat, prm, batch = _prepare_open(points, parameters, "interpolate_open", p + 1)
+    options = fit_options(options, FitOptions, what)
+    flat, prm, batch = _prepare_open(points, parameters, what, p + 1)
+    cfg = _InterpConfig(p, options.solver, options.linear_solver)
+    kind = parametrization_index(parametrization)
     b, m = flat.shape[:2]
-    if bucket and is_concrete(flat) and (prm is None or is_concrete(prm)):
+    if _can_bucket(options, flat, prm):
         # bucketed batch and point counts (aortaiga.fitting._bucket): exact, see _interp_one
-        size = bucket_size(m)
-        D, prm_p, _ = _pad_points(flat, prm, None, size)
-        B = batch_bucket(b)
-        D = device_array(pad_batch(D, B))
-        prm_p = None if prm_p is None else device_array(pad_batch(prm_p, B))
-        fit = run_batch(_interp_batch, (D, prm_p, np.asarray(m, dtype=np.int32), p,
-                                        parametrization_index(parametrization), solver,
-                                        linear_solver), p, False)
+        D, prm_p, _ = pad_points(flat, prm, None, bucket_size(m), batch_bucket(b))
+        fit = run_batch(_interp_batch, (D, prm_p, np.asarray(m, dtype=np.int32), kind), cfg,
+                        p, False)
         fit = _unpad(fit, b, m, m, p)
     else:
-        fit = run_batch(_interp_batch, (flat, prm, None, p, parametrization_index(parametrization),
-                                        solver, linear_solver), p, False)
-    return raise_if_failed(unflatten_batch(fit, batch), "interpolate_open")
+        fit = run_batch(_interp_batch, (flat, prm, None, kind), cfg, p, False)
+    return raise_if_failed(unflatten_batch(fit, batch), what)
 
 
-def _approx_one(D, w, prm, count, n_valid, smoothing, order, n, p, parametrization, fix_ends,
-                solver, linear_solver, n_project):
-    # Padded shapes (aortaiga.fitting._bucket): the first ``count`` points are data (the rest
-    # have weight 0) and the first ``n_valid`` of the ``n`` unknowns are wanted; the others'
-    # basis functions vanish on [0, 1] and identity rows fix them at 0, so the data's solution
-    # is exactly the unpadded one. ``count``/``n_valid`` None: no padding.
-    t = _params(D, prm, parametrization, count)
-    padded = count is not None or n_valid is not None
-    U = approximation_knots(t, n, p, count, n_valid) if padded else approximation_knots(t, n, p)
-    A = design_matrix(U, p, t)  # (m, n)
+class _ApproxConfig(NamedTuple):
+    """Static settings of a batched open least-squares fit: ``n`` control points (padded
+    count), degree ``p``, energy order, fixed ends and the :class:`OpenFitOptions` solvers."""
+
+    n: int
+    p: int
+    order: int
+    fix_ends: bool
+    solver: object
+    linear_solver: object
+    n_project: int
+
+
+def _open_lsq_rows(D, w, A, U, smoothing, cfg: _ApproxConfig):
+    """Stacked rows ``(M, R)`` of the weighted data term and (with ``smoothing``) the energy."""
+    n, p, order = cfg.n, cfg.p, cfg.order
     sw = jnp.sqrt(w / jnp.sum(w))[:, None]
     rows, rhs = [sw * A], [sw * D]
     if smoothing is not None:
@@ -259,95 +260,112 @@ def _approx_one(D, w, prm, count, n_valid, smoothing, order, n, p, parametrizati
         Bk = design_matrix(U, p, q, n_derivs=order)[order]
         rows.append(jnp.sqrt(smoothing * wq)[:, None] * Bk)
         rhs.append(jnp.zeros((q.shape[0], D.shape[-1]), D.dtype))
-    M = jnp.concatenate(rows, axis=0)
-    R = jnp.concatenate(rhs, axis=0)
-    if not padded and fix_ends:
-        # P_0 = D_0 and P_{n-1} = D_{m-1} (The NURBS Book A9.7); solve for the interior ones.
+    return jnp.concatenate(rows, axis=0), jnp.concatenate(rhs, axis=0)
+
+
+def _solve_exact(M, R, D, cfg: _ApproxConfig):
+    """``(P, ok, steps, matrix)`` of an unpadded system; with ``fix_ends``
+    ``P_0 = D_0`` and ``P_{n-1} = D_{m-1}`` (The NURBS Book A9.7), the interior ones solved."""
+    if cfg.fix_ends:
         R = R - M[:, :1] * D[:1] - M[:, -1:] * D[-1:]
-        X, ok, steps = solve_linear(M[:, 1:-1], R, solver, linear_solver)
-        P = jnp.concatenate([D[:1], X, D[-1:]], axis=0)
-    elif not padded:
-        P, ok, steps = solve_linear(M, R, solver, linear_solver)
+        X, ok, steps = solve_linear(M[:, 1:-1], R, cfg.solver, cfg.linear_solver)
+        return jnp.concatenate([D[:1], X, D[-1:]], axis=0), ok, steps, M
+    P, ok, steps = solve_linear(M, R, cfg.solver, cfg.linear_solver)
+    return P, ok, steps, M
+
+
+def _solve_padded(M, R, D, count, n_valid, cfg: _ApproxConfig):
+    """``(P, ok, steps, matrix)`` of a padded system: unknowns past ``n_valid`` (and, with
+    ``fix_ends``, the end ones) are fixed by identity rows."""
+    n = cfg.n
+    k = jnp.arange(n)
+    last = n - 1 if n_valid is None else n_valid - 1
+    fixed = k > last
+    value = jnp.zeros((n, D.shape[-1]), D.dtype)
+    if cfg.fix_ends:  # the same A9.7 ends, as fixed unknowns
+        d_last = D[-1] if count is None else jnp.take(D, count - 1, axis=0)
+        fixed = fixed | (k == 0) | (k == last)
+        value = jnp.where((k == 0)[:, None], D[0], jnp.where((k == last)[:, None], d_last, value))
+    R = R - M @ (value * fixed[:, None])
+    M = jnp.where(fixed[None, :], 0.0, M)
+    eye = jnp.where(fixed[:, None] & (k[:, None] == k[None, :]), 1.0, 0.0)
+    M = jnp.concatenate([M, eye], axis=0)
+    R = jnp.concatenate([R, value * fixed[:, None]], axis=0)
+    P, ok, steps = solve_linear(M, R, cfg.solver, cfg.linear_solver)
+    return P, ok, steps, M
+
+
+def _approx_one(D, w, prm, count, n_valid, smoothing, parametrization, cfg: _ApproxConfig):
+    # Padded shapes (aortaiga.fitting._bucket): the first ``count`` points are data (the rest
+    # have weight 0) and the first ``n_valid`` of the ``n`` unknowns are wanted; the others'
+    # basis functions vanish on [0, 1] and identity rows fix them at 0, so the data's solution
+    # is exactly the unpadded one. ``count``/``n_valid`` None: no padding.
+    n, p = cfg.n, cfg.p
+    t = _params(D, prm, parametrization, count)
+    padded = count is not None or n_valid is not None
+    U = approximation_knots(t, n, p, count, n_valid) if padded else approximation_knots(t, n, p)
+    A = design_matrix(U, p, t)  # (m, n)
+    M, R = _open_lsq_rows(D, w, A, U, smoothing, cfg)
+    if padded:
+        P, ok, steps, M = _solve_padded(M, R, D, count, n_valid, cfg)
     else:
-        k = jnp.arange(n)
-        last = n - 1 if n_valid is None else n_valid - 1
-        fixed = k > last
-        value = jnp.zeros((n, D.shape[-1]), D.dtype)
-        if fix_ends:  # the same A9.7 ends, as fixed unknowns
-            d_last = D[-1] if count is None else jnp.take(D, count - 1, axis=0)
-            fixed = fixed | (k == 0) | (k == last)
-            value = jnp.where((k == 0)[:, None], D[0], jnp.where((k == last)[:, None], d_last, value))
-        R = R - M @ (value * fixed[:, None])
-        M = jnp.where(fixed[None, :], 0.0, M)
-        eye = jnp.where(fixed[:, None] & (k[:, None] == k[None, :]), 1.0, 0.0)
-        M = jnp.concatenate([M, eye], axis=0)
-        R = jnp.concatenate([R, value * fixed[:, None]], axis=0)
-        P, ok, steps = solve_linear(M, R, solver, linear_solver)
+        P, ok, steps, M = _solve_exact(M, R, D, cfg)
     if smoothing is None:
         ok = ok & full_rank(M)
     resid = norm_safe(A @ P - D)
     rmax, rms = masked_residual_stats(resid, w)
-    _, dist = project_points(U, p, P, D, t, periodic=False, n_iter=n_project)
+    _, dist = project_points(U, p, P, D, t, periodic=False, n_iter=cfg.n_project)
     dist = jnp.minimum(dist, resid)
     dmax, drms = masked_residual_stats(dist, w)
     return CurveFit(P, U, t, rmax, rms, dmax, drms, ok, steps, p, False)
 
 
 @eqx.filter_jit
-def _approx_batch(D, w, prm, count, n_valid, smoothing, order, n, p, parametrization, fix_ends,
-                  solver, linear_solver, n_project):
-    args = (count, n_valid, smoothing, order, n, p, parametrization, fix_ends, solver, linear_solver,
-            n_project)
+def _approx_batch(D, w, prm, count, n_valid, smoothing, parametrization, cfg: _ApproxConfig):
+    args = (count, n_valid, smoothing, parametrization, cfg)
     if prm is None:
         return jax.vmap(lambda d, ww: _approx_one(d, ww, None, *args))(D, w)
     return jax.vmap(lambda d, ww, t: _approx_one(d, ww, t, *args))(D, w, prm)
 
 
+def _check_n_control(n: int, p: int, fix_ends: bool, what: str) -> None:
+    if n < p + 1 or (fix_ends and n < 3):
+        raise FittingError(
+            f"{what}: n_control={n} is too small for degree {p}"
+            + (" with fixed ends (need at least 3)" if fix_ends and n < 3 else f" (need {p + 1})")
+        )
+
+
 def approximate_open(points, n_control: int, degree: int = 3, parametrization: str = "chord", *,
-                     parameters=None, smoothing: float | None = None, smoothing_order: int = 2,
-                     weights=None, fix_ends: bool = True, solver=None, linear_solver=None,
-                     n_project: int = 0, bucket: bool = False) -> CurveFit:
+                     parameters=None, smoothing: float | None = None, weights=None,
+                     options: OpenFitOptions | FitOptions | None = None) -> CurveFit:
     """Open (clamped) least-squares B-spline with ``n_control`` control points.
 
     Minimises ``sum_k w_k |C(t_k) - D_k|^2 / sum_k w_k + lambda int_0^1 |C^(k)(u)|^2 du``
-    with ``k = smoothing_order``: ``k = 2`` the bending energy (in mm^2, per unit parameter),
-    ``k = 3`` the energy of the change of curvature, which leaves a curve of slowly varying
-    curvature (an arc) nearly unbiased and damps a short hook (P-splines, Eilers & Marx 1996,
-    in their continuous form); integrated exactly by Gauss quadrature per span.
+    with ``k = options.smoothing_order``: ``k = 2`` the bending energy (in mm^2, per unit
+    parameter), ``k = 3`` the energy of the change of curvature, which leaves a curve of slowly
+    varying curvature (an arc) nearly unbiased and damps a short hook (P-splines, Eilers & Marx
+    1996, in their continuous form); integrated exactly by Gauss quadrature per span.
 
     Args:
         points: ``B + (m, dim)`` in mm.
         n_control: ``n`` with ``p + 1 <= n <= m`` (``n >= 3`` with ``fix_ends``).
         degree, parametrization, parameters: as :func:`interpolate_open`.
         smoothing: ``lambda >= 0`` or ``None`` (no energy term).
-        smoothing_order: ``k`` of the energy, ``1 <= k <= degree``.
         weights: optional per-point weights ``B + (m,)`` ``>= 0``.
-        fix_ends: the curve starts at the first and ends at the last point exactly (The NURBS
-            Book A9.7); otherwise they are fitted like the others.
-        solver: ``None`` (direct lineax Cholesky of the normal equations) or an optimistix
-            least-squares solver.
-        linear_solver: lineax solver of the direct solve.
-        n_project: Newton steps of the foot-point projection behind ``distance_max/rms``
-            (default 0: the distances are then the residuals, an upper bound; 3-4 steps give
-            the geometric distances to round-off from this start, at about 3x the fit's cost).
-        bucket: pad the batch, point and control-point counts up to shape buckets
-            (:mod:`aortaiga.fitting._bucket`; the padding is masked out exactly) so that calls
-            with different sizes share one compilation, also across processes through the
-            persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
-            the default is exact shapes. Ignored under tracing.
+        options: :class:`~aortaiga.fitting.OpenFitOptions` (fixed ends, energy order, solver,
+            shape buckets); a plain :class:`~aortaiga.fitting.FitOptions` keeps the defaults
+            of the others.
 
     Returns:
         :class:`CurveFit` with knots from eqs. 9.68-9.69 on ``[0, 1]``.
     """
+    what = "approximate_open"
     p = check_degree(degree)
     check_parametrization(parametrization)
+    options = fit_options(options, OpenFitOptions, what)
     n = int(n_control)
-    what = "approximate_open"
-    if n < p + 1 or (fix_ends and n < 3):
-        raise FittingError(
-            f"{what}: n_control={n} is too small for degree {p}"
-            + (" with fixed ends (need at least 3)" if fix_ends and n < 3 else f" (need {p + 1})")
-        )
+    _check_n_control(n, p, options.fix_ends, what)
     flat, prm, batch = _prepare_open(points, parameters, what, p + 1)
     if flat.shape[1] < n:
         raise FittingError(
@@ -356,27 +374,22 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         )
     w = np.ones(flat.shape[:2]) if weights is None else prepare_weights(weights, flat, batch, what)
     lam = prepare_smoothing(smoothing, what)
-    order = int(smoothing_order)
-    if not 1 <= order <= p:
+    if not 1 <= options.smoothing_order <= p:
         raise FittingError(f"{what}: smoothing_order must be between 1 and the degree {p}, got "
-                           f"{smoothing_order!r}")
+                           f"{options.smoothing_order!r}")
     b, m = flat.shape[:2]
-    if bucket and is_concrete(flat) and is_concrete(w) and (prm is None or is_concrete(prm)):
+    kind = parametrization_index(parametrization)
+    cfg = _ApproxConfig(n, p, int(options.smoothing_order), bool(options.fix_ends),
+                        options.solver, options.linear_solver, int(options.n_project))
+    if _can_bucket(options, flat, w, prm):
         # Bucketed batch, point and control-point counts (aortaiga.fitting._bucket), exact (see
         # _approx_one). The foot-point projection's step bound depends on the knot count, so
         # with n_project > 0 the control-point count is kept exact.
-        N = bucket_size(n) if int(n_project) == 0 else n
-        D, prm_p, w_p = _pad_points(flat, prm, w, bucket_size(m))
-        B = batch_bucket(b)
-        D, w_p = device_array(pad_batch(D, B)), device_array(pad_batch(w_p, B))
-        prm_p = None if prm_p is None else device_array(pad_batch(prm_p, B))
+        D, prm_p, w_p = pad_points(flat, prm, w, bucket_size(m), batch_bucket(b))
+        cfg = cfg._replace(n=bucket_size(n) if cfg.n_project == 0 else n)
         fit = run_batch(_approx_batch, (D, w_p, prm_p, np.asarray(m, dtype=np.int32),
-                                        np.asarray(n, dtype=np.int32), lam, order, N, p,
-                                        parametrization_index(parametrization), bool(fix_ends),
-                                        solver, linear_solver, int(n_project)), p, False)
+                                        np.asarray(n, dtype=np.int32), lam, kind), cfg, p, False)
         fit = _unpad(fit, b, m, n, p)
     else:
-        fit = run_batch(_approx_batch, (flat, w, prm, None, None, lam, order, n, p,
-                                        parametrization_index(parametrization), bool(fix_ends),
-                                        solver, linear_solver, int(n_project)), p, False)
+        fit = run_batch(_approx_batch, (flat, w, prm, None, None, lam, kind), cfg, p, False)
     return raise_if_failed(unflatten_batch(fit, batch), what)

@@ -293,7 +293,7 @@ def _least_squares_open(points, params, n_control, degree, smoothing):
     The NURBS Book eqs. 9.68-9.69) with the third-derivative energy of :func:`fit_centerline`.
     The ends are fitted like every other centroid (``fix_ends=False``): pinning the curve to
     the first and last noisy centroid would carry their noise into the end sections."""
-    from ..fitting.open import approximate_open
+    from ..fitting import OpenFitOptions, approximate_open
 
     p, spans = int(degree), int(n_control) - int(degree)
     # On u in [0, 1] with ~uniform knots, C''' = p (p-1) (p-2) spans^3 (third difference of
@@ -302,10 +302,10 @@ def _least_squares_open(points, params, n_control, degree, smoothing):
     lam = None if not smoothing or p < 3 else (
         float(smoothing) / (p * (p - 1) * (p - 2)) ** 2 / float(spans) ** 6)
     try:
+        options = OpenFitOptions(fix_ends=False, n_project=0, smoothing_order=2 if lam is None else 3,
+                                 bucket=True)  # centroid counts vary per scan
         fit = approximate_open(np.asarray(points), int(n_control), degree=p,
-                               parameters=np.asarray(params), fix_ends=False, n_project=0,
-                               smoothing=lam, smoothing_order=2 if lam is None else 3,
-                               bucket=True)  # centroid counts vary per scan
+                               parameters=np.asarray(params), smoothing=lam, options=options)
     except FittingError as exc:
         raise GeometryError(f"centerline fit failed: {exc}") from None
     return fit.curve()

@@ -340,14 +340,15 @@ def _fit_closed_batch(contours: list, n_control: int, degree: int):
     last contour. Repeated calls (centerline refinement, final sections, other patients) then
     reuse the compiled fit.
     """
-    from ..fitting.closed import approximate_closed
+    from ..fitting import FitOptions, approximate_closed
 
     m = 4 * int(n_control)
     batch = [_resample_polyline(c, m) for c in contours]
     size = max(8, 1 << (len(batch) - 1).bit_length())
     stack = np.stack(batch + [batch[-1]] * (size - len(batch)))
     try:
-        fit = approximate_closed(stack, int(n_control), degree=int(degree), n_project=0, bucket=True)
+        fit = approximate_closed(stack, int(n_control), degree=int(degree),
+                                 options=FitOptions(n_project=0, bucket=True))
     except FittingError as exc:
         raise GeometryError(f"circular spline regression of the sections failed: {exc}") from None
     return np.asarray(fit.knots)[: len(batch)], np.asarray(fit.control_points)[: len(batch)]
