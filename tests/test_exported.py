@@ -74,9 +74,9 @@ def test_exported_programs_give_the_plain_results(export_dir):
 def test_a_new_process_reads_the_stored_programs(tmp_path):
     code = (
         "import json, numpy as np; import aortaiga; aortaiga.enable_compilation_cache(%r);"
-        "from aortaiga import _exported; from aortaiga.fitting import approximate_open;"
+        "from aortaiga import _exported; from aortaiga.fitting import FitOptions, approximate_open;"
         "x = np.cumsum(np.random.default_rng(1).normal(size=(70, 3)), axis=0);"
-        "f = approximate_open(x, 10, bucket=True);"
+        "f = approximate_open(x, 10, options=FitOptions(bucket=True));"
         "print(json.dumps([_exported.stats, float(np.asarray(f.control_points).sum())]))"
     ) % str(tmp_path / "cache")
     runs = [json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

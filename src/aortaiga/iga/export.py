@@ -23,7 +23,7 @@ from pathlib import Path
 
 from ..errors import ExportError
 
-__all__ = ["FORMATS", "export", "default_suffix"]
+__all__ = ["FORMATS", "export", "default_suffix", "check_options", "writer"]
 
 #: format name -> (module, writer function, default file suffix)
 FORMATS: dict[str, tuple[str, str, str]] = {
@@ -52,6 +52,28 @@ def _check_format(format: str) -> str:
     return name
 
 
+def writer(format: str):
+    """The writer function of a format (its module imported on first use); its declared
+    keyword options are ``writer(format).export_options``."""
+    import importlib
+
+    module, func, _ = FORMATS[_check_format(format)]
+    return getattr(importlib.import_module(f"{__package__}.{module}"), func)
+
+
+def check_options(format: str, options) -> None:
+    """Raise :class:`~aortaiga.errors.ExportError` naming every option ``format``'s writer
+    does not declare (:func:`~aortaiga.iga.export_common.export_options`) and listing those
+    it does."""
+    name = _check_format(format)
+    declared = writer(name).export_options
+    unknown = [k for k in options if k not in declared]
+    if unknown:
+        valid = f"its options are: {', '.join(declared)}" if declared else "it takes no options"
+        raise ExportError(f"format {name!r} does not take option(s) {', '.join(map(repr, unknown))}; "
+                          f"{valid}")
+
+
 def export(spline, format: str, path: str | os.PathLike, **options) -> Path:
     """Write a NURBS surface in a solver's format.
 
@@ -60,23 +82,16 @@ def export(spline, format: str, path: str | os.PathLike, **options) -> Path:
         format: one of :data:`FORMATS` (case-insensitive).
         path: output file (written atomically; for ``kratos`` the physics template is written
             next to it, see :func:`aortaiga.iga.export_kratos.write_kratos`).
-        **options: passed to the format's writer (e.g. ``min_segments`` for ``mfem``/``gismo``,
-            ``tolerance`` for ``stl``).
+        **options: the keyword options the format's writer declares (e.g. ``min_segments``
+            for ``mfem``/``gismo``, ``tolerance`` for ``stl``), checked before anything is
+            written.
 
     Returns:
         The path written.
 
     Raises:
-        ExportError: unknown format, unsupported spline (not a 3-D surface...), bad option.
+        ExportError: unknown format, an option the format does not take (the message lists
+            those it does), unsupported spline (not a 3-D surface...), bad option value.
     """
-    import importlib
-
-    name = _check_format(format)
-    module, func, _ = FORMATS[name]
-    writer = getattr(importlib.import_module(f"{__package__}.{module}"), func)
-    try:
-        return Path(writer(spline, path, **options))
-    except TypeError as exc:
-        if "unexpected keyword argument" in str(exc):
-            raise ExportError(f"format {name!r} does not take option(s): {exc}") from None
-        raise
+    check_options(format, options)
+    return Path(writer(format)(spline, path, **options))

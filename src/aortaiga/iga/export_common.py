@@ -31,7 +31,21 @@ __all__ = [
     "split_into_patches",
     "seam_parameters",
     "bezier_data",
+    "export_options",
 ]
+
+
+def export_options(*names: str):
+    """Declare the keyword options a writer of :func:`aortaiga.iga.export.export` takes.
+
+    Applied to the writer (``@export_options("min_segments")``); ``export`` checks the options
+    it is given against the declaration and lists the declared ones when one is not there
+    (``tests/test_export_formats.py`` keeps each declaration equal to its writer's keywords)."""
+    def declare(writer):
+        writer.export_options = tuple(names)
+        return writer
+
+    return declare
 
 
 def check_surface(spline, what: str = "this format") -> NURBS:

@@ -40,7 +40,7 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from .._atomic import atomic_write_text
-from .export_common import check_surface, split_into_patches
+from .export_common import check_surface, export_options, split_into_patches
 
 __all__ = ["gismo_xml_text", "write_gismo", "GISMO_SIDES"]
 
@@ -123,6 +123,7 @@ def gismo_xml_text(spline, *, min_segments: int = 3) -> str:
     return "\n".join(out) + "\n"
 
 
+@export_options("min_segments")
 def write_gismo(spline, path: str | os.PathLike, *, min_segments: int = 3) -> Path:
     """Write :func:`gismo_xml_text` to ``path`` atomically; returns the path."""
     return atomic_write_text(path, gismo_xml_text(spline, min_segments=min_segments))

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_write_text
-from .export_common import BezierData, bezier_data, check_surface
+from .export_common import BezierData, bezier_data, check_surface, export_options
 
 __all__ = ["iga_text", "write_iga", "write_bezier_json", "boundary_sides"]
 
@@ -93,11 +93,13 @@ def iga_text(spline) -> str:
     return "\n".join(out) + "\n"
 
 
+@export_options()
 def write_iga(spline, path: str | os.PathLike) -> Path:
     """Write :func:`iga_text` to ``path`` atomically; returns the path."""
     return atomic_write_text(path, iga_text(spline))
 
 
+@export_options("units", "frame", "meta")
 def write_bezier_json(spline, path: str | os.PathLike, *, units: str = "mm", frame: str = "LPS",
                       meta: dict | None = None) -> Path:
     """Write the ``aortaiga.bezier`` v1 JSON of a surface (atomically; the file contract and

@@ -27,7 +27,7 @@ import numpy as np
 
 from .._atomic import atomic_write_text
 from ..errors import ExportError
-from .export_common import check_surface
+from .export_common import check_surface, export_options
 
 __all__ = ["iges_text", "write_iges", "IGES_UNITS"]
 
@@ -126,6 +126,7 @@ def iges_text(spline, *, units: str = "mm", name: str = "aortaiga surface") -> s
     return "\n".join(out) + "\n"
 
 
+@export_options("units", "name")
 def write_iges(spline, path: str | os.PathLike, *, units: str = "mm", name: str = "aortaiga surface") -> Path:
     """Write :func:`iges_text` to ``path`` atomically; returns the path."""
     return atomic_write_text(path, iges_text(spline, units=units, name=name))

@@ -51,7 +51,7 @@ import numpy as np
 
 from .._atomic import StagedOutputs
 from ..errors import ExportError
-from .export_common import OpenPatch, PatchGrid, check_surface
+from .export_common import OpenPatch, PatchGrid, check_surface, export_options
 
 __all__ = ["kratos_files", "write_kratos", "run_kratos", "KratosRun", "KRATOS_SIDES"]
 
@@ -356,6 +356,8 @@ def kratos_files(
             f"{name}.materials.json": materials, f"{name}.project_parameters.json": project}
 
 
+@export_options("thickness", "young_modulus", "poisson_ratio", "supports",
+                "surface_load", "pressure")
 def write_kratos(spline, path: str | os.PathLike, **options) -> Path:
     """Write the Kratos files of :func:`kratos_files` beside ``path`` (which must end in
     ``.cad.json``; its stem names the other files). All four appear together or none

@@ -41,7 +41,7 @@ import numpy as np
 
 from .._atomic import atomic_write_text
 from ..errors import ExportError
-from .export_common import PatchGrid, check_surface, split_into_patches
+from .export_common import PatchGrid, check_surface, export_options, split_into_patches
 
 __all__ = ["mfem_mesh_text", "mfem_volume_text", "write_mfem", "BOUNDARY_ATTRIBUTES",
            "VOLUME_BOUNDARY_ATTRIBUTES"]
@@ -134,6 +134,7 @@ def mfem_mesh_text(spline, *, min_segments: int = 3) -> str:
     return "\n".join(out) + "\n"
 
 
+@export_options("min_segments")
 def write_mfem(spline, path: str | os.PathLike, *, min_segments: int = 3) -> Path:
     """Write :func:`mfem_mesh_text` (a surface) or :func:`mfem_volume_text` (a NURBS volume or
     a :class:`~aortaiga.iga.multipatch.MultiPatch` solid) to ``path`` atomically and return

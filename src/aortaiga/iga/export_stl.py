@@ -27,7 +27,7 @@ import numpy as np
 from .._atomic import atomic_path
 from .._resources import available_memory, check_memory
 from ..errors import ExportError
-from .export_common import bezier_data, check_surface
+from .export_common import bezier_data, check_surface, export_options
 
 __all__ = ["triangulate", "write_stl"]
 
@@ -178,6 +178,7 @@ def triangulate(spline, tolerance: float, max_subdivisions: int = 1024):
     return verts, tris.astype(np.int64), dev
 
 
+@export_options("tolerance", "max_subdivisions")
 def write_stl(spline, path: str | os.PathLike, *, tolerance: float | None = None,
               max_subdivisions: int = 1024) -> Path:
     """Write a binary STL triangulation of ``spline`` (atomically); returns the path.

@@ -48,7 +48,7 @@ import numpy as np
 from .._atomic import atomic_write_text
 from ..errors import ExportError
 from ..splines.spline import NURBS
-from .export_common import bezier_data, check_surface
+from .export_common import bezier_data, check_surface, export_options
 
 __all__ = [
     "VTK_BEZIER_QUADRILATERAL",
@@ -266,6 +266,7 @@ def vtu_text(spline) -> str:
     return "\n".join(lines) + "\n"
 
 
+@export_options()
 def write_vtu(spline, path: str | os.PathLike) -> Path:
     """Write :func:`vtu_text` of ``spline`` (a surface, a volume, or patches of either) to
     ``path`` atomically; returns the path. Nothing is written when it raises."""
