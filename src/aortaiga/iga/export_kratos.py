@@ -206,6 +206,30 @@ def kratos_files(
         ExportError: bad material values, unknown side, side on a periodic direction.
     """
     check_surface(spline, "the Kratos exporter")
+    _check_material(thickness, young_modulus, poisson_ratio, surface_load, pressure)
+    node_ids = _Ids(1)
+    grid, id_grids = _single_patch(spline, node_ids)
+    if supports is None:
+        supports = {} if grid.periodic[1] else {
+            "inlet": (("clamped", "v_start"), (True, True, True)),
+            "outlet": (("clamped", "v_end"), (True, True, True))}
+    for mp_name, (side, fixed) in supports.items():
+        _check_support(mp_name, side, fixed, grid)
+    cad, face_ids = _cad_json(grid, node_ids, id_grids)
+    loaded = surface_load is not None or pressure is not None
+    physics = {"element_condition_list": _physics_elements(grid, face_ids, supports, loaded)}
+    props = [{"model_part_name": "IgaModelPart.StructuralAnalysis", "properties_id": 1,
+              "Material": {"name": "shell", "constitutive_law": {"name": "LinearElasticPlaneStress2DLaw"},
+                           "Variables": {"THICKNESS": float(thickness), "YOUNG_MODULUS": float(young_modulus),
+                                         "POISSON_RATIO": float(poisson_ratio)},
+                           "Tables": {}}}]
+    materials = {"properties": props}
+    project = _project_parameters(name, supports, surface_load, pressure)
+    return {f"{name}.cad.json": cad, f"{name}.physics.iga.json": physics,
+            f"{name}.materials.json": materials, f"{name}.project_parameters.json": project}
+
+
+def _check_material(thickness, young_modulus, poisson_ratio, surface_load, pressure) -> None:
     for label, val in (("thickness", thickness), ("young_modulus", young_modulus)):
         if not (np.isfinite(val) and val > 0):
             raise ExportError(f"Kratos {label} must be a positive number, got {val!r}")
@@ -213,28 +237,28 @@ def kratos_files(
         raise ExportError(f"Kratos poisson_ratio must be in (-1, 0.5), got {poisson_ratio!r}")
     if surface_load is not None and pressure is not None:
         raise ExportError("give either surface_load or pressure, not both")
-    node_ids = _Ids(1)
-    id_grids = {}
-    # one patch in the stored form; in a periodic direction the p wrapped control points reuse
-    # the node ids of the first p, so Kratos sees one closed C^{p-1} surface (no seam)
+
+
+def _single_patch(spline, node_ids: _Ids) -> tuple[PatchGrid, dict]:
+    """The surface as one patch in the stored form, and its control points' node ids: in a
+    periodic direction the ``p`` wrapped control points reuse the node ids of the first ``p``,
+    so Kratos sees one closed ``C^{p-1}`` surface (no seam)."""
     cp = np.asarray(spline.control_points, dtype=np.float64)
     w = np.asarray(spline.weights, dtype=np.float64)
     shape = cp.shape[:2]
     uniq = [n - p if per else n for n, p, per in zip(shape, spline.degrees, spline.periodic)]
     base = np.array([node_ids() for _ in range(uniq[0] * uniq[1])]).reshape(uniq[1], uniq[0]).T
-    id_grids[(0, 0)] = base[np.ix_(np.arange(shape[0]) % uniq[0], np.arange(shape[1]) % uniq[1])]
+    id_grids = {(0, 0): base[np.ix_(np.arange(shape[0]) % uniq[0], np.arange(shape[1]) % uniq[1])]}
     patch = OpenPatch(knots=tuple(np.asarray(k, dtype=np.float64) for k in spline.knots),
                       degrees=tuple(spline.degrees), control_points=cp, weights=w,
                       source_bounds=spline.domain)
-    grid = PatchGrid([[patch]], tuple(bool(x) for x in spline.periodic))
+    return PatchGrid([[patch]], tuple(bool(x) for x in spline.periodic)), id_grids
+
+
+def _cad_json(grid: PatchGrid, node_ids: _Ids, id_grids: dict) -> tuple[dict, dict]:
+    """The CadIoModeler geometry (faces, trims and edge curves) and ``{(a, b): face brep id}``."""
     mu, mv = grid.shape
     per_u, per_v = grid.periodic
-    if supports is None:
-        supports = {} if per_v else {"inlet": (("clamped", "v_start"), (True, True, True)),
-                                     "outlet": (("clamped", "v_end"), (True, True, True))}
-    for mp_name, (side, fixed) in supports.items():
-        _check_support(mp_name, side, fixed, grid)
-
     faces, edges = [], []
     face_ids = {}
     brep_ids = _Ids(2)
@@ -267,13 +291,19 @@ def kratos_files(
                 })
     cad = {"tolerances": {"model_tolerance": 1e-3}, "version_number": 1,
            "breps": [{"brep_id": 1, "faces": faces, "edges": edges, "vertices": []}]}
+    return cad, face_ids
 
+
+def _physics_elements(grid: PatchGrid, face_ids: dict, supports, loaded: bool) -> list:
+    """The IgaModeler's element and condition list: the shell on every face, the load (when
+    ``loaded``) and the support nodes of every named support."""
+    mu, mv = grid.shape
     all_faces = sorted(face_ids.values())
     elements = [{"brep_ids": all_faces, "geometry_type": "GeometrySurface",
                  "iga_model_part": "StructuralAnalysis",
                  "parameters": {"type": "element", "name": "Shell3pElement",
                                 "shape_function_derivatives_order": 3}}]
-    if surface_load is not None or pressure is not None:
+    if loaded:
         elements.append({"brep_ids": all_faces, "geometry_type": "GeometrySurface", "iga_model_part": "Load",
                          "parameters": {"type": "condition", "name": "LoadCondition",
                                         "shape_function_derivatives_order": 2}})
@@ -295,15 +325,11 @@ def kratos_files(
                 elements.append({"brep_ids": [face_ids[key]], "geometry_type": kind,
                                  "iga_model_part": f"Support_{mp_name}",
                                  "parameters": {"local_parameters": list(local)}})
-    physics = {"element_condition_list": elements}
+    return elements
 
-    props = [{"model_part_name": "IgaModelPart.StructuralAnalysis", "properties_id": 1,
-              "Material": {"name": "shell", "constitutive_law": {"name": "LinearElasticPlaneStress2DLaw"},
-                           "Variables": {"THICKNESS": float(thickness), "YOUNG_MODULUS": float(young_modulus),
-                                         "POISSON_RATIO": float(poisson_ratio)},
-                           "Tables": {}}}]
-    materials = {"properties": props}
 
+def _load_processes(supports, surface_load, pressure) -> tuple[list, list]:
+    """The Dirichlet (supports) and Neumann (load) process lists of the project parameters."""
     dirichlet = []
     for mp_name, (side, fixed) in supports.items():
         dirichlet.append({
@@ -322,7 +348,13 @@ def kratos_files(
                         "kratos_module": "KratosMultiphysics",
                         "Parameters": {"model_part_name": "IgaModelPart.Load", "variable_name": "PRESSURE",
                                        "value": float(pressure), "interval": [0.0, "End"]}})
-    project = {
+    return dirichlet, neumann
+
+
+def _project_parameters(name: str, supports, surface_load, pressure) -> dict:
+    """The linear static StructuralMechanicsAnalysis of the files named ``name``."""
+    dirichlet, neumann = _load_processes(supports, surface_load, pressure)
+    return {
         "problem_data": {"problem_name": name, "echo_level": 0, "parallel_type": "OpenMP",
                          "start_time": 0.0, "end_time": 1.0},
         "solver_settings": {
@@ -352,8 +384,6 @@ def kratos_files(
                       "additional_processes_list": []},
         "output_processes": {},
     }
-    return {f"{name}.cad.json": cad, f"{name}.physics.iga.json": physics,
-            f"{name}.materials.json": materials, f"{name}.project_parameters.json": project}
 
 
 @export_options("thickness", "young_modulus", "poisson_ratio", "supports",

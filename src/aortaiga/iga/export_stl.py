@@ -124,33 +124,12 @@ def triangulate(spline, tolerance: float, max_subdivisions: int = 1024):
     counts = [np.ones(n, dtype=int) for n in ex.grid_shape]
     first = True
     while True:
-        G = _fine_grid(ex, counts, bern_u, bern_v, fine)
-        X = G[::2, ::2]
-        du = np.linalg.norm(G[1::2, ::2] - 0.5 * (X[:-1] + X[1:]), axis=-1)  # (nu-1, nv)
-        dv = np.linalg.norm(G[::2, 1::2] - 0.5 * (X[:, :-1] + X[:, 1:]), axis=-1)  # (nu, nv-1)
-        dc = np.linalg.norm(G[1::2, 1::2] - 0.5 * (X[:-1, :-1] + X[1:, 1:]), axis=-1)
+        X, du, dv, dc = _chord_heights(_fine_grid(ex, counts, bern_u, bern_v, fine))
         dev = max(float(du.max()), float(dv.max()), float(dc.max()))
-        # cells -> spans; a span is refined if any cell in its column (row) is too far
-        span_u = np.repeat(np.arange(counts[0].size), counts[0])
-        span_v = np.repeat(np.arange(counts[1].size), counts[1])
-        bad_u = np.zeros(counts[0].size, bool)
-        bad_v = np.zeros(counts[1].size, bool)
-        np.logical_or.at(bad_u, span_u, (du > tol).any(axis=1))
-        np.logical_or.at(bad_v, span_v, (dv > tol).any(axis=0))
         if first:  # refuse up front a tolerance whose final grid cannot fit
-            dev_u = np.zeros(counts[0].size)
-            dev_v = np.zeros(counts[1].size)
-            np.maximum.at(dev_u, span_u, np.maximum(du.max(axis=1), dc.max(axis=1)))
-            np.maximum.at(dev_v, span_v, np.maximum(dv.max(axis=0), dc.max(axis=0)))
-            cells = _predicted_cells(counts, dev_u, dev_v, tol, fine)
-            if cells * _CELL_BYTES > available_memory()[0]:
-                fits = _fitting_tolerance(counts, dev_u, dev_v, tol, fine)
-                _check_grid_memory(cells, tol, f"about {fits:.2g} fits")
+            _check_final_grid(counts, (du, dv, dc), tol, fine)
             first = False
-        if not (bad_u.any() or bad_v.any()):
-            # edges fine but a cell's centre is off its diagonal (twist): split both ways
-            np.logical_or.at(bad_u, span_u, (dc > tol).any(axis=1))
-            np.logical_or.at(bad_v, span_v, (dc > tol).any(axis=0))
+        bad_u, bad_v = _spans_to_refine(counts, du, dv, dc, tol)
         if not (bad_u.any() or bad_v.any()):
             break
         if max(counts[0][bad_u].max(initial=0), counts[1][bad_v].max(initial=0)) >= fine:
@@ -161,8 +140,62 @@ def triangulate(spline, tolerance: float, max_subdivisions: int = 1024):
         counts[0][bad_u] *= 2
         counts[1][bad_v] *= 2
         _check_grid_memory(int(counts[0].sum()) * int(counts[1].sum()), tol, f"the grid in hand reaches {dev:.2g}")
+    verts, tris = _grid_triangles(X, spline.periodic)
+    return verts, tris, dev
+
+
+def _chord_heights(G: np.ndarray):
+    """``(X, du, dv, dc)``: the grid points ``X`` (every other point of the half-spacing grid
+    ``G``) and the distances of ``G``'s midpoints from the chords along u, along v and across
+    each cell's diagonal."""
+    X = G[::2, ::2]
+    du = np.linalg.norm(G[1::2, ::2] - 0.5 * (X[:-1] + X[1:]), axis=-1)  # (nu-1, nv)
+    dv = np.linalg.norm(G[::2, 1::2] - 0.5 * (X[:, :-1] + X[:, 1:]), axis=-1)  # (nu, nv-1)
+    dc = np.linalg.norm(G[1::2, 1::2] - 0.5 * (X[:-1, :-1] + X[1:, 1:]), axis=-1)
+    return X, du, dv, dc
+
+
+def _cell_spans(counts):
+    """The knot span of every grid cell along u and along v."""
+    return (np.repeat(np.arange(counts[0].size), counts[0]),
+            np.repeat(np.arange(counts[1].size), counts[1]))
+
+
+def _spans_to_refine(counts, du, dv, dc, tol: float):
+    """Boolean ``(bad_u, bad_v)`` per knot span: a span is refined if any cell in its column
+    (row) is too far from its chords; when every edge is fine but a cell's centre is off its
+    diagonal (twist), those spans are split both ways."""
+    span_u, span_v = _cell_spans(counts)
+    bad_u = np.zeros(counts[0].size, bool)
+    bad_v = np.zeros(counts[1].size, bool)
+    np.logical_or.at(bad_u, span_u, (du > tol).any(axis=1))
+    np.logical_or.at(bad_v, span_v, (dv > tol).any(axis=0))
+    if not (bad_u.any() or bad_v.any()):
+        np.logical_or.at(bad_u, span_u, (dc > tol).any(axis=1))
+        np.logical_or.at(bad_v, span_v, (dc > tol).any(axis=0))
+    return bad_u, bad_v
+
+
+def _check_final_grid(counts, heights, tol: float, fine: int) -> None:
+    """Refuse (``ResourceLimitError``) a tolerance whose final grid, predicted from the chord
+    heights ``(du, dv, dc)`` of the first grid, would not fit in memory."""
+    du, dv, dc = heights
+    span_u, span_v = _cell_spans(counts)
+    dev_u = np.zeros(counts[0].size)
+    dev_v = np.zeros(counts[1].size)
+    np.maximum.at(dev_u, span_u, np.maximum(du.max(axis=1), dc.max(axis=1)))
+    np.maximum.at(dev_v, span_v, np.maximum(dv.max(axis=0), dc.max(axis=0)))
+    cells = _predicted_cells(counts, dev_u, dev_v, tol, fine)
+    if cells * _CELL_BYTES > available_memory()[0]:
+        fits = _fitting_tolerance(counts, dev_u, dev_v, tol, fine)
+        _check_grid_memory(cells, tol, f"about {fits:.2g} fits")
+
+
+def _grid_triangles(X: np.ndarray, periodic) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices ``(N, 3)`` and triangles ``(M, 3)`` int64 of the point grid ``X`` (two per
+    cell); a periodic direction's last row of points is its first, so it is not repeated."""
     nu, nv = X.shape[:2]
-    per_u, per_v = spline.periodic
+    per_u, per_v = periodic
     iu = np.arange(nu - 1 if per_u else nu)
     iv = np.arange(nv - 1 if per_v else nv)
     verts = X[np.ix_(iu, iv)].reshape(-1, 3)
@@ -175,7 +208,7 @@ def triangulate(spline, tolerance: float, max_subdivisions: int = 1024):
     I, J = I.ravel(), J.ravel()
     a, b, c, d = vid(I, J), vid(I + 1, J), vid(I + 1, J + 1), vid(I, J + 1)
     tris = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return verts, tris.astype(np.int64), dev
+    return verts, tris.astype(np.int64)
 
 
 @export_options("tolerance", "max_subdivisions")
