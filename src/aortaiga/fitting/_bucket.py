@@ -1,6 +1,7 @@
 """Shape buckets: pad run-dependent sizes so one compiled fit serves many inputs.
 
-JAX compiles a jitted fit once per array shape (0.5-3 s each on a CPU). The persistent
+JAX compiles a jitted fit once per array shape (seconds each on a CPU, see
+docs/performance.md). The persistent
 compilation cache (:func:`aortaiga.enable_compilation_cache`) only helps when the next input
 has a shape that was compiled before, and in a reconstruction the batch size (number of
 sections) and the number of points along the vessel change with every scan. Eager (concrete)
@@ -37,8 +38,7 @@ def bucket_size(n: int, minimum: int = 8) -> int:
 def batch_bucket(b: int) -> int:
     """Batch sizes: exact up to 8, then the next multiple of 8. Padding a batch costs its
     share of every steady-state call (unlike padding a compile-time size), so the buckets are
-    finer than :func:`bucket_size`'s (measured: 100 sections padded to 128 took 1.3-1.6x as long
-    as unpadded; to 104, within the run-to-run noise)."""
+    finer than :func:`bucket_size`'s (docs/performance.md has the cost of a coarser rule)."""
     b = int(b)
     return b if b <= 8 else 8 * -(-b // 8)
 

@@ -177,7 +177,7 @@ class RefineProblem(eqx.Module):
         """The surface points at the samples, ``(n_su, n_sv, 3)`` mm (what the data term reads)."""
         Pw = (self.start + a[..., None] * self.directions) * self.weights[..., None]
         # homogeneous net (n_u, n_v, 4); along v only the p_v + 1 non-zero functions of each
-        # sample are gathered (a dense v-basis made the contraction 10x the cost)
+        # sample are gathered (a dense v-basis would multiply the contraction's cost)
         H = jnp.concatenate([Pw, self.weights[..., None]], axis=-1)
         T = jnp.einsum("ablk,bl->abk", jnp.einsum("ai,ijk->ajk", self.Bu, H)[:, self.Bv_index], self.Bv)
         return T[..., :3] / jnp.where(T[..., 3] > 0, T[..., 3], 1.0)[..., None]

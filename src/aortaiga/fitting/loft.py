@@ -175,8 +175,8 @@ def _map_sections(fn, secs, xp, *per_section):
     """``fn((knots, P, p), *args_i)`` for every section ``i``: a Python loop returning a list
     on the host (the eager path) and under tracing for sections of different shapes; under
     tracing, when the sections share their shapes, one ``jax.vmap`` returning stacked outputs
-    (one copy of ``fn`` in the compiled program instead of ``S``: measured 47 s -> 11 s of XLA
-    compilation of the gradient for 4 sections)."""
+    (one copy of ``fn`` in the compiled program instead of ``S``, which compiles several
+    times faster; docs/performance.md)."""
     shapes = {(tuple(s[0].shape), tuple(s[1].shape), s[2]) for s in secs}
     if xp is np or len(shapes) > 1:
         return [fn(sec, *(a[i] for a in per_section)) for i, sec in enumerate(secs)]

@@ -39,8 +39,8 @@ The fit is one optimistix problem whose kind follows the ``solver`` passed:
   per point, ``alpha_k = max(alpha_min, mu s^2 / (|C'(t_k)|^2 + mu s^2))``: the second term is
   the tangential curvature of the reduced objective (the tangential error and the anchor act
   as springs in series), below which the step overshoots and diverges; with it the step is
-  close to Gauss-Newton on the reduced objective (measured, 100 x 40 points: 16 / 45 steps
-  median / max, against 73 / 152 for the earlier uncorrected step with ``alpha = 0.1``). Plain
+  close to Gauss-Newton on the reduced objective (several times fewer steps than the
+  uncorrected step with a fixed ``alpha = 0.1``; docs/performance.md). Plain
   alternation (``alpha = 1``) converges only linearly and slowly - measured: not converged after
   1000 iterations on 40 noisy ellipse points - because parameters and control points are
   coupled along the curve; small ``alpha`` removes most of that coupling.
@@ -71,9 +71,9 @@ The fit is one optimistix problem whose kind follows the ``solver`` passed:
   point-distance (PDM) Hessian and the iteration degrades to the slow alternation, with it
   ``J^T J`` approximates the reduced Hessian (variable projection in the sense of Golub &
   Pereyra 1973 / Kaufman 1975, here eliminating the *nonlinear* unknowns). The same
-  derivative is therefore used everywhere. (An earlier variable projection the other way
+  derivative is therefore used everywhere. (A variable projection the other way
   round - eliminating ``P`` by a lineax least-squares solve inside a Levenberg-Marquardt over
-  ``t`` - failed: differentiating the inner solve raised lineax non-finite-input errors on
+  ``t`` - fails: differentiating the inner solve raises lineax non-finite-input errors on
   nearly rank-deficient trial steps. Here there is no inner linear solve.)
 
 Scalar-only solvers (``optx.Bisection``, ``optx.GoldenSearch``) and objects that are not

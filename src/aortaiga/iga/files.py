@@ -323,7 +323,7 @@ def _load_json(path: str | os.PathLike) -> tuple[Any, str]:
     if path.is_dir():
         raise FileFormatError(f"{source}: is a folder, expected an aortaiga JSON file")
     if path.is_file():
-        # parsed, every number becomes a Python float in a list: measured 4.5x the text
+        # parsed, every number becomes a Python float in a list: several times the text's size
         size = path.stat().st_size
         check_memory(size * JSON_PARSE_FACTOR, f"reading {path.name} ({size:,} bytes of JSON)",
                      "read a smaller file")
