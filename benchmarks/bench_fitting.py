@@ -87,10 +87,13 @@ def main():
         ("interpolate_closed uniform (reference)", lambda: interpolate_closed(D, 3, "uniform")),
         ("interpolate_closed chord", lambda: interpolate_closed(D, 3, "chord")),
         ("approximate_closed n=12 chord (Cholesky, default)", lambda: approximate_closed(D, 12)),
-        ("approximate_closed n=12 chord (QR)", lambda: approximate_closed(D, 12, options=FitOptions(linear_solver=lx.QR()))),
+        ("approximate_closed n=12 chord (QR)", lambda: approximate_closed(D, 12,
+                                                                          options=FitOptions(linear_solver=lx.QR()))),
         ("approximate_closed n=12 + smoothing", lambda: approximate_closed(D, 12, smoothing=1e-6)),
-        ("approximate_closed n=12 optx GaussNewton", lambda: approximate_closed(D, 12, options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))),
-        ("approximate_closed n=12 optx LevenbergMarquardt", lambda: approximate_closed(D, 12, options=FitOptions(solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)))),
+        ("approximate_closed n=12 optx GaussNewton", lambda: approximate_closed(D, 12,
+                                                                                options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))),
+        ("approximate_closed n=12 optx LevenbergMarquardt", lambda: approximate_closed(D, 12,
+                                                                                       options=FitOptions(solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)))),
     ]:
         first, steady, best = timed(fn, R)
         rows.append((name, first, steady))

@@ -80,13 +80,17 @@ def main():
     }
     for par in args.parametrizations.split(","):
         lsq = approximate_closed(E, 12, parametrization=par, options=FitOptions(n_project=4))
-        ref = fit_orthogonal_closed(E, 12, parametrization=par, options=OdfOptions(max_steps=4000, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
+        ref = fit_orthogonal_closed(E, 12, parametrization=par,
+                                    options=OdfOptions(max_steps=4000,
+                                                       solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
         print(f"[{par}] LSQ: max distance to the true ellipse, median {np.median(true_max(lsq)):.3f} mm")
         for name, solver in solvers.items():
             if args.solvers != "all" and name.split()[0] not in args.solvers.split(","):
                 continue
             try:
-                fit, first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par, options=OdfOptions(solver=solver, max_steps=1000)))
+                fit, first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par,
+                                                                         options=OdfOptions(solver=solver,
+                                                                                            max_steps=1000)))
             except FittingError as exc:
                 print(f"[{par}] {name:44s} FAILED: {str(exc)[:90]}", flush=True)
                 continue
@@ -96,7 +100,9 @@ def main():
                   f"steps {int(np.median(st))}/{int(st.max())}  true max (median) "
                   f"{np.median(true_max(fit)):.3f} mm  |P - P_ref| {dp:.1e} mm", flush=True)
         for mu in [float(x) for x in args.anchors.split(",") if x]:
-            fit, first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par, options=OdfOptions(anchor_weight=mu, max_steps=1000)))
+            fit, first, steady = timed(lambda: fit_orthogonal_closed(E, 12, parametrization=par,
+                                                                     options=OdfOptions(anchor_weight=mu,
+                                                                                        max_steps=1000)))
             st = np.asarray(fit.num_steps)
             print(f"[{par}] alternation anchor_weight={mu:<6g} steady {steady * 1e3:8.1f} ms  steps "
                   f"{int(np.median(st))}/{int(st.max())}  true max (median) {np.median(true_max(fit)):.3f} mm  "

@@ -26,7 +26,8 @@ T = jnp.linspace(0.0, float(N_CONTROL), 400, endpoint=False)  # dense parameters
 
 def enclosed_area(points_2d: jax.Array, solver=None) -> jax.Array:
     """Area (mm^2) enclosed by the closed least-squares fit of ``points_2d`` (m, 2)."""
-    fit = approximate_closed(points_2d, N_CONTROL, DEGREE, parametrization="uniform", options=FitOptions(solver=solver))
+    fit = approximate_closed(points_2d, N_CONTROL, DEGREE, parametrization="uniform",
+                             options=FitOptions(solver=solver))
     B = design_matrix(fit.knots, DEGREE, T * fit.knots[-DEGREE - 1] / N_CONTROL, periodic=True)
     c = B @ fit.control_points[:N_CONTROL]
     x, y = c[:, 0], c[:, 1]

@@ -93,7 +93,8 @@ def test_corrupt_or_stale_files_are_exported_again(export_dir):
     path.write_bytes(b"not a program")
     _exported._programs.clear()
     n = _exported.stats["exported"]
-    np.testing.assert_array_equal(np.asarray(approximate_open(line, 9, options=OpenFitOptions(bucket=True)).control_points), ref)
+    np.testing.assert_array_equal(np.asarray(approximate_open(line, 9,
+                                                              options=OpenFitOptions(bucket=True)).control_points), ref)
     assert _exported.stats["exported"] == n + 1
     # another source digest (aortaiga or a traced library changed): another key, another file
     digest = _exported._digest
@@ -121,5 +122,6 @@ def test_one_stored_program_serves_a_bucket(export_dir):
     rng = np.random.default_rng(4)
     before = len(_exported._programs)
     for m, n in ((100, 25), (113, 29), (127, 32)):  # one bucket of points and of control points
-        approximate_open(np.cumsum(rng.normal(size=(m, 3)), axis=0), n, options=OpenFitOptions(bucket=True))
+        approximate_open(np.cumsum(rng.normal(size=(m, 3)), axis=0), n,
+                         options=OpenFitOptions(bucket=True))
     assert len(_exported._programs) == before + 1

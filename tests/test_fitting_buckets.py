@@ -101,8 +101,12 @@ def test_padded_closed_batches_equal_exact_shapes(seed, b):
     r = rng.uniform(8, 16, (b, 1))
     D = np.stack([r * np.cos(th), 0.8 * r * np.sin(th), np.zeros((b, 20))], axis=-1)
     D = D + rng.normal(0, 0.05, D.shape)
-    _same(interpolate_closed(D, 3, "chord", options=FitOptions(bucket=True)), jax.jit(lambda d: interpolate_closed(d, 3, "chord"))(D), 1e-10)
-    _same(approximate_closed(D, 12, options=FitOptions(bucket=True)), jax.jit(lambda d: approximate_closed(d, 12))(D))
+    _same(interpolate_closed(D, 3, "chord",
+                             options=FitOptions(bucket=True)), jax.jit(lambda d: interpolate_closed(d,
+                                                3, "chord"))(D), 1e-10)
+    _same(approximate_closed(D, 12,
+                             options=FitOptions(bucket=True)), jax.jit(lambda d: approximate_closed(d,
+                                                12))(D))
 
 
 def test_one_compilation_serves_a_bucket(monkeypatch):
@@ -121,7 +125,8 @@ def test_one_compilation_serves_a_bucket(monkeypatch):
     th = np.linspace(0, 2 * np.pi, 17, endpoint=False)
     for b in (57, 60, 64):  # batch sizes in (56, 64]
         ring = np.stack([np.cos(th), np.sin(th), np.zeros(17)], -1) * 10.0
-        interpolate_closed(np.broadcast_to(ring, (b, 17, 3)) + rng.normal(0, 0.01, (b, 17, 3)), 3, options=FitOptions(bucket=True))
+        interpolate_closed(np.broadcast_to(ring, (b, 17, 3)) + rng.normal(0, 0.01, (b, 17, 3)), 3,
+                           options=FitOptions(bucket=True))
     assert closed_mod._interp_batch._cached._cache_size() == before + 1
 
 

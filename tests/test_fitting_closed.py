@@ -206,8 +206,10 @@ def test_optimistix_solvers_agree_with_direct_solve():
     pts = _section(np.random.default_rng(4), m=M)
     direct = approximate_closed(pts, 8, smoothing=1e-6)
     qr = approximate_closed(pts, 8, smoothing=1e-6, options=FitOptions(linear_solver=lx.QR()))
-    gn = approximate_closed(pts, 8, smoothing=1e-6, options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))
-    lm = approximate_closed(pts, 8, smoothing=1e-6, options=FitOptions(solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)))
+    gn = approximate_closed(pts, 8, smoothing=1e-6,
+                            options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))
+    lm = approximate_closed(pts, 8, smoothing=1e-6,
+                            options=FitOptions(solver=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)))
     for other in (qr, gn, lm):
         np.testing.assert_allclose(other.control_points, direct.control_points, rtol=0, atol=1e-8)
     assert int(gn.num_steps) >= 1 and int(direct.num_steps) == 0
@@ -259,7 +261,8 @@ def test_gradients_through_the_solves_match_finite_differences():
         return jnp.sum(jnp.sin(C / 7.0))
 
     def loss_gn(x):  # optimistix Gauss-Newton with the implicit adjoint
-        f = approximate_closed(x, 8, options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))
+        f = approximate_closed(x, 8,
+                               options=FitOptions(solver=optx.GaussNewton(rtol=1e-10, atol=1e-10)))
         return jnp.sum(f.control_points**2) / 1e3
 
     _fd_check(loss_interp, pts, idx)

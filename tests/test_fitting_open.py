@@ -114,7 +114,9 @@ def test_smoothing_energy_matches_scipy_normal_equations(order, bucket):
     rng = np.random.default_rng(11 + order)
     pts = _centerline(rng, m=2 * M)
     n, lam = 10, 3e-7 if order == 3 else 1e-4
-    fit = approximate_open(pts, n, 3, smoothing=lam, options=OpenFitOptions(fix_ends=False, smoothing_order=order, bucket=bucket))
+    fit = approximate_open(pts, n, 3, smoothing=lam,
+                           options=OpenFitOptions(fix_ends=False, smoothing_order=order,
+                                                  bucket=bucket))
     t, U = np.asarray(fit.parameters), np.asarray(fit.knots)
     A = BSpline.design_matrix(t, U, 3).toarray()
     x, w = np.polynomial.legendre.leggauss(3)
@@ -137,10 +139,12 @@ def test_third_derivative_energy_leaves_quadratics_unbiased(seed, lam):
     t = np.sort(np.r_[0.0, rng.uniform(0, 1, 30), 1.0])
     coef = rng.normal(scale=20.0, size=(3, 3))
     pts = coef[0] + t[:, None] * coef[1] + t[:, None] ** 2 * coef[2]
-    fit = approximate_open(pts, 8, 3, parameters=t, smoothing=lam, options=OpenFitOptions(fix_ends=False, smoothing_order=3))
+    fit = approximate_open(pts, 8, 3, parameters=t, smoothing=lam,
+                           options=OpenFitOptions(fix_ends=False, smoothing_order=3))
     ref = BSpline(np.asarray(fit.knots), np.asarray(fit.control_points), 3)(t)
     np.testing.assert_allclose(ref, pts, rtol=0, atol=1e-8 * (1 + np.abs(pts).max()))
-    bent = approximate_open(pts, 8, 3, parameters=t, smoothing=lam, options=OpenFitOptions(fix_ends=False, smoothing_order=2))
+    bent = approximate_open(pts, 8, 3, parameters=t, smoothing=lam,
+                            options=OpenFitOptions(fix_ends=False, smoothing_order=2))
     assert float(bent.residual_max) > float(fit.residual_max)
 
 

@@ -47,7 +47,9 @@ FAMILIES = {
 def sections():
     pts = _noisy_ellipses(3, 6)  # 6 x 40 unevenly spaced points, 0.1 mm noise
     lsq = approximate_closed(pts, 12, parametrization="uniform")
-    ref = fit_orthogonal_closed(pts, 12, parametrization="uniform", options=OdfOptions(max_steps=4000, anchor_weight=MU, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
+    ref = fit_orthogonal_closed(pts, 12, parametrization="uniform",
+                                options=OdfOptions(max_steps=4000, anchor_weight=MU,
+                                                   solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
     return pts, lsq, ref
 
 
@@ -56,7 +58,9 @@ def sections():
                                   for n in FAMILIES])
 def test_solver_family_beats_least_squares_and_agrees_with_alternation(sections, name):
     pts, lsq, ref = sections
-    fit = fit_orthogonal_closed(pts, 12, parametrization="uniform", options=OdfOptions(solver=FAMILIES[name], max_steps=1000, anchor_weight=MU))
+    fit = fit_orthogonal_closed(pts, 12, parametrization="uniform",
+                                options=OdfOptions(solver=FAMILIES[name], max_steps=1000,
+                                                   anchor_weight=MU))
     assert np.all(np.asarray(fit.success))
     t_lsq = np.array([_true_max_distance(lsq, i) for i in range(6)])
     t_fit = np.array([_true_max_distance(fit, i) for i in range(6)])
@@ -72,7 +76,10 @@ def test_solver_family_beats_least_squares_and_agrees_with_alternation(sections,
 
 def test_alternation_fixed_point_does_not_depend_on_tangential_weight(sections):
     pts, _, ref = sections
-    slow = fit_orthogonal_closed(pts, 12, parametrization="uniform", options=OdfOptions(tangential_weight=0.5, max_steps=4000, anchor_weight=MU, solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
+    slow = fit_orthogonal_closed(pts, 12, parametrization="uniform",
+                                 options=OdfOptions(tangential_weight=0.5, max_steps=4000,
+                                                    anchor_weight=MU,
+                                                    solver=optx.FixedPointIteration(rtol=1e-11, atol=1e-11)))
     assert np.abs(np.asarray(slow.control_points) - np.asarray(ref.control_points)).max() < 1e-7
     # the floor only slows it down: the step weight never goes below the reduced curvature
     assert np.all(np.asarray(slow.num_steps) >= np.asarray(ref.num_steps))
@@ -88,7 +95,8 @@ def test_gradient_through_implicit_adjoint_matches_finite_differences():
     G = jnp.asarray(np.random.default_rng(2).normal(size=(15, 2)))
 
     def loss(D):
-        fit = fit_orthogonal_closed(D, 12, parametrization="chord", options=OdfOptions(solver=solver, max_steps=200))
+        fit = fit_orthogonal_closed(D, 12, parametrization="chord",
+                                    options=OdfOptions(solver=solver, max_steps=200))
         return jnp.sum(fit.control_points * G)
 
     g = jax.jit(jax.grad(loss))(D0)
@@ -104,9 +112,11 @@ def test_gradient_through_implicit_adjoint_matches_finite_differences():
 def test_solvers_that_cannot_pose_this_problem_raise_fitting_error():
     pts = _noisy_ellipses(5, 1)[0]
     with pytest.raises(FittingError, match="one scalar unknown"):
-        fit_orthogonal_closed(pts, 12, options=OdfOptions(solver=optx.Bisection(rtol=1e-8, atol=1e-8)))
+        fit_orthogonal_closed(pts, 12,
+                              options=OdfOptions(solver=optx.Bisection(rtol=1e-8, atol=1e-8)))
     with pytest.raises(FittingError, match="one scalar unknown"):
-        fit_orthogonal_closed(pts, 12, options=OdfOptions(solver=optx.GoldenSearch(rtol=1e-8, atol=1e-8)))
+        fit_orthogonal_closed(pts, 12,
+                              options=OdfOptions(solver=optx.GoldenSearch(rtol=1e-8, atol=1e-8)))
     with pytest.raises(FittingError, match="must be an optimistix solver"):
         fit_orthogonal_closed(pts, 12, options=OdfOptions(solver=lx.LU()))
     with pytest.raises(FittingError, match="must be an optimistix solver"):
@@ -115,7 +125,9 @@ def test_solvers_that_cannot_pose_this_problem_raise_fitting_error():
     # (uniform parameters of uneven points, default anchor) diverges: reported, not returned
     bad_start = _noisy_ellipses(3, 1)[0]
     with pytest.raises(FittingError, match="did not converge"):
-        fit_orthogonal_closed(bad_start, 12, parametrization="uniform", options=OdfOptions(solver=optx.Newton(rtol=TOL, atol=TOL), max_steps=1000))
+        fit_orthogonal_closed(bad_start, 12, parametrization="uniform",
+                              options=OdfOptions(solver=optx.Newton(rtol=TOL, atol=TOL),
+                                                 max_steps=1000))
 
 
 @pytest.mark.slow

@@ -1,17 +1,18 @@
 """Shape buckets: pad run-dependent sizes so one compiled fit serves many inputs.
 
 JAX compiles a jitted fit once per array shape (seconds each on a CPU, see
-docs/performance.md). The persistent
-compilation cache (:func:`aortaiga.enable_compilation_cache`) only helps when the next input
-has a shape that was compiled before, and in a reconstruction the batch size (number of
-sections) and the number of points along the vessel change with every scan. Eager (concrete)
-fits called with ``bucket=True`` (the reconstruction pipeline does) therefore pad these sizes up to the next bucket (point and control-point counts to
-``8 * {1, 1.5, 2, 3, 4, 6, 8, ...}``, at most 50% padding; batch sizes to a multiple of 8, since
-every padded member costs steady-state time), and mask the padding out exactly: padded batch members are copies of
-the last one and are dropped, padded points carry weight 0 and padded unknowns are fixed by
-identity rows (see :mod:`aortaiga.fitting.open`). Padding costs steady-state time, so the
-default is exact shapes; traced calls (under ``jax.jit``/``grad``) always keep their exact
-shapes: there the caller's compilation is the one that matters.
+docs/performance.md). The persistent compilation cache
+(:func:`aortaiga.enable_compilation_cache`) only helps when the next input has a shape that was
+compiled before, and in a reconstruction the batch size (number of sections) and the number of
+points along the vessel change with every scan. Eager (concrete) fits called with
+``FitOptions(bucket=True)`` (the reconstruction pipeline does) therefore pad these sizes up to
+the next bucket (point and control-point counts to ``8 * {1, 1.5, 2, 3, 4, 6, 8, ...}``, at
+most 50% padding; batch sizes to a multiple of 8, since every padded member costs steady-state
+time), and mask the padding out exactly: padded batch members are copies of the last one and
+are dropped, padded points carry weight 0 and padded unknowns are fixed by identity rows (see
+:mod:`aortaiga.fitting.open`). Padding costs steady-state time, so the default is exact shapes;
+traced calls (under ``jax.jit``/``grad``) always keep their exact shapes: there the caller's
+compilation is the one that matters.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ Steps (:func:`loft`):
    puts its start nearest to the carried reference direction (exact, no resampling; residual
    misalignment at most half a span, and it does not accumulate). ``align="none"``: compatible sections are used as given.
 2. **Checks** (on the host for concrete sections; under JAX tracing with ``equinox.error_if``
-   or, with ``traced_checks=False``, not at all - see :func:`loft`): all sections wound the
+   or, with ``LoftOptions(traced_checks=False)``, not at all - see :func:`loft`): all sections wound the
    same way about the vessel direction
    (otherwise ``FittingError``: the surface would fold), and consecutive sections do not cross:
    every sample of section ``i + 1`` lies strictly ahead of the plane of section ``i`` and every

@@ -59,9 +59,9 @@ The fit is one optimistix problem whose kind follows the ``solver`` passed:
   start where the reduced Hessian is positive definite. Measured on 6 x 40 unevenly spaced
   noisy ellipse points with uniform start parameters: at the default anchor the Hessian is
   indefinite at the least-squares start (eigenvalues -1.6e-3 .. 0.15) and Newton diverges on 4
-  of 6 sections (reported as ``FittingError``, never returned); with ``anchor_weight=0.3`` it
-  converges in 4-7 steps. Prefer least squares (Gauss-Newton) or the alternation from poor
-  starts. The derivative of
+  of 6 sections (reported as ``FittingError``, never returned); with
+  ``OdfOptions(anchor_weight=0.3)`` it converges in 4-7 steps. Prefer least squares
+  (Gauss-Newton) or the alternation from poor starts. The derivative of
   ``t*`` follows from the implicit function theorem on the 1-D stationarity condition
   ``g = C'(t) . (C(t) - D) + mu s^2 (t - t0) = 0``: ``dt* = -(dg/dP dP + dg/dD dD +
   dg/dt0 dt0) / (dg/dt)``, supplied as a ``jax.custom_jvp`` (so it also serves the
