@@ -18,7 +18,6 @@ compilation is the one that matters.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .._config import device_array

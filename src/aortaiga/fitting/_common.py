@@ -284,7 +284,8 @@ def fit_options(options, cls: type, what: str):
         return options
     if isinstance(options, FitOptions) and issubclass(cls, FitOptions):
         return cls(**{f.name: getattr(options, f.name) for f in dataclasses.fields(FitOptions)})
-    raise FittingError(f"{what}: options must be a {cls.__name__} (or None), got "
+    article = "an" if cls.__name__[0] in "AEIOU" else "a"
+    raise FittingError(f"{what}: options must be {article} {cls.__name__} (or None), got "
                        f"{type(options).__name__}")
 
 
