@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -50,7 +51,7 @@ from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.host import design_matrix_host
 from ..splines.spline import NURBS
-from ._common import CurveFit, FitOptions, OpenFitOptions, is_concrete
+from ._common import CurveFit, FitOptions, OpenFitOptions, fit_options, is_concrete
 from .closed import interpolate_closed
 from .open import approximate_open, interpolate_open
 
@@ -264,9 +265,18 @@ def _check_winding(normals, centres, checks, xp):
     return side
 
 
-def _section_planes(secs, checks, xp):
-    """``(samples, centres (S, 3), unit normals (S, 3))`` of the sections, after the area,
-    winding and crossing checks (module docstring, step 2)."""
+class _Planes(NamedTuple):
+    """Where the sections lie: their samples (``S`` arrays ``(k, 3)``, stacked under tracing),
+    centroids ``(S, 3)`` and unit (winding) normals ``(S, 3)``, in mm."""
+
+    samples: list | jax.Array
+    centres: np.ndarray | jax.Array
+    normals: np.ndarray | jax.Array
+
+
+def _section_planes(secs, checks, xp) -> _Planes:
+    """The sections' :class:`_Planes`, after the area, winding and crossing checks (module
+    docstring, step 2)."""
     samples = _map_sections(lambda sec: _samples(sec, xp), secs, xp)
     centres = xp.stack([s.mean(axis=0) for s in samples])
     normals = xp.stack([_newell_normal(s - c, xp) for s, c in zip(samples, centres)])
@@ -283,7 +293,7 @@ def _section_planes(secs, checks, xp):
         _fail(checks, xp, (xp.min(a) <= 0) | (xp.max(b) >= 0),
               f"loft: sections {i} and {i + 1} cross or touch (or are out of order along the "
               "vessel); sections must be ordered and must not intersect")
-    return samples, centres, normals
+    return _Planes(samples, centres, normals)
 
 
 def _carried_frames(samples, centres, normals, xp) -> list:
@@ -303,7 +313,7 @@ def _carried_frames(samples, centres, normals, xp) -> list:
 def _align_by_angle(secs, planes, frames, n_control_u, checks, xp, bucket: bool):
     """``(U, nets (S, n_u, 3), n_u)``: every section resampled at equal polar angles from its
     carried frame and interpolated on one uniform periodic knot vector."""
-    _, centres, normals = planes
+    centres, normals = planes.centres, planes.normals
     S = len(secs)
     p_u = max(s[2] for s in secs)
     n_u = int(n_control_u) if n_control_u is not None else max(s[1].shape[0] for s in secs)
@@ -335,7 +345,7 @@ def _shift_to_frames(U, p_u: int, nets, planes, frames, xp):
     """Each net cyclically shifted to start at the span boundary whose curve point lies
     nearest (in polar angle) to the section's reference direction; a shift by whole spans of
     uniform periodic knots changes the parametrization, not the curve."""
-    _, centres, normals = planes
+    centres, normals = planes.centres, planes.normals
     n_u = nets.shape[1]
     lo, T = U[p_u], U[n_u + p_u] - U[p_u]
     t_k = lo + T * xp.arange(n_u) / n_u
@@ -434,10 +444,7 @@ def loft(curves: Sequence[NURBS] | CurveFit, degree_v: int = 3, *, n_control_v: 
     """
     if align not in ALIGNMENTS:
         raise FittingError(f"align must be one of {ALIGNMENTS}, got {align!r}")
-    options = LoftOptions() if options is None else options
-    if not isinstance(options, LoftOptions):
-        raise FittingError(f"loft: options must be a LoftOptions (or None), got "
-                           f"{type(options).__name__}")
+    options = fit_options(options, LoftOptions, "loft")
     secs = _sections(curves)
     # NumPy on concrete sections (the eager path, unchanged), jax.numpy under tracing
     xp = np if all(isinstance(s[1], np.ndarray) for s in secs) else jnp
