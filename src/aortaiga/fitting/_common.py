@@ -343,6 +343,13 @@ def open_parameters(points, parametrization: str) -> jax.Array:
     return cum / cum[..., -1:]
 
 
+def periodic_take(values: jax.Array, index: np.ndarray, period) -> jax.Array:
+    """``values[..., j mod s] + floor(j / s) * period`` for every ``j`` of ``index`` (any
+    shape): the ``s`` values ``(..., s)`` of one period, extended periodically."""
+    s = values.shape[-1]
+    return values[..., np.mod(index, s)] + np.floor_divide(index, s) * period
+
+
 def periodic_knots_jax(breakpoints: jax.Array, degree: int) -> jax.Array:
     """Periodic knots from breakpoints ``(..., s + 1)`` of one period -> ``(..., s + 2p + 1)``.
 
@@ -353,9 +360,7 @@ def periodic_knots_jax(breakpoints: jax.Array, degree: int) -> jax.Array:
     p = int(degree)
     s = breakpoints.shape[-1] - 1
     period = breakpoints[..., -1:] - breakpoints[..., :1]
-    j = np.arange(-p, s + p + 1)
-    base = breakpoints[..., np.mod(j, s)]
-    return base + np.floor_divide(j, s) * period
+    return periodic_take(breakpoints[..., :s], np.arange(-p, s + p + 1), period)
 
 
 def gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:

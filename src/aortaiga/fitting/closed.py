@@ -54,6 +54,7 @@ from ._common import (
     prepare_smoothing,
     prepare_weights,
     periodic_knots_jax,
+    periodic_take,
     project_points,
     raise_if_failed,
     run_batch,
@@ -106,7 +107,7 @@ def closed_breakpoints(params: jax.Array, period, degree: int, placement: str = 
         data = jnp.concatenate([tt[..., :1], mid, tt[..., -1:]], axis=-1)
     lo = -((p - 1) // 2) if p % 2 == 1 else -(p // 2) + 1
     idx = np.arange(m + 1)[:, None] + np.arange(lo, lo + p)[None, :]  # (m + 1, p)
-    ext = params[..., np.mod(idx, m)] + np.floor_divide(idx, m) * period
+    ext = periodic_take(params, idx, period)
     averaging = jnp.mean(ext, axis=-1)
     # ``placement`` may be traced (0 = data, 1 = averaging): one compilation serves both.
     return jnp.where(jnp.asarray(placement) == 0, data, averaging)
