@@ -244,7 +244,7 @@ def closed_lsq_system(D, w, t, knots, degree: int, smoothing, n_unique: int):
     return jnp.concatenate(rows, axis=0), jnp.concatenate(rhs, axis=0), A
 
 
-class _ApproxConfig(NamedTuple):
+class ClosedLsqConfig(NamedTuple):
     """Static settings of a batched closed least-squares fit: ``n`` distinct control points,
     degree ``p`` and the :class:`FitOptions` solvers."""
 
@@ -255,12 +255,32 @@ class _ApproxConfig(NamedTuple):
     n_project: int
 
 
-def _approx_one(D, w, mask, smoothing, parametrization, cfg: _ApproxConfig):
+class ClosedLsq(NamedTuple):
+    """One section's closed least-squares fit: knots, data parameters ``t (m,)``, the stacked
+    system ``M`` and data rows ``A`` of :func:`closed_lsq_system`, the distinct control points
+    ``P (n, dim)``, the solve's success and its optimistix steps."""
+
+    knots: jax.Array
+    t: jax.Array
+    M: jax.Array
+    A: jax.Array
+    P: jax.Array
+    ok: jax.Array
+    steps: jax.Array
+
+
+def uniform_closed_lsq(D, w, mask, smoothing, parametrization, cfg: ClosedLsqConfig) -> ClosedLsq:
+    """The least-squares fit of one section on the uniform knots ``t_i = i - p`` of ``[0, n]``."""
     n, p = cfg.n, cfg.p
     knots = jnp.asarray(uniform_periodic_knot_vector(n, p))  # t_i = i - p on [0, n]
     t = closed_parameters(D, parametrization, float(n), mask)
     M, R, A = closed_lsq_system(D, w, t, knots, p, smoothing, n)
-    P, ok, steps = solve_linear(M, R, cfg.solver, cfg.linear_solver)
+    return ClosedLsq(knots, t, M, A, *solve_linear(M, R, cfg.solver, cfg.linear_solver))
+
+
+def _approx_one(D, w, mask, smoothing, parametrization, cfg: ClosedLsqConfig):
+    p = cfg.p
+    knots, t, M, A, P, ok, steps = uniform_closed_lsq(D, w, mask, smoothing, parametrization, cfg)
     if smoothing is None:
         ok = ok & full_rank(M)
     resid = norm_safe(A @ P - D)
@@ -273,7 +293,7 @@ def _approx_one(D, w, mask, smoothing, parametrization, cfg: _ApproxConfig):
 
 
 @eqx.filter_jit
-def _approx_batch(D, w, mask, smoothing, parametrization, cfg: _ApproxConfig):
+def _approx_batch(D, w, mask, smoothing, parametrization, cfg: ClosedLsqConfig):
     return jax.vmap(lambda d, ww, mm: _approx_one(d, ww, mm, smoothing, parametrization, cfg))(
         D, w, mask)
 
@@ -361,7 +381,7 @@ def approximate_closed(points, n_control: int, degree: int = 3, parametrization:
             f"{what}: {int(counts.min())} points cannot determine {n} control points; use "
             "n_control <= number of points, or add smoothing"
         )
-    cfg = _ApproxConfig(n, p, options.solver, options.linear_solver, int(options.n_project))
+    cfg = ClosedLsqConfig(n, p, options.solver, options.linear_solver, int(options.n_project))
     fit = _fit_batch(_approx_batch, (flat, w, mask), (lam, parametrization_index(parametrization)),
                      cfg, options)
     return raise_if_failed(unflatten_batch(fit, batch), what)

@@ -95,13 +95,11 @@ import optimistix as optx
 
 from ..errors import FittingError
 from ..splines.basis import design_matrix
-from ..splines.knots import uniform_periodic_knot_vector
 from ._common import (
     Anchor,
     CurveFit,
     check_degree,
     check_parametrization,
-    closed_parameters,
     fit_options,
     parametrization_index,
     prepare_smoothing,
@@ -115,7 +113,7 @@ from ._common import (
     solve_linear,
     unflatten_batch,
 )
-from .closed import _prepare_closed, closed_lsq_system
+from .closed import ClosedLsqConfig, _prepare_closed, uniform_closed_lsq
 
 __all__ = ["fit_orthogonal_closed", "OdfOptions"]
 
@@ -370,12 +368,9 @@ class _OdfConfig(NamedTuple):
 
 def _odf_start(D, w, lam, mu, parametrization, cfg: _OdfConfig):
     """The least-squares start fit ``P0`` and the anchored problem around it."""
-    n, p = cfg.n, cfg.p
-    knots = jnp.asarray(uniform_periodic_knot_vector(n, p))
-    m = D.shape[0]
-    t0 = closed_parameters(D, parametrization, float(n))
-    M0, R0, _ = closed_lsq_system(D, w, t0, knots, p, lam, n)
-    P0, _, _ = solve_linear(M0, R0, None, cfg.linear_solver)  # the plain least-squares start
+    p, m = cfg.p, D.shape[0]
+    start = ClosedLsqConfig(cfg.n, p, None, cfg.linear_solver, 0)  # the plain least-squares start
+    knots, t0, M0, _, P0, _, _ = uniform_closed_lsq(D, w, None, lam, parametrization, start)
     S_rows = None if lam is None else M0[m:]  # the bending-energy rows (independent of t)
     sw = jnp.sqrt(w / jnp.sum(w))
     # the speed scale of the anchor, fixed at the start fit so that F is one fixed function
