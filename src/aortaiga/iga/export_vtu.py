@@ -29,7 +29,7 @@ then the interior, ``i`` fastest, then ``j``, then ``k``.
 VTK 9.0 changed that hexahedron order (the ``k`` edges at ``(p,q)`` and ``(0,q)`` were swapped
 before) and its XML reader converts files of format version < 2.1 from the old order, so files
 with hexahedra say ``version="2.2"`` (what VTK 9.0 writes for them); files of surfaces keep
-``version="1.0"`` as before. meshio (5.3) reads neither: it has no point count for the Bézier
+``version="1.0"``. meshio (5.3) reads neither: it has no point count for the Bézier
 cell types and refuses format versions 2.x.
 
 Each cell has its own points (element faces are not merged), so the file is a faithful
