@@ -13,6 +13,10 @@ are dropped, padded points carry weight 0 and padded unknowns are fixed by ident
 :mod:`aortaiga.fitting.open`). Padding costs steady-state time, so the default is exact shapes;
 traced calls (under ``jax.jit``/``grad``) always keep their exact shapes: there the caller's
 compilation is the one that matters.
+
+These two rules are the one bucketing policy: ragged section lists
+(:func:`~aortaiga.fitting.approximate_closed`) pad to :func:`bucket_size` too, and callers
+ask for buckets with ``FitOptions(bucket=True)`` instead of padding their batches themselves.
 """
 
 from __future__ import annotations
