@@ -14,9 +14,11 @@ are dropped, padded points carry weight 0 and padded unknowns are fixed by ident
 traced calls (under ``jax.jit``/``grad``) always keep their exact shapes: there the caller's
 compilation is the one that matters.
 
-These two rules are the one bucketing policy: ragged section lists
-(:func:`~aortaiga.fitting.approximate_closed`) pad to :func:`bucket_size` too, and callers
-ask for buckets with ``FitOptions(bucket=True)`` instead of padding their batches themselves.
+The bucketing policy lives here, and callers ask for buckets with ``FitOptions(bucket=True)``
+instead of padding their batches themselves. Ragged section lists
+(:func:`~aortaiga.fitting.approximate_closed`) keep their own, finer rule
+(:func:`ragged_length`): their padding is always on, and a change of the padded length moves
+the fit's last bits (the sums of the normal equations run over it).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 
 from .._config import device_array
 
-__all__ = ["bucket_size", "batch_bucket", "pad_batch", "pad_points", "take_batch"]
+__all__ = ["bucket_size", "batch_bucket", "ragged_length", "pad_batch", "pad_points", "take_batch"]
 
 
 def bucket_size(n: int, minimum: int = 8) -> int:
@@ -45,6 +47,12 @@ def batch_bucket(b: int) -> int:
     finer than :func:`bucket_size`'s (docs/performance.md has the cost of a coarser rule)."""
     b = int(b)
     return b if b <= 8 else 8 * -(-b // 8)
+
+
+def ragged_length(m: int) -> int:
+    """The common point count of a ragged list of closed sections: the longest one's ``m``
+    rounded up to a multiple of 8."""
+    return int(8 * np.ceil(int(m) / 8))
 
 
 def pad_batch(x, size: int) -> np.ndarray:

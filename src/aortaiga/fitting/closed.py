@@ -16,8 +16,8 @@ rejected as ambiguous; pass ``repeated_first=True/False`` to say which is meant.
 
 All functions take leading batch axes: ``points`` of shape ``B + (m, dim)`` is fitted in one
 jitted, vmapped call. :func:`approximate_closed` also takes a list of sections with different
-point counts; they are padded to a common length (the point-count bucket of
-:func:`aortaiga.fitting._bucket.bucket_size`, so similar batches share one compilation) and
+point counts; they are padded to a common length
+(:func:`aortaiga.fitting._bucket.ragged_length`, so similar batches share one compilation) and
 masked out of the fit.
 """
 
@@ -36,7 +36,7 @@ from .._config import device_array, host_or_traced
 from ..errors import FittingError, ShapeError
 from ..splines.basis import design_matrix
 from ..splines.knots import uniform_periodic_knot_vector
-from ._bucket import batch_bucket, bucket_size, pad_batch, take_batch
+from ._bucket import batch_bucket, pad_batch, ragged_length, take_batch
 from ._common import (
     CurveFit,
     FitOptions,
@@ -312,7 +312,7 @@ def _pad_sections(sections: Sequence, repeated_first, p, what):
     dims = {a.shape[1] for a in host}
     if len(dims) != 1:
         raise ShapeError(f"{what}: sections have different coordinate counts {sorted(dims)}")
-    big = bucket_size(max(a.shape[0] for a in host))  # similar batches share a compilation
+    big = ragged_length(max(a.shape[0] for a in host))  # similar batches share a compilation
     out = np.zeros((len(host), big, dims.pop()))
     mask = np.zeros((len(host), big), dtype=bool)
     for i, a in enumerate(host):
