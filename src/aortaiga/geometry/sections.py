@@ -336,15 +336,16 @@ def _fit_closed_batch(contours: list, n_control: int, degree: int):
 
     JAX compiles the fit once per array shape, so the shapes are bucketed: every contour is
     resampled to ``4 n`` points equally spaced in arclength (``n`` = control points, a
-    multiple of 4) and the fit pads the batch to its batch bucket (``bucket=True``,
-    :mod:`aortaiga.fitting._bucket`). Repeated calls (centerline refinement, final sections,
-    other patients) then reuse the compiled fit.
+    multiple of 4) and the batch is padded to a power of two (at least 8) with copies of the
+    last contour. Repeated calls (centerline refinement, final sections, other patients) then
+    reuse the compiled fit.
     """
     from ..fitting import FitOptions, approximate_closed
 
     m = 4 * int(n_control)
     batch = [_resample_polyline(c, m) for c in contours]
-    stack = np.stack(batch)
+    size = max(8, 1 << (len(batch) - 1).bit_length())
+    stack = np.stack(batch + [batch[-1]] * (size - len(batch)))
     try:
         fit = approximate_closed(stack, int(n_control), degree=int(degree),
                                  options=FitOptions(n_project=0, bucket=True))
