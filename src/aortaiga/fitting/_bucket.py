@@ -14,11 +14,12 @@ are dropped, padded points carry weight 0 and padded unknowns are fixed by ident
 traced calls (under ``jax.jit``/``grad``) always keep their exact shapes: there the caller's
 compilation is the one that matters.
 
-The bucketing policy lives here, and callers ask for buckets with ``FitOptions(bucket=True)``
-instead of padding their batches themselves. Ragged section lists
-(:func:`~aortaiga.fitting.approximate_closed`) keep their own, finer rule
-(:func:`ragged_length`): their padding is always on, and a change of the padded length moves
-the fit's last bits (the sums of the normal equations run over it).
+The bucketing rules live here; callers ask for them with ``FitOptions(bucket=True)``. Two
+older rules are kept as they are because any other padded size moves the fits' last bits
+(1e-14 mm: XLA's batched solves and the sums of the normal equations run over the padded
+axis): ragged section lists (:func:`~aortaiga.fitting.approximate_closed`) pad to
+:func:`ragged_length`, and ``aortaiga.geometry.sections`` pads its section batch to a power of
+two before asking for buckets (which then leave it as it is).
 """
 
 from __future__ import annotations
