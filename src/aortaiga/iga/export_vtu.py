@@ -29,7 +29,7 @@ then the interior, ``i`` fastest, then ``j``, then ``k``.
 VTK 9.0 changed that hexahedron order (the ``k`` edges at ``(p,q)`` and ``(0,q)`` were swapped
 before) and its XML reader converts files of format version < 2.1 from the old order, so files
 with hexahedra say ``version="2.2"`` (what VTK 9.0 writes for them); files of surfaces keep
-``version="1.0"`` as before. meshio (5.3) reads neither: it has no point count for the Bézier
+``version="1.0"``. meshio (5.3) reads neither: it has no point count for the Bézier
 cell types and refuses format versions 2.x.
 
 Each cell has its own points (element faces are not merged), so the file is a faithful
@@ -48,7 +48,7 @@ import numpy as np
 from .._atomic import atomic_write_text
 from ..errors import ExportError
 from ..splines.spline import NURBS
-from .export_common import bezier_data, check_surface
+from .export_common import bezier_data, check_surface, export_options
 
 __all__ = [
     "VTK_BEZIER_QUADRILATERAL",
@@ -266,6 +266,7 @@ def vtu_text(spline) -> str:
     return "\n".join(lines) + "\n"
 
 
+@export_options()
 def write_vtu(spline, path: str | os.PathLike) -> Path:
     """Write :func:`vtu_text` of ``spline`` (a surface, a volume, or patches of either) to
     ``path`` atomically; returns the path. Nothing is written when it raises."""
