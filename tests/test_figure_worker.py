@@ -7,9 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-import aortaiga.pipeline as pipeline
+import aortaiga._figure_job as figure_job_module
+from aortaiga._figure_job import FigureJob
 from aortaiga._figure_worker import _read_job
-from aortaiga.pipeline import _FigureJob
+from aortaiga.report import SectionSignals
 
 
 class _Out:
@@ -22,8 +23,9 @@ class _Out:
 
 def _job():
     s = np.linspace(0.0, 100.0, 12)
-    signals = {"s_mm": s, "d_min_mm": 20 + np.sin(s / 10), "d_max_mm": 24 + np.cos(s / 10),
-               "centres_lps": np.c_[s, 0.5 * s, -s], "segments": ["ascending"] * 4 + ["arch"] * 4 + ["descending"] * 4}
+    signals = {"sections": SectionSignals(
+        s_mm=s, d_min_mm=20 + np.sin(s / 10), d_max_mm=24 + np.cos(s / 10), centres_lps=np.c_[s, 0.5 * s, -s],
+        segments=["ascending"] * 4 + ["arch"] * 4 + ["descending"] * 4)}
     rng = np.random.default_rng(0)
     return {"figures": [
         ("signals", "signals", "signals.png", signals),
@@ -42,7 +44,7 @@ def _is_png(path) -> bool:
 
 
 def test_child_process_draws_the_figures(tmp_path):
-    job = _FigureJob(_folder(tmp_path))
+    job = FigureJob(_folder(tmp_path))
     assert job._proc is not None
     job.submit(_job())
     figs = job.publish(_Out(tmp_path))
@@ -56,8 +58,8 @@ def test_child_process_draws_the_figures(tmp_path):
 def test_cancelled_child_exits_and_leaves_nothing(tmp_path, monkeypatch):
     # However loaded the machine, the child must exit by itself (code 0), never be killed: the
     # finalizer's grace period is made longer than any start-up could take.
-    monkeypatch.setattr(pipeline, "_CANCEL_TIMEOUT_S", 600.0)
-    job = _FigureJob(_folder(tmp_path))
+    monkeypatch.setattr(figure_job_module, "_CANCEL_TIMEOUT_S", 600.0)
+    job = FigureJob(_folder(tmp_path))
     proc, folder = job._proc, job._dir
     del job  # a run that failed before its figures: the finalizer cancels the child
     assert proc.wait(timeout=600) == 0
@@ -75,7 +77,7 @@ def test_the_child_deletes_the_job_file_once_read(tmp_path):
 
 def test_without_a_child_the_figures_are_drawn_here(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "executable", str(tmp_path / "no-such-python"))
-    job = _FigureJob(_folder(tmp_path))
+    job = FigureJob(_folder(tmp_path))
     assert job._proc is None
     job.submit(_job())
     figs = job.publish(_Out(tmp_path))
@@ -83,7 +85,7 @@ def test_without_a_child_the_figures_are_drawn_here(tmp_path, monkeypatch):
 
 
 def test_a_drawing_error_in_the_child_is_raised_here(tmp_path):
-    job = _FigureJob(_folder(tmp_path))
+    job = FigureJob(_folder(tmp_path))
     bad = _job()
     bad["figures"].append(("histogram", "bad", "bad.png", None))
     job.submit(bad)
@@ -94,8 +96,8 @@ def test_a_drawing_error_in_the_child_is_raised_here(tmp_path):
 
 
 def test_a_hung_child_is_killed_and_the_figures_drawn_here(tmp_path, monkeypatch):
-    monkeypatch.setattr(pipeline, "_FIGURE_TIMEOUT_S", 0.5)
-    job = _FigureJob(_folder(tmp_path))
+    monkeypatch.setattr(figure_job_module, "_FIGURE_TIMEOUT_S", 0.5)
+    job = FigureJob(_folder(tmp_path))
     job._job = _job()  # submitted without the "go" line: the child waits forever
     figs = job.publish(_Out(tmp_path))
     assert job._proc.returncode != 0  # killed

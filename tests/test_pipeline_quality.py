@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from matplotlib.path import Path
 
-from aortaiga.pipeline import _inside_polygon
+from aortaiga.metrics import inside_polygon as _inside_polygon
 
 
 @settings(max_examples=60, deadline=None)

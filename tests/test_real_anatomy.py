@@ -20,7 +20,8 @@ def _wall_coverage(surface, truth, segment: str, tol: float = 1.5) -> float:
     """Fraction of the true wall of one segment (on the evaluated path) within ``tol`` mm of
     the NURBS surface."""
     from aortaiga.metrics import points_to_mesh_distance
-    from aortaiga.pipeline import _grid_mesh, _sample_surface
+    from aortaiga.metrics import grid_mesh as _grid_mesh
+    from aortaiga.pipeline import sample_surface as _sample_surface
 
     a, b = truth.segment_ranges[segment]
     lo, hi = max(a, truth.path_range[0]), min(b, truth.path_range[1])

@@ -1,13 +1,48 @@
 """aortaiga: thoracic-aorta MRA/CTA DICOM series to analysis-ready NURBS for isogeometric analysis.
 
-Importing aortaiga switches JAX to float64 (``jax_enable_x64``); see :mod:`aortaiga._config`.
 All geometry is in millimetres in DICOM patient coordinates (LPS) unless a name says otherwise.
+
+Importing :mod:`aortaiga` imports nothing heavy: the public names below are loaded on first
+access (PEP 562), so ``import aortaiga``, :mod:`aortaiga.errors` and the command line's help
+start without JAX. Float64 stays guaranteed: :mod:`aortaiga._config` switches JAX to 64-bit mode
+(``jax_enable_x64``) when it is imported, and every subpackage that uses JAX (``splines``,
+``fitting``, ``iga``, ``geometry``) imports it before anything else touches JAX.
 """
 
-from . import _config  # noqa: F401  (enables float64 before anything else touches JAX)
-from ._config import enable_compilation_cache, require_x64
-from . import errors
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "errors", "enable_compilation_cache", "require_x64"]
+#: public name -> (module, attribute; ``None``: the module itself)
+_LAZY = {
+    "errors": ("aortaiga.errors", None),
+    "reconstruct": ("aortaiga.pipeline", "reconstruct"),
+    "ReconstructOptions": ("aortaiga.reconstruct_options", "ReconstructOptions"),
+    "NURBS": ("aortaiga.splines", "NURBS"),
+    "read_nurbs": ("aortaiga.iga", "read_nurbs"),
+    "write_nurbs": ("aortaiga.iga", "write_nurbs"),
+    "export": ("aortaiga.iga", "export"),
+    "load_series": ("aortaiga.imaging", "load_series"),
+    "enable_compilation_cache": ("aortaiga._config", "enable_compilation_cache"),
+    "require_x64": ("aortaiga._config", "require_x64"),
+}
+
+__all__ = ["__version__", "errors", "reconstruct", "ReconstructOptions", "NURBS", "read_nurbs",
+           "write_nurbs", "export", "load_series", "enable_compilation_cache", "require_x64"]
+
+
+def __getattr__(name: str):
+    try:
+        module_name, attribute = _LAZY[name]
+    except KeyError:
+        raise AttributeError(f"module 'aortaiga' has no attribute {name!r}") from None
+    module = importlib.import_module(module_name)
+    value = module if attribute is None else getattr(module, attribute)
+    globals()[name] = value  # later accesses skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -37,7 +37,8 @@ def draw(job: dict, folder) -> dict[str, Path]:
     """Draw the figures of ``job`` into ``folder``; returns ``{title: path}``.
 
     ``job["figures"]`` is a list of ``(kind, title, file name, data)``: ``"signals"`` (keyword
-    arguments of :func:`aortaiga.report.signals_figure` without ``path``), ``"overlay"``
+    arguments of :func:`aortaiga.report.signals_figure` without ``path``: ``sections``, and
+    ``convergence`` where tracked), ``"overlay"``
     (:func:`aortaiga.report.sections_overlay_panels`), ``"views"``
     (:func:`aortaiga.report.orthogonal_views`) or ``"enhancement"`` (one 2-D slice for
     :func:`aortaiga.imaging.enhance.enhancement_figure`).

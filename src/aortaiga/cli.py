@@ -1,8 +1,10 @@
 """Command-line interface: ``aortaiga <command> ...``.
 
 This module only parses arguments, reports progress and turns errors into one-line messages
-with a non-zero exit code; the work is done by library functions (mostly in
-:mod:`aortaiga.pipeline`). Exit codes: 0 success, 2 bad input (an
+with a non-zero exit code; the work is done by library functions (:mod:`aortaiga.pipeline`,
+:mod:`aortaiga.file_commands`, :mod:`aortaiga.batch`). The modules that import JAX, matplotlib
+or the solvers are imported inside the command functions, so that ``--help``, a bad argument
+and the checks made before any work answer at once. Exit codes: 0 success, 2 bad input (an
 :class:`aortaiga.errors.AortaigaError`), 3 a feature that is not implemented yet, 1 anything
 unexpected.
 
@@ -54,7 +56,8 @@ def _add_refine(sub) -> None:
 
 
 def _run_refine(args) -> int:
-    from .pipeline import refine_file
+    _enable_compilation_cache()
+    from .file_commands import refine_file
 
     out = refine_file(
         args.input,
@@ -75,7 +78,8 @@ def _add_extract(sub) -> None:
 
 
 def _run_extract(args) -> int:
-    from .pipeline import extract_file
+    _enable_compilation_cache()
+    from .file_commands import extract_file
 
     print(extract_file(args.input, args.output))
     return 0
@@ -95,7 +99,7 @@ def _add_keep_descriptions(p) -> None:
 
 
 def _run_info(args) -> int:
-    from .pipeline import describe
+    from .file_commands import describe
 
     print(describe(args.path, keep_descriptions=args.keep_descriptions))
     return 0
@@ -114,7 +118,8 @@ def _add_export(sub) -> None:
 
 
 def _run_export(args) -> int:
-    from .pipeline import export_file
+    _enable_compilation_cache()
+    from .file_commands import export_file
 
     print(export_file(args.input, args.format, args.output, tolerance=args.tolerance))
     return 0
@@ -169,8 +174,8 @@ def _add_reconstruct_options(p) -> None:
 
 
 def _reconstruct_options(args) -> dict:
-    """The keyword arguments of :func:`aortaiga.pipeline.reconstruct` from
-    :func:`_add_reconstruct_options`' options."""
+    """The fields of :class:`aortaiga.ReconstructOptions` from :func:`_add_reconstruct_options`'
+    options (``batch`` shares them; the seed and series are each study's own)."""
     return dict(
         first_slice=args.first_slice,
         last_slice=args.last_slice,
@@ -191,17 +196,14 @@ def _reconstruct_options(args) -> dict:
 
 
 def _run_reconstruct(args) -> int:
+    from .reconstruct_options import ReconstructOptions
+
+    options = ReconstructOptions(seed_lps=args.seed, seed_voxel=args.seed_voxel, series=args.series,
+                                 **_reconstruct_options(args))  # checked before anything heavy is imported
+    _enable_compilation_cache()
     from .pipeline import reconstruct
 
-    result = reconstruct(
-        args.dicom_dir,
-        args.output,
-        seed_lps=args.seed,
-        seed_voxel=args.seed_voxel,
-        series=args.series,
-        progress=_progress(args),
-        **_reconstruct_options(args),
-    )
+    result = reconstruct(args.dicom_dir, args.output, options, progress=_progress(args))
     print(result.summary())
     return 0
 
@@ -215,6 +217,7 @@ def _add_demo(sub) -> None:
 
 
 def _run_demo(args) -> int:
+    _enable_compilation_cache()
     from .pipeline import demo
 
     result = demo(args.output, progress=_progress(args), volumes=args.volumes)
@@ -284,9 +287,9 @@ def _duration(seconds: float) -> str:
 
 def _run_batch(args) -> int:
     import os
-
     from pathlib import Path
 
+    _enable_compilation_cache()
     from .batch import CohortOptions, cohort_salt, dashboard_link, discover_studies, run_cohort
 
     if args.list:  # the ids this output folder gives (the salt of id-less studies is the folder's)
@@ -318,6 +321,14 @@ def _run_batch(args) -> int:
     for name in ("cohort.csv", "cohort.json", "cohort.html"):
         print(f"  {result.out / name}")
     return 0
+
+
+def _enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache, for the commands that compute (it imports JAX:
+    ``info`` and the checks before a command's work go without)."""
+    from ._config import enable_compilation_cache
+
+    enable_compilation_cache()
 
 
 # === main ==================================================================================
@@ -371,10 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    from . import enable_compilation_cache
     from .errors import AortaigaError
 
-    enable_compilation_cache()
     try:
         with _one_line_warnings(args.command):
             return globals()[f"_run_{args.command}"](args)

@@ -28,7 +28,6 @@ __all__ = [
     "TrackingError",
     "GeometryError",
     "ExportError",
-    "PipelineError",
     "OutputFolderError",
     "ResourceLimitError",
     "MetricError",
@@ -116,17 +115,13 @@ class TrackingError(SegmentationError):
     """Slice-by-slice tracking of the aorta failed."""
 
 
-# --- geometry / export / pipeline ----------------------------------------------------------
+# --- geometry / export / output folder --------------------------------------------------------
 class GeometryError(AortaigaError):
     """Centerline or cross-section construction failed."""
 
 
 class ExportError(AortaigaError):
     """A spline cannot be written in the requested solver format."""
-
-
-class PipelineError(AortaigaError):
-    """The reconstruction pipeline failed at a named stage."""
 
 
 class OutputFolderError(InputError):

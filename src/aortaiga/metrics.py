@@ -27,11 +27,13 @@ is the (area-)weighted mean of both directed distance sets together, and HD95 th
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage.measure import points_in_poly
 
 from .errors import EmptyMaskError, MetricError
 
@@ -53,6 +55,21 @@ __all__ = [
     "TruthDistances",
     "distances_to_truth",
     "centerline_distance",
+    "SectionPlane",
+    "PlaneGrid",
+    "PlaneCurves",
+    "distance_stats",
+    "inside_polygon",
+    "section_overlap",
+    "confusion_summary",
+    "surface_regularity",
+    "grid_mesh",
+    "sections_against_mask",
+    "segment_masks",
+    "wall_coverage",
+    "lofted_truth",
+    "reconstruction_quality",
+    "truth_metrics",
 ]
 
 
@@ -691,3 +708,352 @@ def centerline_distance(points, truth) -> dict[str, Any]:
         raise EmptyMaskError("no centerline point lies along the truth's evaluated path")
     dd = d[sel]
     return {"mean": float(dd.mean()), "median": float(np.median(dd)), "max": float(dd.max()), "n": int(sel.sum()), "distances": dd}
+
+
+# =============================================================================================
+# the quality of a reconstruction (report.json's "quality" and "truth")
+# =============================================================================================
+class SectionPlane(NamedTuple):
+    """A section's plane: ``centre`` ``(3,)`` LPS mm and the in-plane unit axes ``e1``, ``e2``
+    ``(3,)`` (the first two columns of the section's frame)."""
+
+    centre: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+
+
+class PlaneGrid(NamedTuple):
+    """A square pixel grid about a plane's centre: pixels of ``pixel_mm``, ``half_mm`` from the
+    centre to each side."""
+
+    pixel_mm: float
+    half_mm: float
+
+
+class PlaneCurves(NamedTuple):
+    """Curves where a surface meets the section planes: ``points`` ``(S, n_u, 3)`` LPS mm and
+    ``valid`` ``(S, n_u)`` bool (see :func:`aortaiga.pipeline.plane_sections`)."""
+
+    points: np.ndarray
+    valid: np.ndarray
+
+
+def distance_stats(d) -> dict:
+    """``{"mean", "median", "p95", "max", "n"}`` of ``|d|`` (mm); ``None`` entries when empty."""
+    d = np.abs(np.asarray(d, dtype=np.float64))
+    if d.size == 0:
+        return {"mean": None, "median": None, "p95": None, "max": None, "n": 0}
+    return {"mean": float(d.mean()), "median": float(np.median(d)), "p95": float(np.percentile(d, 95)),
+            "max": float(d.max()), "n": int(d.size)}
+
+
+def inside_polygon(poly, xy) -> np.ndarray:
+    """Even-odd point-in-polygon test of the points ``xy (M, 2)`` for the closed polygon
+    ``poly (V, 2)``, in plane coordinates centred near the polygon's middle: ``(M,)`` bool.
+
+    The exact test (:func:`skimage.measure.points_in_poly`) costs O(V) per point; it is run
+    only for points in the annulus that can contain the boundary: a point nearer the origin
+    than the boundary's nearest edge has the origin's status, and one beyond the farthest
+    vertex is outside.
+    """
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", -a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    r_in = float(np.min(np.linalg.norm(a + t[:, None] * ab, axis=1)))  # origin -> boundary
+    r_out = float(np.max(np.linalg.norm(poly, axis=1)))
+    r = np.hypot(xy[:, 0], xy[:, 1])
+    inner = r < r_in * (1.0 - 1e-9)
+    outer = r > r_out * (1.0 + 1e-9)
+    out = np.zeros(len(xy), dtype=bool)
+    if np.any(inner):
+        out[inner] = bool(points_in_poly(np.zeros((1, 2)), poly)[0])
+    band = ~(inner | outer)
+    out[band] = points_in_poly(xy[band], poly)
+    return out
+
+
+def section_overlap(curve_points, valid, plane: SectionPlane, reference_fn, grid: PlaneGrid,
+                    band_mm: float | None = None) -> Confusion:
+    """Confusion counts of the region bounded by one section curve (``curve_points (n_u, 3)``
+    LPS mm, where ``valid (n_u,)``) against a reference region ``reference_fn(points (M, 3))
+    -> bool (M,)`` on the pixel grid ``grid`` in the section's ``plane``.
+
+    With ``band_mm``, ``reference_fn`` (an expensive exact test) is evaluated only within
+    ``band_mm`` of the curve and on every 7th pixel elsewhere; away from the band the reference
+    is taken to agree with the curve, and if any of those checked pixels disagrees the whole
+    grid is evaluated (so the shortcut can never hide an error).
+    """
+    centre, e1, e2 = plane
+    q = curve_points[valid] - centre
+    poly = np.stack([q @ e1, q @ e2], axis=1)
+    n = int(np.ceil(2 * grid.half_mm / grid.pixel_mm))
+    ax = (np.arange(n) + 0.5) * grid.pixel_mm - grid.half_mm
+    X, Y = np.meshgrid(ax, ax, indexing="ij")
+    xy = np.stack([X.ravel(), Y.ravel()], axis=1)
+    ours = inside_polygon(poly, xy)
+    pts3 = centre + xy[:, :1] * e1 + xy[:, 1:] * e2
+    if band_mm is None:
+        ref = reference_fn(pts3)
+    else:
+        dense = np.concatenate([poly, 0.5 * (poly + np.roll(poly, -1, axis=0))])
+        near = cKDTree(dense).query(xy, distance_upper_bound=band_mm)[0] < band_mm
+        probe = near | (np.arange(len(xy)) % 7 == 0)
+        ref = ours.copy()
+        ref[probe] = reference_fn(pts3[probe])
+        if np.any(ref[probe & ~near] != ours[probe & ~near]):
+            ref = reference_fn(pts3)
+    return confusion(ours, ref)
+
+
+def confusion_summary(counts: Sequence[Confusion], segments) -> dict:
+    """Pooled and worst sensitivity, precision and accuracy of per-section ``counts``, over all
+    sections and per segment (``segments``: one name per section)."""
+    c = np.asarray([[k.tp, k.fp, k.fn, k.tn] for k in counts], dtype=np.float64).reshape(-1, 4)
+    seg = np.asarray(segments)
+
+    def stats(sel):
+        # The reference's accuracy counts no true negatives (the region is the union of the two
+        # areas), so it equals the Jaccard index: TP / (TP + FP + FN); see the module docstring.
+        tp, fp, fn, tn = c[sel].T
+        sens = tp / np.maximum(tp + fn, 1)
+        prec = tp / np.maximum(tp + fp, 1)
+        acc = tp / np.maximum(tp + fp + fn, 1)
+        T = c[sel].sum(axis=0)
+        return {
+            "sensitivity": float(T[0] / max(T[0] + T[2], 1)),
+            "precision": float(T[0] / max(T[0] + T[1], 1)),
+            "accuracy": float(T[0] / max(T[0] + T[1] + T[2], 1)),
+            "sensitivity_min": float(sens.min()) if sens.size else None,
+            "precision_min": float(prec.min()) if prec.size else None,
+            "accuracy_min": float(acc.min()) if acc.size else None,
+            "sections": int(sel.sum()),
+        }
+
+    out = {"all": stats(np.ones(len(c), bool))}
+    for name in _SEGMENTS:
+        sel = seg == name
+        if np.any(sel):
+            out[name] = stats(sel)
+    return out
+
+
+def surface_regularity(samples, centerline) -> dict:
+    """Regularity of a lofted surface from its samples (``samples.S``, ``samples.Su``,
+    ``samples.Sv``: points and first derivatives ``(n_u, n_v, 3)``): min |S_u x S_v| relative to
+    its median, and whether the normals point consistently outward (away from the centerline)."""
+    S = samples.S
+    cross = np.cross(samples.Su, samples.Sv)
+    jac = np.linalg.norm(cross, axis=-1)
+    med = float(np.median(jac))
+    # Outward: the normal points away from the closest centerline point.
+    c = centerline.points(centerline.closest(S.reshape(-1, 3))[0]).reshape(S.shape)
+    outward = np.einsum("...k,...k->...", cross, S - c)
+    frac_out = float(np.mean(outward > 0))
+    rel = float(jac.min() / med) if med > 0 else 0.0
+    return {
+        "min_jacobian_relative": rel,
+        "median_jacobian_mm2": med,
+        "normals_outward_fraction": frac_out,
+        # A fold or a collapsed patch shows as a tiny |S_u x S_v| or as normals that flip.
+        "regular": bool(rel > 1e-3 and (frac_out > 0.999 or frac_out < 0.001)),
+        "normals_orientation": "outward" if frac_out >= 0.5 else "inward",
+        "samples": int(jac.size),
+    }
+
+
+def grid_mesh(S) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of a surface sample grid ``(n_u, n_v, 3)``, periodic in u: ``(V, F)``."""
+    n_u, n_v = S.shape[:2]
+    i, j = np.meshgrid(np.arange(n_u), np.arange(n_v - 1), indexing="ij")
+    a = i * n_v + j
+    b = ((i + 1) % n_u) * n_v + j
+    F = np.concatenate([np.stack([a, b, b + 1], -1).reshape(-1, 3), np.stack([a, b + 1, a + 1], -1).reshape(-1, 3)])
+    return S.reshape(-1, 3), F
+
+
+def _mask_lookup(mask, affine):
+    """``points (M, 3) LPS mm -> (M,) bool``: the nearest voxel of ``mask`` (floor(x + 1/2), as
+    order-0 interpolation), False outside the volume; a direct lookup, without converting a
+    large mask to float."""
+    inv = np.linalg.inv(affine)
+    shape = np.asarray(mask.shape)
+
+    def in_mask(p):
+        idx = np.floor(p @ inv[:3, :3].T + inv[:3, 3] + 0.5).astype(np.intp)
+        inside = np.all((idx >= 0) & (idx < shape), axis=1)
+        out = np.zeros(len(p), dtype=bool)
+        out[inside] = mask[tuple(idx[inside].T)]
+        return out
+
+    return in_mask
+
+
+def _segment_diameters(sections) -> dict:
+    """Mean and largest section diameters and areas per segment."""
+    seg = np.asarray(sections.segments)
+    diam = {}
+    for name in _SEGMENTS:
+        sel = seg == name
+        if np.any(sel):
+            diam[name] = {
+                "d_min_mm_mean": float(np.mean(sections.d_min_mm[sel])),
+                "d_max_mm_mean": float(np.mean(sections.d_max_mm[sel])),
+                "d_max_mm_max": float(np.max(sections.d_max_mm[sel])),
+                "area_mm2_mean": float(np.mean(sections.areas_mm2[sel])),
+                "sections": int(sel.sum()),
+            }
+    return diam
+
+
+def sections_against_mask(curves: PlaneCurves, sections, axial, mask) -> dict:
+    """Sensitivity / precision / accuracy of the surface's plane sections against the
+    segmentation ``mask`` on the grid of ``axial`` (the reference's Table: B-spline sections vs
+    voxel contours), on a plane grid of a quarter of the finest voxel spacing (at most 200 x 200
+    samples per section)."""
+    frames = np.asarray(sections.frames)
+    in_mask = _mask_lookup(mask, axial.affine)
+    counts = []
+    for i in range(len(sections)):
+        half = 0.75 * float(sections.d_max_mm[i]) + 2 * float(axial.spacing.max())
+        pixel = max(float(axial.spacing.min()) / 4.0, 2 * half / 200.0)
+        plane = SectionPlane(sections.centres[i], frames[i, :, 0], frames[i, :, 1])
+        counts.append(section_overlap(curves.points[i], curves.valid[i], plane, in_mask, PlaneGrid(pixel, half)))
+    return confusion_summary(counts, sections.segments)
+
+
+def segment_masks(truth, s, code) -> dict:
+    """``{name: mask}`` of samples per segment; with a truth that knows its aortic root
+    (``root_range``: valve plane to the sinotubular junction) the root is its own entry and the
+    ascending aorta starts above it."""
+    out = {name: np.asarray(code) == k for k, name in enumerate(_SEGMENTS)}
+    root = getattr(truth, "root_range", None)
+    if root is not None:
+        in_root = (np.asarray(s) >= root[0]) & (np.asarray(s) < root[1])
+        out = {"root": out["ascending"] & in_root, "ascending": out["ascending"] & ~in_root,
+               "arch": out["arch"], "descending": out["descending"]}
+    return out
+
+
+def wall_coverage(truth, samples, tolerance_mm: float) -> dict:
+    """Area fraction of the true aortic wall on the evaluated path (branches left out) within
+    ``tolerance_mm`` of the surface sampled by ``samples.S`` ``(n_u, n_v, 3)``, overall and per
+    segment."""
+    pts, w, s, seg = truth.wall_samples()
+    V, F = grid_mesh(np.asarray(samples.S))
+    d = points_to_mesh_distance(pts, V, F)
+    hit = d <= tolerance_mm
+    out = {"all": float(np.sum(w * hit) / np.sum(w))}
+    for name, m in segment_masks(truth, s, seg).items():
+        out[name] = float(np.sum(w[m] * hit[m]) / np.sum(w[m])) if np.any(m) else None
+    return out
+
+
+def lofted_truth(truth, points) -> dict:
+    """Distances of the lofted surface's sample ``points (n, 3)`` to the truth (before the fit
+    to the image), overall and per segment, on the same sample grid as the final surface's."""
+    d, s, code = truth.closest(points)
+    on = truth.in_path(s)
+    dd = np.abs(d[on])
+    out = {"surface_median_mm": float(np.median(dd)) if dd.size else None,
+           "surface_p95_mm": float(np.percentile(dd, 95)) if dd.size else None, "surface_by_segment_mm": {}}
+    for name, m in segment_masks(truth, s, code).items():
+        if np.any(on & m):
+            out["surface_by_segment_mm"][name] = distance_stats(d[on & m])
+    return out
+
+
+def reconstruction_quality(samples, curves: PlaneCurves, centerline, sections, mesh, axial, mask,
+                           sagittal_check: dict) -> dict:
+    """The quality section of a reconstruction's report.
+
+    Args:
+        samples: surface samples (``points`` ``(n, 3)``, ``S``/``Su``/``Sv`` ``(n_u, n_v, 3)``).
+        curves: the surface's plane sections (:class:`PlaneCurves`).
+        centerline: the fitted centerline (``points``, ``closest``; :mod:`aortaiga.geometry`).
+        sections: the sampled sections (:class:`aortaiga.geometry.Sections`).
+        mesh: the marching-cubes lumen ``(vertices (V, 3), faces (F, 3))``.
+        axial, mask: the axial stack (``affine``, ``spacing``) and the segmentation on its grid.
+        sagittal_check: the centerline against the one of sagittal reformats, as the reference
+            matches them (:func:`aortaiga.geometry.reformat.sagittal_check`'s summary, or
+            ``{"error": why}``).
+    """
+    vertices, faces = mesh
+    q = {}
+    q["nurbs_to_marching_cubes_mm"] = distance_stats(points_to_mesh_distance(samples.points, vertices, faces))
+    q["surface"] = surface_regularity(samples, centerline)
+    q["sections_vs_segmentation"] = sections_against_mask(curves, sections, axial, mask)
+    q["plane_section_valid_fraction"] = float(curves.valid.mean())
+    q["sagittal_centerline_check_mm"] = sagittal_check
+    q["diameters"] = _segment_diameters(sections)
+    return q
+
+
+def _truth_surface(truth, points) -> dict:
+    """Surface distance to the truth (median/p95/max, per segment) and the fraction of the
+    evaluated path (1 mm bins) that the surface reaches."""
+    d, s, code = truth.closest(points)
+    on_path = truth.in_path(s)
+    out = {}
+    dd = np.abs(d[on_path])
+    out["surface_median_mm"] = float(np.median(dd)) if dd.size else None
+    out["surface_p95_mm"] = float(np.percentile(dd, 95)) if dd.size else None
+    out["surface_max_mm"] = float(dd.max()) if dd.size else None
+    per = {}
+    for name, m in segment_masks(truth, s, code).items():
+        sel = on_path & m
+        if np.any(sel):
+            per[name] = distance_stats(d[sel])
+    out["surface_by_segment_mm"] = per
+    s0, s1 = truth.path_range
+    bins = np.arange(s0, s1 + 1.0, 1.0)
+    hit = np.histogram(s[on_path & (np.abs(d) < 2.0)], bins=bins)[0] > 0
+    out["path_coverage"] = float(hit.mean()) if hit.size else 0.0
+    return out
+
+
+def _truth_centerline(truth, centerline, inside) -> dict:
+    """The centerline's samples against the true centerline on the path, and the fraction of
+    the whole centerline (path or not) inside the true lumen."""
+    cs = np.linspace(0.0, centerline.length_mm, max(100, int(centerline.length_mm)))
+    cp = centerline.points(cs)
+    _, s_true, _ = truth.closest(cp)
+    sel = truth.in_path(s_true)
+    cl_err = np.linalg.norm(cp - truth.aorta.point_at(s_true), axis=1)[sel]
+    return {"centerline_mean_mm": float(cl_err.mean()) if cl_err.size else None,
+            "centerline_max_mm": float(cl_err.max()) if cl_err.size else None,
+            "centerline_inside_lumen": float(np.mean(inside(cp)))}
+
+
+def _truth_sections(truth, curves: PlaneCurves, sections, inside) -> dict:
+    """The sections' diameters against the true diameter at the same place, and the surface's
+    plane sections against the true lumen (sensitivity / precision)."""
+    _, s_sec, _ = truth.closest(np.asarray(sections.centres))
+    sel = truth.in_path(s_sec)
+    D = truth.aorta.diameter_at(s_sec)
+    err = 0.5 * (np.abs(sections.d_min_mm - D) + np.abs(sections.d_max_mm - D))
+    out = {"diameter_mean_error_mm": float(err[sel].mean()) if np.any(sel) else None}
+    frames = np.asarray(sections.frames)
+    counts = []
+    for i in np.flatnonzero(sel):
+        half = 0.75 * float(sections.d_max_mm[i]) + 3.0
+        plane = SectionPlane(sections.centres[i], frames[i, :, 0], frames[i, :, 1])
+        counts.append(section_overlap(curves.points[i], curves.valid[i], plane, inside, PlaneGrid(0.2, half),
+                                      band_mm=1.0))
+    out["sections_vs_truth"] = confusion_summary(counts, np.asarray(sections.segments)[sel]) if counts else {}
+    return out
+
+
+def truth_metrics(truth, samples, curves: PlaneCurves, centerline, sections) -> dict:
+    """Errors of a reconstruction against an analytic phantom (``truth``:
+    :class:`aortaiga.imaging.phantom.PhantomTruth`): surface distance (median/p95/max, per
+    segment), coverage of the evaluated path, centerline distance, diameter error, sensitivity /
+    precision of the plane sections against the true lumen, and (where the truth has wall
+    samples) the wall's coverage within 1.5 mm."""
+    inside = getattr(truth, "inside", None) or (lambda p: truth.signed_distance(p) < 0)
+    out = _truth_surface(truth, samples.points)
+    out.update(_truth_centerline(truth, centerline, inside))
+    out.update(_truth_sections(truth, curves, sections, inside))
+    if hasattr(truth, "wall_samples"):
+        out["wall_within_1_5mm"] = wall_coverage(truth, samples, 1.5)
+    return out

@@ -7,6 +7,7 @@ The HTML file embeds its figures (base64 PNG), so it is one self-contained file.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import io
 import json
@@ -18,6 +19,8 @@ import numpy as np
 from ._atomic import atomic_write_bytes, atomic_write_text
 
 __all__ = [
+    "SectionSignals",
+    "ConvergenceSignal",
     "signals_figure",
     "sections_overlay_figure",
     "orthogonal_views_figure",
@@ -45,33 +48,53 @@ def _save(fig, path: Path) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def signals_figure(
-    s_mm: np.ndarray,
-    d_min_mm: np.ndarray,
-    d_max_mm: np.ndarray,
-    centres_lps: np.ndarray,
-    segments: Sequence[str],
-    path: str | Path,
-    convergence: np.ndarray | None = None,
-    convergence_index: np.ndarray | None = None,
-    arch_index: int | None = None,
-) -> Path:
-    """Diameters and centroid coordinates along the vessel (the reference's Figs. 5.1-5.4) and
-    the tracker's convergence signal (distance between consecutive centroids).
+@dataclasses.dataclass(frozen=True)
+class SectionSignals:
+    """The sections' signals along the vessel.
 
-    Args:
+    Attributes:
         s_mm: arclength of each section from the ascending end, shape ``(S,)``.
         d_min_mm, d_max_mm: section diameters, ``(S,)``.
         centres_lps: section centres, ``(S, 3)`` LPS mm.
         segments: ``S`` labels (ascending/arch/descending).
-        convergence: per-slice centroid distance (mm) and ``convergence_index`` its slice index.
-        arch_index: the first arch slice K (marked on the convergence plot).
     """
+
+    s_mm: np.ndarray
+    d_min_mm: np.ndarray
+    d_max_mm: np.ndarray
+    centres_lps: np.ndarray
+    segments: Sequence[str]
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvergenceSignal:
+    """The tracker's convergence signal: per-slice centroid distance ``values`` (mm) at the
+    axial slices ``slice_index`` (``None``: 0, 1, ...), and the first arch slice K
+    (``arch_index``, marked on the plot; ``None``: not found)."""
+
+    values: np.ndarray
+    slice_index: np.ndarray | None = None
+    arch_index: int | None = None
+
+
+def signals_figure(sections: SectionSignals, path: str | Path, convergence: ConvergenceSignal | None = None) -> Path:
+    """Diameters and centroid coordinates along the vessel (the reference's Figs. 5.1-5.4) and
+    the tracker's convergence signal (distance between consecutive centroids), as a PNG file
+    at ``path``."""
     plt = _pyplot()
     n_rows = 3 if convergence is not None else 2
     fig, axes = plt.subplots(n_rows, 1, figsize=(8, 3.0 * n_rows))
-    seg = np.asarray(segments)
-    ax = axes[0]
+    _plot_diameters(axes[0], sections)
+    _plot_centres(axes[1], sections)
+    if convergence is not None:
+        _plot_convergence(axes[2], convergence)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def _plot_diameters(ax, sections: SectionSignals) -> None:
+    seg = np.asarray(sections.segments)
+    s_mm, d_min_mm, d_max_mm = sections.s_mm, sections.d_min_mm, sections.d_max_mm
     for name, colour in _SEGMENT_COLOURS.items():
         sel = seg == name
         if np.any(sel):
@@ -81,26 +104,28 @@ def signals_figure(
     ax.set_ylabel("diameter [mm]")
     ax.legend(fontsize=7, ncol=3)
     ax.grid(alpha=0.3)
-    ax = axes[1]
+
+
+def _plot_centres(ax, sections: SectionSignals) -> None:
     for k, name in enumerate("xyz"):
-        ax.plot(s_mm, centres_lps[:, k], label=f"{name} (LPS)")
+        ax.plot(sections.s_mm, sections.centres_lps[:, k], label=f"{name} (LPS)")
     ax.set_xlabel("s [mm]")
     ax.set_ylabel("centre [mm]")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    if convergence is not None:
-        ax = axes[2]
-        idx = np.arange(len(convergence)) if convergence_index is None else convergence_index
-        ax.plot(idx, convergence, ".-")
-        if arch_index is not None:
-            ax.axvline(arch_index, color="tab:orange", ls="--", label=f"first arch slice K={arch_index}")
-            ax.legend(fontsize=7)
-        ax.set_xlabel("axial slice index")
-        ax.set_ylabel("centroid step [mm]")
-        ax.set_title("convergence signal")
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return _save(fig, Path(path))
+
+
+def _plot_convergence(ax, convergence: ConvergenceSignal) -> None:
+    values, arch_index = convergence.values, convergence.arch_index
+    idx = np.arange(len(values)) if convergence.slice_index is None else convergence.slice_index
+    ax.plot(idx, values, ".-")
+    if arch_index is not None:
+        ax.axvline(arch_index, color="tab:orange", ls="--", label=f"first arch slice K={arch_index}")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("axial slice index")
+    ax.set_ylabel("centroid step [mm]")
+    ax.set_title("convergence signal")
+    ax.grid(alpha=0.3)
 
 
 def sections_overlay_figure(

@@ -7,13 +7,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import inspect
 import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 from ..errors import InputError, OutputFolderError
+from ..reconstruct_options import ReconstructOptions
 from ._discover import Study, discover_studies
 from ._study import (BATCH_FOLDER, StudyJob, failed_record, limits_folder, read_record, records_folder, run_study,
                      staging_folder, study_fingerprint, warm_worker, write_record)
@@ -21,8 +21,8 @@ from ._table import CohortTable, complete
 
 __all__ = ["CohortOptions", "CohortProgress", "CohortResult", "run_cohort"]
 
-#: reconstruct's arguments that belong to each study, not to the cohort
-_PER_STUDY = {"dicom_dir", "out_dir", "seed_lps", "seed_voxel", "series", "progress", "truth"}
+#: reconstruct's options that belong to each study, not to the cohort
+_PER_STUDY = {"seed_lps", "seed_voxel", "series"}
 #: the least time between two rewrites of cohort.json while studies finish
 _JSON_PERIOD_S = 5.0
 #: the task keys name only the study (the dashboard shows them)
@@ -34,8 +34,8 @@ class CohortOptions:
     """How a cohort is run.
 
     Attributes:
-        reconstruct: keyword arguments of :func:`aortaiga.pipeline.reconstruct` shared by every
-            study (e.g. ``{"degree": 3, "partial": True}``); not the per-study ones (seed, series).
+        reconstruct: fields of :class:`aortaiga.ReconstructOptions` shared by every study (e.g.
+            ``{"degree": 3, "partial": True}``); not the per-study ones (seed, series).
         workers: worker processes of the local cluster (ignored with a ``client`` or ``scheduler``).
         threads_per_worker: studies one worker runs at once (1: each worker process runs one
             study at a time, the time and memory limits then apply to that study alone).
@@ -105,18 +105,14 @@ class CohortResult:
 def _check_options(options: CohortOptions) -> tuple[dict, int | None]:
     """The validated reconstruct arguments and the memory limit in bytes."""
     from .._resources import parse_size
-    from ..pipeline import _check_reconstruct_options, reconstruct
 
-    known = set(inspect.signature(reconstruct).parameters) - _PER_STUDY
+    known = set(ReconstructOptions.field_names()) - _PER_STUDY
     unknown = sorted(set(options.reconstruct) - known)
     if unknown:
         raise InputError(f"unknown reconstruct option(s) {', '.join(unknown)} for a cohort; "
                          f"the shared options are: {', '.join(sorted(known))}")
     kw = dict(options.reconstruct)
-    defaults = {k: p.default for k, p in inspect.signature(reconstruct).parameters.items() if k in known}
-    full = {**defaults, **kw}
-    _check_reconstruct_options(full["degree"], full["points_per_section"], full["n_sections"],
-                               full["first_slice"], full["last_slice"], full["start_angle_deg"])
+    ReconstructOptions(**kw)  # checks the values
     if options.workers < 1 or options.threads_per_worker < 1:
         raise InputError(f"--workers and --threads-per-worker must be at least 1, got {options.workers} "
                          f"and {options.threads_per_worker}")

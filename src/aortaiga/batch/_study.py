@@ -41,7 +41,7 @@ class StudyJob:
     """What every study of a cohort shares.
 
     Attributes:
-        reconstruct: keyword arguments of :func:`aortaiga.pipeline.reconstruct` (no seed, series,
+        reconstruct: fields of :class:`aortaiga.ReconstructOptions` (no seed, series,
             progress or truth: those are the study's).
         fingerprint: a hash of ``reconstruct`` and the aortaiga version (with the study's own
             inputs: :func:`study_fingerprint`); a study's outputs count as complete on
@@ -170,10 +170,10 @@ def _set_up_worker(nthreads: int | None = None) -> None:
     programs) once, so that a worker compiles only what no earlier run on this machine did;
     and where the report figures are drawn (:func:`_figures_in_child`)."""
     global _CACHE_ON
-    from ..pipeline import draw_figures_in_child
+    from .._figure_job import draw_figures_in_child
 
     if not _CACHE_ON:
-        from .. import enable_compilation_cache
+        from .._config import enable_compilation_cache
 
         enable_compilation_cache()
         _CACHE_ON = True
@@ -331,6 +331,7 @@ def _reconstruct_into(study: Study, out: Path, job: StudyJob, watchdog: _Watchdo
     import tempfile
 
     from ..pipeline import reconstruct
+    from ..reconstruct_options import ReconstructOptions
     from ._table import summarize
 
     def progress(message: str) -> None:
@@ -341,8 +342,9 @@ def _reconstruct_into(study: Study, out: Path, job: StudyJob, watchdog: _Watchdo
     staging_folder(out).mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f"{study.id}-", dir=staging_folder(out)))
     try:
-        result = reconstruct(study.source, stage / "out", seed_lps=study.seed_lps, seed_voxel=study.seed_voxel,
-                             series=study.series, progress=progress, **job.reconstruct)
+        options = ReconstructOptions(seed_lps=study.seed_lps, seed_voxel=study.seed_voxel, series=study.series,
+                                     **job.reconstruct)
+        result = reconstruct(study.source, stage / "out", options, progress=progress)
         try:
             summary = summarize(result.report, result.files, stage / "out")
         except Exception as exc:  # the study is done; only its table figures are missing

@@ -1,0 +1,106 @@
+"""The package and the command line start without JAX: ``import aortaiga`` is lazy (PEP 562),
+and ``--help``, a bad argument and the checks before a command's work import neither JAX nor
+matplotlib, pyvista or the solvers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import aortaiga
+
+SRC = str(Path(aortaiga.__file__).resolve().parent.parent)
+HEAVY = ("jax", "matplotlib", "pyvista", "optimistix", "lineax", "equinox")
+
+_WRAPPER = """
+import json, sys
+from aortaiga import cli
+try:
+    code = cli.main(sys.argv[1:])
+except SystemExit as exc:
+    code = exc.code
+print(json.dumps({"code": code, "loaded": [m for m in %r if m in sys.modules]}), file=sys.__stderr__)
+""" % (HEAVY,)
+
+
+def _python(*args, cwd=None) -> subprocess.CompletedProcess:
+    env = {"PYTHONPATH": SRC, "PATH": "/usr/bin:/bin", "AORTAIGA_JAX_CACHE": "off"}
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=120)
+
+
+def _cli(*argv) -> dict:
+    """Run ``aortaiga ARGV`` in a fresh interpreter: its exit code and the heavy modules it loaded."""
+    done = _python("-c", _WRAPPER, *map(str, argv))
+    return json.loads(done.stderr.strip().splitlines()[-1])
+
+
+def test_import_aortaiga_leaves_jax_out():
+    done = _python("-c", "import sys, aortaiga, aortaiga.errors; print(sorted(m for m in %r if m in sys.modules))"
+                   % (HEAVY,))
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
+
+
+def test_every_public_name_resolves():
+    done = _python("-c", "import aortaiga; [getattr(aortaiga, n) for n in aortaiga.__all__]; "
+                         "print(set(aortaiga.__all__) <= set(dir(aortaiga)))")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "True"
+    for name in aortaiga.__all__:
+        assert getattr(aortaiga, name) is not None
+    with pytest.raises(AttributeError, match="no attribute 'nonsense'"):
+        aortaiga.nonsense  # noqa: B018
+
+
+def test_x64_is_on_once_a_jax_subpackage_is_imported():
+    done = _python("-c", "import aortaiga.splines, jax; print(jax.config.read('jax_enable_x64'))")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "True"
+
+
+@pytest.mark.parametrize("argv, code", [
+    (["--help"], 0),
+    (["reconstruct", "--help"], 0),
+    (["reconstruct"], 2),  # argparse: the folder and -o are missing
+    (["reconstruct", "no-such-folder", "-o", "out", "--degree", "9"], 2),
+    (["reconstruct", "no-such-folder", "-o", "out", "--first-slice", "8", "--last-slice", "2"], 2),
+    (["--version"], 0),
+])
+def test_quick_answers_import_nothing_heavy(argv, code, tmp_path):
+    result = _cli(*argv)
+    assert result == {"code": code, "loaded": []}
+    assert not (tmp_path / "out").exists()
+
+
+_IGA_EAGER = pytest.mark.xfail(reason="aortaiga.iga.files and aortaiga.imaging import JAX at module level "
+                                      "(the readers' schema checks and DICOM headers need none)", strict=False)
+
+
+@pytest.mark.parametrize("kind", [pytest.param("nurbs", marks=_IGA_EAGER), pytest.param("dicom", marks=_IGA_EAGER),
+                                  pytest.param("not-json", marks=_IGA_EAGER)])
+def test_info_and_file_checks_import_no_jax(kind, tmp_path):
+    if kind == "nurbs":
+        path = tmp_path / "line.json"
+        path.write_text(json.dumps({
+            "format": "aortaiga.nurbs", "version": 1, "kind": "curve", "degrees": [1], "knots": [[0, 0, 1, 1]],
+            "periodic": [False], "control_points": [[0, 0, 0], [1, 0, 0]], "weights": [1, 1], "units": "mm",
+            "frame": "LPS"}))
+        result = _cli("info", path)
+    elif kind == "dicom":
+        (tmp_path / "empty").mkdir()
+        result = _cli("info", tmp_path / "empty")
+    else:
+        path = tmp_path / "broken.json"
+        path.write_text("{not json")
+        result = _cli("export", path, "--to", "stl", "-o", tmp_path / "x.stl")
+    assert result["loaded"] == []
+
+
+def test_python_m_aortaiga():
+    done = _python("-m", "aortaiga", "--help")
+    assert done.returncode == 0, done.stderr
+    assert "reconstruct" in done.stdout
