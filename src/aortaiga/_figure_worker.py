@@ -1,10 +1,10 @@
 """Draw the report's figures in a separate process (used by :mod:`aortaiga.pipeline`).
 
 matplotlib spends most of its time in Python (ticks, layout, artists), so a drawing thread
-holds the GIL against the quality stage it is meant to overlap: measured on two cores, the
-thread added ~3 s to a 12 s reconstruction. A child process draws on the other core instead.
+holds the GIL against the quality stage it is meant to overlap and slows the run down. A
+child process draws on the other core instead.
 
-Protocol (parent: :class:`aortaiga.pipeline._FigureJob`):
+Protocol (parent: :class:`aortaiga._figure_job.FigureJob`):
 
 1. The parent starts ``python -m aortaiga._figure_worker FOLDER`` early in the run (``FOLDER``
    is a private folder inside the run's staging folder); the child imports matplotlib and the

@@ -15,8 +15,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import time
+import warnings
+from pathlib import Path
+
+from . import __version__
+from .errors import AortaigaError
+from .reconstruct_options import ReconstructOptions
 
 
 def _progress(args):
@@ -196,8 +203,6 @@ def _reconstruct_options(args) -> dict:
 
 
 def _run_reconstruct(args) -> int:
-    from .reconstruct_options import ReconstructOptions
-
     options = ReconstructOptions(seed_lps=args.seed, seed_voxel=args.seed_voxel, series=args.series,
                                  **_reconstruct_options(args))  # checked before anything heavy is imported
     _enable_compilation_cache()
@@ -286,9 +291,6 @@ def _duration(seconds: float) -> str:
 
 
 def _run_batch(args) -> int:
-    import os
-    from pathlib import Path
-
     _enable_compilation_cache()
     from .batch import CohortOptions, cohort_salt, dashboard_link, discover_studies, run_cohort
 
@@ -352,13 +354,11 @@ def _no_numpy_hugepages() -> None:
 
     NumPy ``madvise(MADV_HUGEPAGE)``s every array of 4 MiB or more. Where the kernel's THP
     ``defrag`` setting is ``madvise`` (a common default), each such first touch may compact
-    memory synchronously: on the development machine that turned an 80 MB copy of the volume
-    from 0.04 s into 0.9-1.2 s, and a whole ``reconstruct`` from ~18 s into ~22 s. A short-lived
+    memory synchronously, which made the copies of the volume many times slower (the numbers are
+    in docs/performance.md). A short-lived
     command gains nothing from huge pages' fewer TLB misses. ``NUMPY_MADVISE_HUGEPAGE`` set in
     the environment is left to decide.
     """
-    import os
-
     if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
         return
     try:
@@ -375,15 +375,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.version:
-        from . import __version__
-
         print(__version__)
         return 0
     if not args.command:
         parser.print_help()
         return 2
-    from .errors import AortaigaError
-
     try:
         with _one_line_warnings(args.command):
             return globals()[f"_run_{args.command}"](args)
@@ -410,8 +406,6 @@ def _one_line_warnings(command: str):
     """Show warnings as one line each, ``aortaiga COMMAND: warning: ...``, without the source
     file and line that Python's default format adds (meaningless to a command-line user). The
     warning filters stay as they are; the previous display returns afterwards."""
-    import warnings
-
     def show(message, category, filename, lineno, file=None, line=None):
         text = " ".join(str(message).split())
         print(f"aortaiga {command}: warning: {text}", file=sys.stderr)
@@ -426,12 +420,10 @@ def _quick_xla_compiles() -> None:
 
     The command line's programs are small fits that run for milliseconds, while compiling
     them costs seconds on a machine's first run (later runs load them from the persistent
-    cache). Measured on ``reconstruct``: the fits compile in 2.5 s instead of 3.7 s at
-    ``--xla_backend_optimization_level=0``, with the same stage times afterwards. Must run
+    cache). At ``--xla_backend_optimization_level=0`` they compile markedly faster and run as
+    fast (docs/performance.md, "Reconstruction"). Must run
     before JAX starts its backend; a level already given in ``XLA_FLAGS`` is kept.
     """
-    import os
-
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         os.environ["XLA_FLAGS"] = (flags + " --xla_backend_optimization_level=0").strip()
@@ -443,15 +435,13 @@ def run() -> None:
     :func:`_quick_xla_compiles`), then a quick exit after a successful command. Calling
     :func:`main` itself (e.g. from Python) changes none of these process-wide settings.
 
-    Tearing down the interpreter after JAX has compiled and run something takes 0.5-0.7 s
-    (the XLA backend and its thread pools are destroyed one by one), a cost every CLI call
+    Tearing down the interpreter after JAX has compiled and run something takes a noticeable
+    part of a second (the XLA backend and its thread pools are destroyed one by one), a cost every CLI call
     would pay after its work is done. After success (every output already written and closed
     atomically, the figure process joined) the process ends with ``os._exit`` once its
     standard streams are flushed. After an error the normal exit runs, so that finalizers
     remove any temporary files of the failed run.
     """
-    import os
-
     _no_numpy_hugepages()
     _quick_xla_compiles()
     code = main()

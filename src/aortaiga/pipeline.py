@@ -1138,9 +1138,9 @@ def _open_output(out_dir, source, allow_dicom_output: bool):
 
 
 def _remove_old_figure_folders() -> None:
-    """Earlier versions drew the report figures in ``aortaiga-figures-*`` folders of the system
-    temp folder, which a killed run left behind (with the image data of its job): remove ours
-    that are older than an hour (they have no owner file to tell a live run)."""
+    """Remove the report figures' ``aortaiga-figures-*`` folders of the system temp folder
+    older than an hour: older aortaiga versions drew the figures there, and a killed run left
+    them behind with the image data of its job (they have no owner file to tell a live run)."""
     remove_abandoned(tempfile.gettempdir(), ("aortaiga-figures-",))
 
 
@@ -1213,7 +1213,7 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     n = np.asarray(normals, dtype=np.float64)
     # Signed plane distance of every table point, per plane, and squared distance to the
     # plane's centre, (S, n_u, 241) each, as two matrix products: the broadcast difference
-    # table - centre would be a (S, n_u, 241, 3) temporary, ~1 s of the quality stage.
+    # table - centre would be a (S, n_u, 241, 3) temporary, the bulk of the quality stage.
     flat = table.reshape(-1, 3)
     shape = (len(c), *table.shape[:2])
     f = (n @ flat.T).reshape(shape) - np.einsum("sk,sk->s", c, n)[:, None, None]

@@ -6,18 +6,33 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
+import logging
+import math
+import os
+import secrets
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import dask
+from dask.utils import parse_bytes
+from distributed import Client, LocalCluster, wait
+from distributed.scheduler import KilledWorker
+
+from .. import __version__
+from .._atomic import atomic_write_text
+from .._resources import parse_size
 from ..errors import InputError, OutputFolderError
 from ..reconstruct_options import ReconstructOptions
 from ._discover import Study, discover_studies
+from ._page import write_page
 from ._study import (BATCH_FOLDER, StudyJob, failed_record, limits_folder, read_record, records_folder, run_study,
                      staging_folder, study_fingerprint, warm_worker, write_record)
-from ._table import CohortTable, complete
+from ._table import COLUMNS, CohortTable, complete
 
 __all__ = ["CohortOptions", "CohortProgress", "CohortResult", "run_cohort"]
 
@@ -97,15 +112,11 @@ class CohortResult:
             import pandas as pd
         except ImportError:
             raise ImportError("CohortResult.dataframe needs pandas: pip install pandas") from None
-        from ._table import COLUMNS
-
         return pd.DataFrame([{c: r.get(c) for c in COLUMNS} for r in self.records], columns=list(COLUMNS))
 
 
 def _check_options(options: CohortOptions) -> tuple[dict, int | None]:
     """The validated reconstruct arguments and the memory limit in bytes."""
-    from .._resources import parse_size
-
     known = set(ReconstructOptions.field_names()) - _PER_STUDY
     unknown = sorted(set(options.reconstruct) - known)
     if unknown:
@@ -116,10 +127,6 @@ def _check_options(options: CohortOptions) -> tuple[dict, int | None]:
     if options.workers < 1 or options.threads_per_worker < 1:
         raise InputError(f"--workers and --threads-per-worker must be at least 1, got {options.workers} "
                          f"and {options.threads_per_worker}")
-    import math
-
-    from dask.utils import parse_bytes
-
     if options.time_limit_s is not None and not (math.isfinite(options.time_limit_s) and options.time_limit_s > 0):
         raise InputError(f"--time-limit must be a positive, finite number of seconds, got {options.time_limit_s}")
     memory = options.memory_limit
@@ -139,16 +146,12 @@ def _check_options(options: CohortOptions) -> tuple[dict, int | None]:
 
 
 def _fingerprint(kw: dict) -> str:
-    from .. import __version__
-
     text = json.dumps({"aortaiga": __version__, "reconstruct": kw}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _check_out(out: Path, inputs, resume: bool) -> None:
     """Refuse an output folder inside the input, or one holding another cohort (unless resuming)."""
-    import os
-
     out_real = os.path.realpath(out)
     if isinstance(inputs, (str, Path)):
         if not Path(inputs).exists():
@@ -167,9 +170,6 @@ def _check_out(out: Path, inputs, resume: bool) -> None:
 def _claimed(out: Path):
     """Hold ``OUT/.batch/lock`` for the run (a second driver on the same folder is refused) and
     clear what a killed run left in ``OUT/.batch/staging``."""
-    import fcntl
-    import shutil
-
     try:
         (out / BATCH_FOLDER).mkdir(parents=True, exist_ok=True)
         lock = open(out / BATCH_FOLDER / "lock", "a")
@@ -189,10 +189,6 @@ def cohort_salt(out: Path) -> str:
     """The output folder's secret (``OUT/.batch/salt``, made on first use): it salts the ids of
     studies that have neither a UID nor a file to hash, so that they cannot be traced back to
     a folder's name by trying names."""
-    import secrets
-
-    from .._atomic import atomic_write_text
-
     path = Path(out) / BATCH_FOLDER / "salt"
     try:
         return path.read_text().strip()
@@ -206,8 +202,6 @@ def _worker_env() -> dict:
     """The environment of local workers: the CLI's process settings (quick XLA compiles, no
     NumPy huge pages; see :func:`aortaiga.cli.run`), so a worker computes what ``aortaiga
     reconstruct`` computes."""
-    import os
-
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         flags = (flags + " --xla_backend_optimization_level=0").strip()
@@ -217,11 +211,6 @@ def _worker_env() -> dict:
 @contextlib.contextmanager
 def _connected(client, options: CohortOptions, memory: int | None):
     """A Dask client: the caller's, one of a running scheduler, or of a new LocalCluster."""
-    import logging
-
-    import dask
-    from distributed import Client, LocalCluster
-
     if client is not None:
         yield client
         return
@@ -337,8 +326,6 @@ class _Run:
 def _killed_record(study: Study, exc: BaseException) -> dict:
     """The record of a study whose task did not return: its worker died (or the task errored
     outside :func:`run_study`'s own handling)."""
-    from distributed.scheduler import KilledWorker
-
     if isinstance(exc, KilledWorker):
         reason = ("its worker died while reconstructing it, on every try (a crash, or the worker's "
                   "memory limit)")
@@ -362,10 +349,6 @@ def _run_all(client, run: _Run, todo: list[Study], study_fn) -> None:
     finishes. Holding the rest back (instead of submitting all) keeps a study that kills its
     worker from taking the studies queued behind it down too: the scheduler blames every task
     assigned to a dead worker."""
-    from distributed import wait
-
-    import secrets
-
     queue = list(reversed(todo))
     running: dict = {}
     token = secrets.token_hex(4)  # keys of this run only: another cohort on a shared scheduler has its own
@@ -459,7 +442,5 @@ def _run_cohort(run: _Run, client, memory: int | None, on_client, study_fn) -> C
     finally:
         run.table.close()
         run.write_json()
-        from ._page import write_page
-
         write_page(out, run.ordered(), run.timing())
     return CohortResult(records=run.ordered(), out=out, timing=run.timing())

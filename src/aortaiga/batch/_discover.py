@@ -16,7 +16,9 @@ import warnings
 from pathlib import Path
 
 from ..errors import AortaigaError, InputError
+from ..imaging.dicom import _has_preamble, list_series
 from ..imaging.formats import VOLUME_SUFFIXES
+from ._privacy import Scrubber, names_under
 
 __all__ = ["Study", "discover_studies", "series_study_id", "file_study_id"]
 
@@ -120,8 +122,6 @@ def _volume_study(path: Path) -> Study:
 def _series_of(entry: Path, root: Path, salt: str) -> list[Study]:
     """The studies in one top-level entry of the tree: its DICOM series (by UID) and volume
     files; one failed study when it holds neither or cannot be scanned."""
-    from ..imaging.dicom import list_series
-
     studies: list[Study] = []
     try:
         volumes = sorted(p for p in entry.rglob("*") if _is_volume_file(p))
@@ -145,8 +145,6 @@ def _series_of(entry: Path, root: Path, salt: str) -> list[Study]:
 
 
 def _scrubber(root: Path, entry: Path):
-    from ._privacy import Scrubber, names_under
-
     return Scrubber([root, entry], names_under(entry) | {p.name for p in entry.parents})
 
 
@@ -170,8 +168,6 @@ def _tree(root: Path, salt: str) -> list[Study]:
 
 def _looks_dicom(path: Path) -> bool:
     """A ``.dcm`` name or the DICOM preamble (the reader's own test)."""
-    from ..imaging.dicom import _has_preamble
-
     return path.name.lower().endswith(".dcm") or _has_preamble(path)
 
 

@@ -8,6 +8,7 @@ import html
 import io
 from pathlib import Path
 
+from .._atomic import atomic_write_text
 from ._table import SEGMENTS
 
 __all__ = ["write_page"]
@@ -73,8 +74,6 @@ def _study_rows(records: list[dict], out: Path) -> str:
 
 def write_page(out, records: list[dict], timing: dict) -> Path:
     """Write ``OUT/cohort.html`` (atomically) and return its path."""
-    from .._atomic import atomic_write_text
-
     out = Path(out)
     ok = sum(r.get("status") == "ok" for r in records)
     ratio = timing.get("ratio")

@@ -15,15 +15,27 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import importlib
 import json
 import os
 import shutil
+import tempfile
 import threading
 import time
 import warnings
 from pathlib import Path
 
+from .._atomic import atomic_write_text
+from .._config import enable_compilation_cache
+from .._figure_job import draw_figures_in_child
+from .._figure_worker import _warm_imports
+from .._resources import format_bytes
+from ..errors import AortaigaError
+from ..reconstruct_options import ReconstructOptions
+from ..report import _pyplot
 from ._discover import Study
+from ._privacy import Scrubber, names_under
+from ._table import summarize
 
 __all__ = ["StudyJob", "run_study", "records_folder", "limits_folder", "read_record", "write_record",
            "study_fingerprint"]
@@ -79,8 +91,6 @@ def staging_folder(out) -> Path:
 
 
 def write_record(out, record: dict) -> Path:
-    from .._atomic import atomic_write_text
-
     folder = records_folder(out)
     folder.mkdir(parents=True, exist_ok=True)
     return atomic_write_text(folder / f"{record['id']}.json", json.dumps(record, indent=1, allow_nan=False))
@@ -126,8 +136,6 @@ class _Watchdog:
         self._thread.join()
 
     def _watch(self) -> None:
-        from .._resources import format_bytes
-
         job = self._job
         while not self._stop.wait(_WATCH_PERIOD_S):
             rss = self._proc.memory_info().rss
@@ -140,8 +148,6 @@ class _Watchdog:
                                f"(the worker held {format_bytes(rss)})")
 
     def _exceeded(self, reason: str) -> None:
-        from .._atomic import atomic_write_text
-
         self.exceeded = reason
         if not self._killable:
             return
@@ -170,11 +176,7 @@ def _set_up_worker(nthreads: int | None = None) -> None:
     programs) once, so that a worker compiles only what no earlier run on this machine did;
     and where the report figures are drawn (:func:`_figures_in_child`)."""
     global _CACHE_ON
-    from .._figure_job import draw_figures_in_child
-
     if not _CACHE_ON:
-        from .._config import enable_compilation_cache
-
         enable_compilation_cache()
         _CACHE_ON = True
     draw_figures_in_child(_figures_in_child(nthreads))
@@ -197,18 +199,13 @@ def _figures_in_child(nthreads: int | None = None) -> bool:
 def warm_worker(dask_worker=None) -> bool:
     """Switch on the compilation cache and import what a reconstruction imports (run on each
     worker up front by ``client.run``, which passes the worker: otherwise the first study on
-    each worker pays ~1.4 s of imports, and matplotlib's on top where it draws the figures)."""
-    import importlib
-
+    each worker pays the imports, and matplotlib's on top where it draws the figures)."""
     nthreads = getattr(getattr(dask_worker, "state", None), "nthreads", None)
     _set_up_worker(nthreads)
     for name in ("pipeline", "fitting", "geometry", "iga.files", "imaging.formats", "imaging.reformat",
                  "imaging.surface", "imaging.track", "splines.bezier", "batch._table"):
         importlib.import_module(f"aortaiga.{name}")
     if not _figures_in_child(nthreads):
-        from .._figure_worker import _warm_imports
-        from ..report import _pyplot
-
         _warm_imports()  # the figures' imports: scikit-image's exposure module, ...
         _pyplot()  # ... and matplotlib's
     return True
@@ -260,8 +257,6 @@ def _root_names(root: str) -> frozenset:
 
 
 def _scrubber(job: StudyJob, study: Study):
-    from ._privacy import Scrubber, names_under
-
     names = set(names_under(study.source))
     for root in job.input_roots:
         names |= _root_names(root)
@@ -328,11 +323,7 @@ def _reconstruct_study(study: Study, out: Path, job: StudyJob, marker: Path) -> 
 
 def _reconstruct_into(study: Study, out: Path, job: StudyJob, watchdog: _Watchdog) -> dict:
     """The reconstruction, in a staging folder renamed to ``OUT/<id>`` once it is complete."""
-    import tempfile
-
-    from ..pipeline import reconstruct
-    from ..reconstruct_options import ReconstructOptions
-    from ._table import summarize
+    from ..pipeline import reconstruct  # here: a driver that only discovers studies never imports it
 
     def progress(message: str) -> None:
         if message.endswith(" ..."):
@@ -358,8 +349,6 @@ def _reconstruct_into(study: Study, out: Path, job: StudyJob, watchdog: _Watchdo
 
 
 def _failure(study: Study, exc: Exception, stage: str, scrub) -> dict:
-    from ..errors import AortaigaError
-
     if isinstance(exc, AortaigaError):
         return failed_record(study, scrub(str(exc)), stage, error=type(exc).__name__)
     if isinstance(exc, MemoryError):

@@ -16,6 +16,8 @@ import math
 import os
 from pathlib import Path
 
+from .._atomic import atomic_write_text
+
 __all__ = ["COLUMNS", "SEGMENTS", "summarize", "complete", "CohortTable"]
 
 SEGMENTS = ("ascending", "arch", "descending")
@@ -124,8 +126,6 @@ class CohortTable:
         self._file = None
 
     def start(self, records: list[dict]) -> None:
-        from .._atomic import atomic_write_text
-
         text = io.StringIO()
         writer = csv.writer(text, lineterminator="\n")
         writer.writerow(COLUMNS)
@@ -146,6 +146,4 @@ class CohortTable:
             self._file = None
 
     def write_json(self, document: dict) -> None:
-        from .._atomic import atomic_write_text
-
         atomic_write_text(self.json_path, json.dumps(document, indent=1, allow_nan=False))
