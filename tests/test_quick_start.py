@@ -32,9 +32,9 @@ def _python(*args, cwd=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=120)
 
 
-def _cli(*argv) -> dict:
+def _cli(*argv, cwd=None) -> dict:
     """Run ``aortaiga ARGV`` in a fresh interpreter: its exit code and the heavy modules it loaded."""
-    done = _python("-c", _WRAPPER, *map(str, argv))
+    done = _python("-c", _WRAPPER, *map(str, argv), cwd=cwd)
     return json.loads(done.stderr.strip().splitlines()[-1])
 
 
@@ -71,7 +71,7 @@ def test_x64_is_on_once_a_jax_subpackage_is_imported():
     (["--version"], 0),
 ])
 def test_quick_answers_import_nothing_heavy(argv, code, tmp_path):
-    result = _cli(*argv)
+    result = _cli(*argv, cwd=tmp_path)
     assert result == {"code": code, "loaded": []}
     assert not (tmp_path / "out").exists()
 
