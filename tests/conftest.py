@@ -17,7 +17,7 @@ settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True
 if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
     settings.load_profile("ci")
 
-import aortaiga  # noqa: F401  (float64 on)
+import aortaiga._config  # noqa: F401  (float64 on: `import aortaiga` alone is lazy and leaves JAX alone)
 
 # Share compiled XLA code between the test processes (pytest-xdist workers) and runs: most of
 # the suite's time is JAX compilation of the same functions at the same shapes.

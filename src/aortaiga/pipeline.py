@@ -448,10 +448,16 @@ def _check_slice_range(axial: Volume, options: ReconstructOptions) -> None:
             )
 
 
-def _check_orientation(volume, source, trust: bool, say):
-    """The header's orientation against the image, right after loading: ``(finding, the
-    report's warning text or None)``; the warning shown names the input, the report's copy
-    does not.
+class _OrientationCheck(NamedTuple):
+    """The orientation check's ``finding`` and the report's warning text (``None``: none)."""
+
+    finding: OrientationFinding
+    report_warning: str | None
+
+
+def _check_orientation(volume, source, trust: bool, say: Progress) -> _OrientationCheck:
+    """The header's orientation against the image, right after loading; the warning shown
+    names the input, the report's copy does not.
 
     Raises:
         OrientationError: strong evidence against the header, unless ``trust``.
@@ -459,11 +465,11 @@ def _check_orientation(volume, source, trust: bool, say):
     finding = check_orientation(volume)
     if finding.consistent:
         say(f"orientation: {finding.explanation}")
-        return finding, None
+        return _OrientationCheck(finding, None)
     if finding.strong and not trust:
         raise OrientationError(refusal_message(finding, volume, source))
     warnings.warn(warning_message(finding, volume, source, trusted=trust), UserWarning, stacklevel=4)
-    return finding, warning_message(finding, volume, None, trusted=trust)
+    return _OrientationCheck(finding, warning_message(finding, volume, None, trusted=trust))
 
 
 def _find_seed(loaded: Loaded, options: ReconstructOptions) -> Seed:
@@ -471,22 +477,21 @@ def _find_seed(loaded: Loaded, options: ReconstructOptions) -> Seed:
     on a series whose orientation looks wrong, the error says what the image suggests."""
     given = options.seed_lps is not None or options.seed_voxel is not None
     try:
-        point, how = _seed_from_args(loaded.volume, loaded.axial, options.seed_lps, options.seed_voxel)
+        return _seed_from_args(loaded.volume, loaded.axial, options.seed_lps, options.seed_voxel)
     except SeedError as exc:
         if loaded.orientation.consistent or given:
             raise
         raise SeedError(f"{exc}; {seed_hint(loaded.orientation, loaded.volume)}") from None
-    return Seed(point, how)
 
 
-def _seed_from_args(volume, axial, seed_lps, seed_voxel):
+def _seed_from_args(volume, axial, seed_lps, seed_voxel) -> Seed:
     """The seed in LPS mm from ``--seed`` (LPS) or ``--seed-voxel I J K`` (column, row, slice
     of the series as stored), or found automatically on the axial stack."""
     if seed_lps is not None:
         seed = np.asarray(seed_lps, dtype=np.float64)
         if seed.shape != (3,) or not np.all(np.isfinite(seed)):
             raise SeedError("--seed needs three finite numbers X Y Z (LPS mm)")
-        return seed, "given (LPS)"
+        return Seed(seed, "given (LPS)")
     if seed_voxel is not None:
         i, j, k = (int(v) for v in seed_voxel)
         index = np.array([k, j, i], dtype=np.float64)  # array axis order (slice, row, column)
@@ -495,8 +500,8 @@ def _seed_from_args(volume, axial, seed_lps, seed_voxel):
                 f"--seed-voxel {i} {j} {k} (column, row, slice) lies outside the series of "
                 f"{volume.shape[2]} columns x {volume.shape[1]} rows x {volume.shape[0]} slices"
             )
-        return volume.index_to_lps(index), "given (voxel)"
-    return find_descending_aorta_seed(axial), "automatic"
+        return Seed(volume.index_to_lps(index), "given (voxel)")
+    return Seed(find_descending_aorta_seed(axial), "automatic")
 
 
 def _higher_automatic_seed(axial, seed: Seed) -> Seed | None:
@@ -756,7 +761,14 @@ def _sample_untangled(axial, track: TrackingResult, centerline: CenterlineStage,
     return sections
 
 
-def _leave_out_failed(sections: Sections, degree: int) -> tuple[Sections, list[float]]:
+class _KeptSections(NamedTuple):
+    """The sections to loft and the stations (mm) of those left out."""
+
+    sections: Sections
+    left_out_s_mm: list[float]
+
+
+def _leave_out_failed(sections: Sections, degree: int) -> _KeptSections:
     """The sections to loft, and the stations (mm) of those left out.
 
     Failed interior sections (:data:`_HARD_FLAGS`) are left out; the surface bridges them
@@ -776,8 +788,8 @@ def _leave_out_failed(sections: Sections, degree: int) -> tuple[Sections, list[f
                                   np.asarray(sections.frames)[:, :, 2], ~flagged)
     dropped = [float(x) for x in np.asarray(sections.stations_mm)[flagged]]
     if np.count_nonzero(~flagged) >= degree + 2 and dropped:
-        return sections.select(~flagged), dropped
-    return sections, []
+        return _KeptSections(sections.select(~flagged), dropped)
+    return _KeptSections(sections, [])
 
 
 def _announce_sections(stage: SectionsStage, options: ReconstructOptions, say: Progress) -> None:
@@ -815,17 +827,25 @@ def _loft(sections: Sections, degree: int) -> NURBS:
     return loft(fits, degree_v=degree, align="none", bucket=True)
 
 
-def _refine_to_image(surface, volume):
+class _Refinement(NamedTuple):
+    """The surface fitted to the image (or the lofted one, where the fit was left out) and the
+    report's ``refine_to_image`` section."""
+
+    surface: NURBS
+    report: dict
+
+
+def _refine_to_image(surface, volume) -> _Refinement:
     """The lofted ``surface`` fitted to the lumen edge of ``volume`` (the series as acquired:
-    its own voxels, whose box the edge model assumes): ``(surface, report dict)``. Where the
-    fit cannot be made the lofted surface stands and the report says why."""
+    its own voxels, whose box the edge model assumes). Where the fit cannot be made the lofted
+    surface stands and the report says why."""
     try:
         image = lumen_image(volume, sample_surface(surface, n_u=48, per_element_v=2).points)
         result = refine_to_image(surface, image)
     except (FittingError, InputError) as exc:
         warnings.warn(f"refine-to-image left out: {exc}", UserWarning, stacklevel=4)
-        return surface, {"applied": False, "reason": str(exc)}
-    return result.surface, {"applied": True, **result.report.as_dict()}
+        return _Refinement(surface, {"applied": False, "reason": str(exc)})
+    return _Refinement(result.surface, {"applied": True, **result.report.as_dict()})
 
 
 # --- quality -------------------------------------------------------------------------------
@@ -838,8 +858,8 @@ def _quality(axial, track: TrackingResult, centerline: CenterlineStage, sections
     if figure_job is not None:
         figure_job.submit(figure_data(axial, track, secs, samples))
     frames = np.asarray(secs.frames)
-    curves = PlaneCurves(*plane_sections(surface, secs.centres, frames[:, :, 2],
-                                         max_distance=np.asarray(secs.d_max_mm) + 2.0 * float(axial.spacing.max())))
+    curves = plane_sections(surface, secs.centres, frames[:, :, 2],
+                            max_distance=np.asarray(secs.d_max_mm) + 2.0 * float(axial.spacing.max()))
     cl = centerline.centerline
     try:
         sagittal = sagittal_check(cl, track.mask_axial, axial.affine).summary()
@@ -1194,13 +1214,13 @@ def sample_surface(surface, n_u: int = 96, per_element_v: int = 8) -> SurfaceSam
     return SurfaceSamples(uu, vv, d[..., 0, 0, :], d[..., 1, 0, :], d[..., 0, 1, :])
 
 
-def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 8, max_distance=None):
+def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 8, max_distance=None) -> PlaneCurves:
     """Curves where the lofted surface meets the section planes.
 
     For every plane ``i`` (centre ``centres[i]``, unit normal ``normals[i]``, LPS mm) and each
     of ``n_u`` equally spaced u, solves ``(S(u, v) - c_i) . n_i = 0`` for ``v`` by Newton's
-    method started from the closest v of a coarse table. Returns points ``(S, n_u, 3)`` and a
-    boolean ``(S, n_u)`` that is False where Newton left the domain, did not converge, or (with
+    method started from the closest v of a coarse table. Returns :class:`PlaneCurves`: points
+    ``(S, n_u, 3)`` and a boolean ``valid`` ``(S, n_u)`` that is False where Newton left the domain, did not converge, or (with
     ``max_distance``, shape ``(S,)`` mm) landed farther than that from the plane's centre, i.e. on
     another limb of the vessel that the same plane also cuts.
     """
@@ -1244,7 +1264,7 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     if max_distance is not None:
         far = np.linalg.norm(pts - c[:, None, :], axis=-1) > np.asarray(max_distance, dtype=np.float64)[:, None]
         good &= ~far
-    return pts, good
+    return PlaneCurves(pts, good)
 
 
 # === demo ==================================================================================
