@@ -63,7 +63,7 @@ def _add_refine(sub) -> None:
 
 
 def _run_refine(args) -> int:
-    _enable_compilation_cache()
+    _prepare_to_compute()
     from .file_commands import refine_file
 
     out = refine_file(
@@ -85,7 +85,7 @@ def _add_extract(sub) -> None:
 
 
 def _run_extract(args) -> int:
-    _enable_compilation_cache()
+    _prepare_to_compute()
     from .file_commands import extract_file
 
     print(extract_file(args.input, args.output))
@@ -125,7 +125,7 @@ def _add_export(sub) -> None:
 
 
 def _run_export(args) -> int:
-    _enable_compilation_cache()
+    _prepare_to_compute()
     from .file_commands import export_file
 
     print(export_file(args.input, args.format, args.output, tolerance=args.tolerance))
@@ -205,7 +205,7 @@ def _reconstruct_options(args) -> dict:
 def _run_reconstruct(args) -> int:
     options = ReconstructOptions(seed_lps=args.seed, seed_voxel=args.seed_voxel, series=args.series,
                                  **_reconstruct_options(args))  # checked before anything heavy is imported
-    _enable_compilation_cache()
+    _prepare_to_compute()
     from .pipeline import reconstruct
 
     result = reconstruct(args.dicom_dir, args.output, options, progress=_progress(args))
@@ -222,7 +222,7 @@ def _add_demo(sub) -> None:
 
 
 def _run_demo(args) -> int:
-    _enable_compilation_cache()
+    _prepare_to_compute()
     from .pipeline import demo
 
     result = demo(args.output, progress=_progress(args), volumes=args.volumes)
@@ -291,7 +291,7 @@ def _duration(seconds: float) -> str:
 
 
 def _run_batch(args) -> int:
-    _enable_compilation_cache()
+    _prepare_to_compute()
     from .batch import CohortOptions, cohort_salt, dashboard_link, discover_studies, run_cohort
 
     if args.list:  # the ids this output folder gives (the salt of id-less studies is the folder's)
@@ -325,11 +325,19 @@ def _run_batch(args) -> int:
     return 0
 
 
-def _enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache, for the commands that compute (it imports JAX:
-    ``info`` and the checks before a command's work go without)."""
+#: Whether this process is the console command (:func:`run`), which a computing command sets up
+#: for a short process (:func:`_prepare_to_compute`).
+_CONSOLE_PROCESS = False
+
+
+def _prepare_to_compute() -> None:
+    """For the commands that compute, before their work: JAX's persistent compilation cache
+    and, in the console command's own process, no NumPy huge pages (:func:`_no_numpy_hugepages`).
+    Both import what ``--help``, ``info`` and the checks before a command's work go without."""
     from ._config import enable_compilation_cache
 
+    if _CONSOLE_PROCESS:
+        _no_numpy_hugepages()
     enable_compilation_cache()
 
 
@@ -430,19 +438,20 @@ def _quick_xla_compiles() -> None:
 
 
 def run() -> None:
-    """The console entry point: :func:`main` in a process set up for a short command (no
-    NumPy huge pages, :func:`_no_numpy_hugepages`; quick XLA compiles,
-    :func:`_quick_xla_compiles`), then a quick exit after a successful command. Calling
+    """The console entry point: :func:`main` in a process set up for a short command (quick
+    XLA compiles, :func:`_quick_xla_compiles`; no NumPy huge pages once a command computes,
+    :func:`_prepare_to_compute`), then a quick exit after a successful command. Calling
     :func:`main` itself (e.g. from Python) changes none of these process-wide settings.
 
     Tearing down the interpreter after JAX has compiled and run something takes a noticeable
-    part of a second (the XLA backend and its thread pools are destroyed one by one), a cost every CLI call
-    would pay after its work is done. After success (every output already written and closed
+    part of a second (the XLA backend and its thread pools are destroyed one by one), a cost
+    every CLI call would pay after its work is done. After success (every output already written and closed
     atomically, the figure process joined) the process ends with ``os._exit`` once its
     standard streams are flushed. After an error the normal exit runs, so that finalizers
     remove any temporary files of the failed run.
     """
-    _no_numpy_hugepages()
+    global _CONSOLE_PROCESS
+    _CONSOLE_PROCESS = True
     _quick_xla_compiles()
     code = main()
     if code == 0:
