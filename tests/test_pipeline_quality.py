@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from matplotlib.path import Path
 
-from aortaiga.metrics import inside_polygon as _inside_polygon
+from aortaiga.metrics import (Confusion, PlaneGrid, SectionPlane, confusion_summary, distance_stats,
+                              inside_polygon as _inside_polygon, section_overlap)
 
 
 @settings(max_examples=60, deadline=None)
@@ -25,3 +26,31 @@ def test_inside_polygon_matches_matplotlib(seed, n_vertices, star, offset):
         poly = rng.normal(size=(n_vertices, 2)) * 5 + offset
     xy = rng.uniform(-30, 30, (3000, 2))
     np.testing.assert_array_equal(_inside_polygon(poly, xy), Path(poly).contains_points(xy))
+
+
+def _circle(radius, n=180):
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.c_[radius * np.cos(th), radius * np.sin(th), np.zeros(n)]
+
+
+def test_section_overlap_of_a_circle_against_a_smaller_disk():
+    """A 10 mm circle in the z = 0 plane against a 9 mm disk: the disk lies inside, so precision
+    is the area ratio and sensitivity 1, up to the pixel grid; with the band shortcut the same."""
+    plane = SectionPlane(np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+    disk = lambda p: np.hypot(p[:, 0], p[:, 1]) < 9.0  # noqa: E731
+    curve = _circle(10.0)
+    full = section_overlap(curve, np.ones(len(curve), bool), plane, disk, PlaneGrid(0.1, 12.0))
+    banded = section_overlap(curve, np.ones(len(curve), bool), plane, disk, PlaneGrid(0.1, 12.0), band_mm=1.0)
+    assert isinstance(full, Confusion) and full == banded
+    assert full.fn == 0 and abs(full.precision - 0.81) < 0.01
+    assert full.tp + full.fp + full.fn + full.tn == 240 * 240
+
+
+def test_confusion_summary_pools_and_takes_the_worst_per_segment():
+    counts = [Confusion(90, 10, 0, 5), Confusion(50, 0, 50, 0), Confusion(10, 0, 0, 0)]
+    out = confusion_summary(counts, ["ascending", "arch", "arch"])
+    assert out["all"]["sections"] == 3 and set(out) == {"all", "ascending", "arch"}
+    assert out["all"]["sensitivity"] == 150 / 200 and out["all"]["precision"] == 150 / 160
+    assert out["arch"]["sensitivity_min"] == 0.5 and out["arch"]["accuracy"] == 60 / 110
+    assert distance_stats([]) == {"mean": None, "median": None, "p95": None, "max": None, "n": 0}
+    assert distance_stats([-3.0, 1.0])["max"] == 3.0
