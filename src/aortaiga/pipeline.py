@@ -594,6 +594,12 @@ def _centerline(track: TrackingResult) -> CenterlineStage:
     return CenterlineStage(fit_centerline(track.path_lps, radius_mm=radius), radius)
 
 
+# --- sections ------------------------------------------------------------------------------
+#: The flags of a failed section (the contour reached the plane's border or left the volume,
+#: or is not star-shaped about its centre): left out of the loft.
+_HARD_FLAGS = FLAG_BORDER | FLAG_OUTSIDE | FLAG_NOT_STAR
+
+
 def _local_levels(track, centerline):
     """The lumen iso-level along the centerline: the tracked sections' own levels (midway
     between their lumen and what borders it), a running median over seven of them, linearly
@@ -690,12 +696,6 @@ def _crossing_sections(points, centres, normals, keep):
             changed = True
             break
     return out
-
-
-# --- sections ------------------------------------------------------------------------------
-#: The flags of a failed section (the contour reached the plane's border or left the volume,
-#: or is not star-shaped about its centre): left out of the loft.
-_HARD_FLAGS = FLAG_BORDER | FLAG_OUTSIDE | FLAG_NOT_STAR
 
 
 def _sections(loaded: Loaded, track: TrackingResult, centerline: CenterlineStage,
