@@ -56,10 +56,12 @@ def test_every_public_name_resolves():
         aortaiga.nonsense  # noqa: B018
 
 
-def test_x64_is_on_once_a_jax_subpackage_is_imported():
-    done = _python("-c", "import aortaiga.splines, jax; print(jax.config.read('jax_enable_x64'))")
+@pytest.mark.parametrize("package", ["splines", "fitting", "iga", "geometry", "imaging"])
+def test_x64_is_on_once_a_jax_subpackage_is_imported(package):
+    done = _python("-c", f"import aortaiga.{package}, jax, jax.numpy as jnp; "
+                         "print(jax.config.read('jax_enable_x64'), jnp.zeros(1).dtype)")
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "True"
+    assert done.stdout.strip() == "True float64"
 
 
 @pytest.mark.parametrize("argv, code", [

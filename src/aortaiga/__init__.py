@@ -6,12 +6,18 @@ Importing :mod:`aortaiga` imports nothing heavy: the public names below are load
 access (PEP 562), so ``import aortaiga``, :mod:`aortaiga.errors` and the command line's help
 start without JAX. Float64 stays guaranteed: :mod:`aortaiga._config` switches JAX to 64-bit mode
 (``jax_enable_x64``) when it is imported, and every subpackage that uses JAX (``splines``,
-``fitting``, ``iga``, ``geometry``) imports it before anything else touches JAX.
+``fitting``, ``iga``, ``geometry``) imports it before anything else touches JAX. Importing
+:mod:`aortaiga` also sets the environment's ``JAX_ENABLE_X64`` default to ``1`` (an existing
+value is kept), which JAX reads when it is first imported: so JAX code of a subpackage used
+alone (``imaging``) computes in float64 too.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+
+os.environ.setdefault("JAX_ENABLE_X64", "1")
 
 __version__ = "0.1.0"
 
