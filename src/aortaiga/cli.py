@@ -1,8 +1,10 @@
 """Command-line interface: ``aortaiga <command> ...``.
 
 This module only parses arguments, reports progress and turns errors into one-line messages
-with a non-zero exit code; the work is done by library functions (mostly in
-:mod:`aortaiga.pipeline`). Exit codes: 0 success, 2 bad input (an
+with a non-zero exit code; the work is done by library functions (:mod:`aortaiga.pipeline`,
+:mod:`aortaiga.file_commands`, :mod:`aortaiga.batch`). The modules that import JAX, matplotlib
+or the solvers are imported inside the command functions, so that ``--help``, a bad argument
+and the checks made before any work answer at once. Exit codes: 0 success, 2 bad input (an
 :class:`aortaiga.errors.AortaigaError`), 3 a feature that is not implemented yet, 1 anything
 unexpected.
 
@@ -13,8 +15,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import time
+import warnings
+from pathlib import Path
+
+from . import __version__
+from .errors import AortaigaError
+from .reconstruct_options import ReconstructOptions
 
 
 def _progress(args):
@@ -54,7 +63,8 @@ def _add_refine(sub) -> None:
 
 
 def _run_refine(args) -> int:
-    from .pipeline import refine_file
+    _prepare_to_compute()
+    from .file_commands import refine_file
 
     out = refine_file(
         args.input,
@@ -75,7 +85,8 @@ def _add_extract(sub) -> None:
 
 
 def _run_extract(args) -> int:
-    from .pipeline import extract_file
+    _prepare_to_compute()
+    from .file_commands import extract_file
 
     print(extract_file(args.input, args.output))
     return 0
@@ -95,7 +106,7 @@ def _add_keep_descriptions(p) -> None:
 
 
 def _run_info(args) -> int:
-    from .pipeline import describe
+    from .file_commands import describe
 
     print(describe(args.path, keep_descriptions=args.keep_descriptions))
     return 0
@@ -114,7 +125,8 @@ def _add_export(sub) -> None:
 
 
 def _run_export(args) -> int:
-    from .pipeline import export_file
+    _prepare_to_compute()
+    from .file_commands import export_file
 
     print(export_file(args.input, args.format, args.output, tolerance=args.tolerance))
     return 0
@@ -169,8 +181,8 @@ def _add_reconstruct_options(p) -> None:
 
 
 def _reconstruct_options(args) -> dict:
-    """The keyword arguments of :func:`aortaiga.pipeline.reconstruct` from
-    :func:`_add_reconstruct_options`' options."""
+    """The fields of :class:`aortaiga.ReconstructOptions` from :func:`_add_reconstruct_options`'
+    options (``batch`` shares them; the seed and series are each study's own)."""
     return dict(
         first_slice=args.first_slice,
         last_slice=args.last_slice,
@@ -191,17 +203,12 @@ def _reconstruct_options(args) -> dict:
 
 
 def _run_reconstruct(args) -> int:
+    options = ReconstructOptions(seed_lps=args.seed, seed_voxel=args.seed_voxel, series=args.series,
+                                 **_reconstruct_options(args))  # checked before anything heavy is imported
+    _prepare_to_compute()
     from .pipeline import reconstruct
 
-    result = reconstruct(
-        args.dicom_dir,
-        args.output,
-        seed_lps=args.seed,
-        seed_voxel=args.seed_voxel,
-        series=args.series,
-        progress=_progress(args),
-        **_reconstruct_options(args),
-    )
+    result = reconstruct(args.dicom_dir, args.output, options, progress=_progress(args))
     print(result.summary())
     return 0
 
@@ -215,6 +222,7 @@ def _add_demo(sub) -> None:
 
 
 def _run_demo(args) -> int:
+    _prepare_to_compute()
     from .pipeline import demo
 
     result = demo(args.output, progress=_progress(args), volumes=args.volumes)
@@ -283,10 +291,7 @@ def _duration(seconds: float) -> str:
 
 
 def _run_batch(args) -> int:
-    import os
-
-    from pathlib import Path
-
+    _prepare_to_compute()
     from .batch import CohortOptions, cohort_salt, dashboard_link, discover_studies, run_cohort
 
     if args.list:  # the ids this output folder gives (the salt of id-less studies is the folder's)
@@ -320,6 +325,22 @@ def _run_batch(args) -> int:
     return 0
 
 
+#: Whether this process is the console command (:func:`run`), which a computing command sets up
+#: for a short process (:func:`_prepare_to_compute`).
+_CONSOLE_PROCESS = False
+
+
+def _prepare_to_compute() -> None:
+    """For the commands that compute, before their work: JAX's persistent compilation cache
+    and, in the console command's own process, no NumPy huge pages (:func:`_no_numpy_hugepages`).
+    Both import what ``--help``, ``info`` and the checks before a command's work go without."""
+    from ._config import enable_compilation_cache
+
+    if _CONSOLE_PROCESS:
+        _no_numpy_hugepages()
+    enable_compilation_cache()
+
+
 # === main ==================================================================================
 _COMMANDS = ["demo", "reconstruct", "batch", "refine", "extract", "export", "info"]
 
@@ -341,13 +362,11 @@ def _no_numpy_hugepages() -> None:
 
     NumPy ``madvise(MADV_HUGEPAGE)``s every array of 4 MiB or more. Where the kernel's THP
     ``defrag`` setting is ``madvise`` (a common default), each such first touch may compact
-    memory synchronously: on the development machine that turned an 80 MB copy of the volume
-    from 0.04 s into 0.9-1.2 s, and a whole ``reconstruct`` from ~18 s into ~22 s. A short-lived
+    memory synchronously, which made the copies of the volume many times slower (the numbers are
+    in docs/performance.md). A short-lived
     command gains nothing from huge pages' fewer TLB misses. ``NUMPY_MADVISE_HUGEPAGE`` set in
     the environment is left to decide.
     """
-    import os
-
     if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
         return
     try:
@@ -364,17 +383,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.version:
-        from . import __version__
-
         print(__version__)
         return 0
     if not args.command:
         parser.print_help()
         return 2
-    from . import enable_compilation_cache
-    from .errors import AortaigaError
-
-    enable_compilation_cache()
     try:
         with _one_line_warnings(args.command):
             return globals()[f"_run_{args.command}"](args)
@@ -401,8 +414,6 @@ def _one_line_warnings(command: str):
     """Show warnings as one line each, ``aortaiga COMMAND: warning: ...``, without the source
     file and line that Python's default format adds (meaningless to a command-line user). The
     warning filters stay as they are; the previous display returns afterwards."""
-    import warnings
-
     def show(message, category, filename, lineno, file=None, line=None):
         text = " ".join(str(message).split())
         print(f"aortaiga {command}: warning: {text}", file=sys.stderr)
@@ -417,33 +428,30 @@ def _quick_xla_compiles() -> None:
 
     The command line's programs are small fits that run for milliseconds, while compiling
     them costs seconds on a machine's first run (later runs load them from the persistent
-    cache). Measured on ``reconstruct``: the fits compile in 2.5 s instead of 3.7 s at
-    ``--xla_backend_optimization_level=0``, with the same stage times afterwards. Must run
+    cache). At ``--xla_backend_optimization_level=0`` they compile markedly faster and run as
+    fast (docs/performance.md, "Reconstruction"). Must run
     before JAX starts its backend; a level already given in ``XLA_FLAGS`` is kept.
     """
-    import os
-
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         os.environ["XLA_FLAGS"] = (flags + " --xla_backend_optimization_level=0").strip()
 
 
 def run() -> None:
-    """The console entry point: :func:`main` in a process set up for a short command (no
-    NumPy huge pages, :func:`_no_numpy_hugepages`; quick XLA compiles,
-    :func:`_quick_xla_compiles`), then a quick exit after a successful command. Calling
+    """The console entry point: :func:`main` in a process set up for a short command (quick
+    XLA compiles, :func:`_quick_xla_compiles`; no NumPy huge pages once a command computes,
+    :func:`_prepare_to_compute`), then a quick exit after a successful command. Calling
     :func:`main` itself (e.g. from Python) changes none of these process-wide settings.
 
-    Tearing down the interpreter after JAX has compiled and run something takes 0.5-0.7 s
-    (the XLA backend and its thread pools are destroyed one by one), a cost every CLI call
-    would pay after its work is done. After success (every output already written and closed
+    Tearing down the interpreter after JAX has compiled and run something takes a noticeable
+    part of a second (the XLA backend and its thread pools are destroyed one by one), a cost
+    every CLI call would pay after its work is done. After success (every output already written and closed
     atomically, the figure process joined) the process ends with ``os._exit`` once its
     standard streams are flushed. After an error the normal exit runs, so that finalizers
     remove any temporary files of the failed run.
     """
-    import os
-
-    _no_numpy_hugepages()
+    global _CONSOLE_PROCESS
+    _CONSOLE_PROCESS = True
     _quick_xla_compiles()
     code = main()
     if code == 0:

@@ -6,23 +6,38 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import hashlib
-import inspect
 import json
+import logging
+import math
+import os
+import secrets
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import dask
+from dask.utils import parse_bytes
+from distributed import Client, LocalCluster, wait
+from distributed.scheduler import KilledWorker
+
+from .. import __version__
+from .._atomic import atomic_write_text
+from .._resources import parse_size
 from ..errors import InputError, OutputFolderError
+from ..reconstruct_options import ReconstructOptions
 from ._discover import Study, discover_studies
+from ._page import write_page
 from ._study import (BATCH_FOLDER, StudyJob, failed_record, limits_folder, read_record, records_folder, run_study,
                      staging_folder, study_fingerprint, warm_worker, write_record)
-from ._table import CohortTable, complete
+from ._table import COLUMNS, CohortTable, complete
 
 __all__ = ["CohortOptions", "CohortProgress", "CohortResult", "run_cohort"]
 
-#: reconstruct's arguments that belong to each study, not to the cohort
-_PER_STUDY = {"dicom_dir", "out_dir", "seed_lps", "seed_voxel", "series", "progress", "truth"}
+#: reconstruct's options that belong to each study, not to the cohort
+_PER_STUDY = {"seed_lps", "seed_voxel", "series"}
 #: the least time between two rewrites of cohort.json while studies finish
 _JSON_PERIOD_S = 5.0
 #: the task keys name only the study (the dashboard shows them)
@@ -34,8 +49,8 @@ class CohortOptions:
     """How a cohort is run.
 
     Attributes:
-        reconstruct: keyword arguments of :func:`aortaiga.pipeline.reconstruct` shared by every
-            study (e.g. ``{"degree": 3, "partial": True}``); not the per-study ones (seed, series).
+        reconstruct: fields of :class:`aortaiga.ReconstructOptions` shared by every study (e.g.
+            ``{"degree": 3, "partial": True}``); not the per-study ones (seed, series).
         workers: worker processes of the local cluster (ignored with a ``client`` or ``scheduler``).
         threads_per_worker: studies one worker runs at once (1: each worker process runs one
             study at a time, the time and memory limits then apply to that study alone).
@@ -97,33 +112,21 @@ class CohortResult:
             import pandas as pd
         except ImportError:
             raise ImportError("CohortResult.dataframe needs pandas: pip install pandas") from None
-        from ._table import COLUMNS
-
         return pd.DataFrame([{c: r.get(c) for c in COLUMNS} for r in self.records], columns=list(COLUMNS))
 
 
 def _check_options(options: CohortOptions) -> tuple[dict, int | None]:
     """The validated reconstruct arguments and the memory limit in bytes."""
-    from .._resources import parse_size
-    from ..pipeline import _check_reconstruct_options, reconstruct
-
-    known = set(inspect.signature(reconstruct).parameters) - _PER_STUDY
+    known = set(ReconstructOptions.field_names()) - _PER_STUDY
     unknown = sorted(set(options.reconstruct) - known)
     if unknown:
         raise InputError(f"unknown reconstruct option(s) {', '.join(unknown)} for a cohort; "
                          f"the shared options are: {', '.join(sorted(known))}")
     kw = dict(options.reconstruct)
-    defaults = {k: p.default for k, p in inspect.signature(reconstruct).parameters.items() if k in known}
-    full = {**defaults, **kw}
-    _check_reconstruct_options(full["degree"], full["points_per_section"], full["n_sections"],
-                               full["first_slice"], full["last_slice"], full["start_angle_deg"])
+    ReconstructOptions(**kw)  # checks the values
     if options.workers < 1 or options.threads_per_worker < 1:
         raise InputError(f"--workers and --threads-per-worker must be at least 1, got {options.workers} "
                          f"and {options.threads_per_worker}")
-    import math
-
-    from dask.utils import parse_bytes
-
     if options.time_limit_s is not None and not (math.isfinite(options.time_limit_s) and options.time_limit_s > 0):
         raise InputError(f"--time-limit must be a positive, finite number of seconds, got {options.time_limit_s}")
     memory = options.memory_limit
@@ -143,16 +146,12 @@ def _check_options(options: CohortOptions) -> tuple[dict, int | None]:
 
 
 def _fingerprint(kw: dict) -> str:
-    from .. import __version__
-
     text = json.dumps({"aortaiga": __version__, "reconstruct": kw}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _check_out(out: Path, inputs, resume: bool) -> None:
     """Refuse an output folder inside the input, or one holding another cohort (unless resuming)."""
-    import os
-
     out_real = os.path.realpath(out)
     if isinstance(inputs, (str, Path)):
         if not Path(inputs).exists():
@@ -171,9 +170,6 @@ def _check_out(out: Path, inputs, resume: bool) -> None:
 def _claimed(out: Path):
     """Hold ``OUT/.batch/lock`` for the run (a second driver on the same folder is refused) and
     clear what a killed run left in ``OUT/.batch/staging``."""
-    import fcntl
-    import shutil
-
     try:
         (out / BATCH_FOLDER).mkdir(parents=True, exist_ok=True)
         lock = open(out / BATCH_FOLDER / "lock", "a")
@@ -193,10 +189,6 @@ def cohort_salt(out: Path) -> str:
     """The output folder's secret (``OUT/.batch/salt``, made on first use): it salts the ids of
     studies that have neither a UID nor a file to hash, so that they cannot be traced back to
     a folder's name by trying names."""
-    import secrets
-
-    from .._atomic import atomic_write_text
-
     path = Path(out) / BATCH_FOLDER / "salt"
     try:
         return path.read_text().strip()
@@ -210,8 +202,6 @@ def _worker_env() -> dict:
     """The environment of local workers: the CLI's process settings (quick XLA compiles, no
     NumPy huge pages; see :func:`aortaiga.cli.run`), so a worker computes what ``aortaiga
     reconstruct`` computes."""
-    import os
-
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         flags = (flags + " --xla_backend_optimization_level=0").strip()
@@ -221,11 +211,6 @@ def _worker_env() -> dict:
 @contextlib.contextmanager
 def _connected(client, options: CohortOptions, memory: int | None):
     """A Dask client: the caller's, one of a running scheduler, or of a new LocalCluster."""
-    import logging
-
-    import dask
-    from distributed import Client, LocalCluster
-
     if client is not None:
         yield client
         return
@@ -341,8 +326,6 @@ class _Run:
 def _killed_record(study: Study, exc: BaseException) -> dict:
     """The record of a study whose task did not return: its worker died (or the task errored
     outside :func:`run_study`'s own handling)."""
-    from distributed.scheduler import KilledWorker
-
     if isinstance(exc, KilledWorker):
         reason = ("its worker died while reconstructing it, on every try (a crash, or the worker's "
                   "memory limit)")
@@ -366,10 +349,6 @@ def _run_all(client, run: _Run, todo: list[Study], study_fn) -> None:
     finishes. Holding the rest back (instead of submitting all) keeps a study that kills its
     worker from taking the studies queued behind it down too: the scheduler blames every task
     assigned to a dead worker."""
-    from distributed import wait
-
-    import secrets
-
     queue = list(reversed(todo))
     running: dict = {}
     token = secrets.token_hex(4)  # keys of this run only: another cohort on a shared scheduler has its own
@@ -463,7 +442,5 @@ def _run_cohort(run: _Run, client, memory: int | None, on_client, study_fn) -> C
     finally:
         run.table.close()
         run.write_json()
-        from ._page import write_page
-
         write_page(out, run.ordered(), run.timing())
     return CohortResult(records=run.ordered(), out=out, timing=run.timing())

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
+from .. import _config  # noqa: F401  (float64 JAX before this module's first array)
 from ..errors import InputError
 from .volume import Volume
 
