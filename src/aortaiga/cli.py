@@ -334,7 +334,7 @@ def _prepare_to_compute() -> None:
     """For the commands that compute, before their work: JAX's persistent compilation cache
     and, in the console command's own process, no NumPy huge pages (:func:`_no_numpy_hugepages`).
     Both import what ``--help``, ``info`` and the checks before a command's work go without."""
-    from ._config import enable_compilation_cache
+    from ._cache import enable_compilation_cache
 
     if _CONSOLE_PROCESS:
         _no_numpy_hugepages()

@@ -26,7 +26,7 @@ import warnings
 from pathlib import Path
 
 from .._atomic import atomic_write_text
-from .._config import enable_compilation_cache
+from .._cache import enable_compilation_cache
 from .._figure_job import draw_figures_in_child
 from .._figure_worker import _warm_imports
 from .._resources import format_bytes
