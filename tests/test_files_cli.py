@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import subprocess
 import sys
 
@@ -280,19 +281,17 @@ def test_cli_entry_compiles_quickly_unless_told_otherwise(monkeypatch):
     assert os.environ["XLA_FLAGS"] == user
 
 
-def test_cli_entry_turns_numpy_huge_pages_off_unless_told_otherwise(monkeypatch):
-    from numpy._core.multiarray import _get_madvise_hugepage, _set_madvise_hugepage
-
-    from aortaiga import cli
-
-    before = _get_madvise_hugepage()
-    try:
-        _set_madvise_hugepage(True)
-        monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")
-        cli._no_numpy_hugepages()  # the environment decides
-        assert _get_madvise_hugepage() is True
-        monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE")
-        cli._no_numpy_hugepages()
-        assert _get_madvise_hugepage() is False
-    finally:
-        _set_madvise_hugepage(before)
+def test_cli_entry_turns_numpy_huge_pages_off_unless_told_otherwise(tmp_path):
+    # the console command in a fresh process: NumPy's own switch (NUMPY_MADVISE_HUGEPAGE, read
+    # when NumPy is imported) is off by default, and a user's setting is kept
+    script = ("import os, sys; from aortaiga import cli; cli._no_numpy_hugepages(); "
+              "assert 'numpy' not in sys.modules; "
+              "from numpy._core.multiarray import _get_madvise_hugepage; "
+              "print(os.environ['NUMPY_MADVISE_HUGEPAGE'], _get_madvise_hugepage())")
+    for user, expected in ((None, "0 False"), ("1", "1 True")):
+        env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+        if user is not None:
+            env["NUMPY_MADVISE_HUGEPAGE"] = user
+        done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == expected

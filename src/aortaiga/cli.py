@@ -325,19 +325,12 @@ def _run_batch(args) -> int:
     return 0
 
 
-#: Whether this process is the console command (:func:`run`), which a computing command sets up
-#: for a short process (:func:`_prepare_to_compute`).
-_CONSOLE_PROCESS = False
-
-
 def _prepare_to_compute() -> None:
     """For the commands that compute, before their work: JAX's persistent compilation cache
-    and, in the console command's own process, no NumPy huge pages (:func:`_no_numpy_hugepages`).
-    Both import what ``--help``, ``info`` and the checks before a command's work go without."""
+    (it imports JAX, which ``--help``, ``info`` and the checks before a command's work go
+    without)."""
     from ._cache import enable_compilation_cache
 
-    if _CONSOLE_PROCESS:
-        _no_numpy_hugepages()
     enable_compilation_cache()
 
 
@@ -358,25 +351,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _no_numpy_hugepages() -> None:
-    """Stop NumPy from asking for transparent huge pages for large arrays (this process only).
+    """Stop NumPy from asking for transparent huge pages for large arrays.
 
     NumPy ``madvise(MADV_HUGEPAGE)``s every array of 4 MiB or more. Where the kernel's THP
     ``defrag`` setting is ``madvise`` (a common default), each such first touch may compact
     memory synchronously, which made the copies of the volume many times slower (the numbers are
-    in docs/performance.md). A short-lived
-    command gains nothing from huge pages' fewer TLB misses. ``NUMPY_MADVISE_HUGEPAGE`` set in
-    the environment is left to decide.
+    in docs/performance.md); a short-lived command gains nothing from huge pages' fewer TLB
+    misses. NumPy's own switch is the environment variable ``NUMPY_MADVISE_HUGEPAGE``, read when
+    NumPy is imported: its default is set to ``0`` here, before anything imports NumPy (the
+    console command's start imports none), and a value the user set is kept. Child processes
+    (the figure process, local Dask workers) inherit it.
     """
-    if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
-        return
-    try:
-        from numpy._core.multiarray import _set_madvise_hugepage  # NumPy >= 2
-    except ImportError:  # pragma: no cover - NumPy 1.x
-        try:
-            from numpy.core.multiarray import _set_madvise_hugepage
-        except ImportError:
-            return
-    _set_madvise_hugepage(False)
+    os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -439,8 +425,8 @@ def _quick_xla_compiles() -> None:
 
 def run() -> None:
     """The console entry point: :func:`main` in a process set up for a short command (quick
-    XLA compiles, :func:`_quick_xla_compiles`; no NumPy huge pages once a command computes,
-    :func:`_prepare_to_compute`), then a quick exit after a successful command. Calling
+    XLA compiles, :func:`_quick_xla_compiles`; no NumPy huge pages, :func:`_no_numpy_hugepages`),
+    then a quick exit after a successful command. Calling
     :func:`main` itself (e.g. from Python) changes none of these process-wide settings.
 
     Tearing down the interpreter after JAX has compiled and run something takes a noticeable
@@ -450,8 +436,7 @@ def run() -> None:
     standard streams are flushed. After an error the normal exit runs, so that finalizers
     remove any temporary files of the failed run.
     """
-    global _CONSOLE_PROCESS
-    _CONSOLE_PROCESS = True
+    _no_numpy_hugepages()
     _quick_xla_compiles()
     code = main()
     if code == 0:
