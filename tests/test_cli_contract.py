@@ -423,3 +423,19 @@ def test_reconstruct_leaves_free_text_out_unless_asked(series, tmp_path):
         for name in ("report.json", "report.html"):
             text = (out / name).read_text()
             assert all((v in text) == keep for v in PLANTED.values()), (name, keep)
+
+
+def test_a_stage_failure_names_its_stage(series, tmp_path, capsys):
+    # a seed in the air around the body: the tracker refuses it, and the error and the command
+    # line's message name the stage
+    from aortaiga import reconstruct
+    from aortaiga.errors import SeedError
+
+    vol_corner = (-1e3, -1e3, -1e3)
+    with pytest.raises(SeedError) as caught:
+        reconstruct(series, tmp_path / "out", seed_lps=vol_corner, figures=False)
+    assert caught.value.stage == "tracking"
+    code = cli.main(["reconstruct", str(series), "-o", str(tmp_path / "out2"), "--seed", *map(str, vol_corner),
+                     "--no-figures", "-q"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code == 2 and err.startswith("aortaiga reconstruct: error: ") and err.endswith("(stage: tracking)")

@@ -378,7 +378,8 @@ def main(argv: list[str] | None = None) -> int:
         with _one_line_warnings(args.command):
             return globals()[f"_run_{args.command}"](args)
     except AortaigaError as exc:
-        print(f"aortaiga {args.command}: error: {exc}", file=sys.stderr)
+        where = f" (stage: {exc.stage})" if exc.stage else ""
+        print(f"aortaiga {args.command}: error: {exc}{where}", file=sys.stderr)
         return 2
     except NotImplementedError as exc:
         print(f"aortaiga {args.command}: not implemented yet: {exc}", file=sys.stderr)

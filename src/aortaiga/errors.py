@@ -1,5 +1,7 @@
 """Typed exceptions. Every invalid input raises one of these with a message that names the
 problem and says what to do; the CLI turns them into a one-line message and exit code 2.
+Bad arguments are :class:`InputError` (a :class:`ValueError`); a failure of one of
+``reconstruct``'s stages names that stage (:attr:`AortaigaError.stage`, printed by the CLI).
 
 All subclass :class:`AortaigaError`; input problems also subclass :class:`ValueError` so that
 generic ``except ValueError`` code keeps working.
@@ -36,7 +38,15 @@ __all__ = [
 
 
 class AortaigaError(Exception):
-    """Base class of every error aortaiga raises on purpose."""
+    """Base class of every error aortaiga raises on purpose.
+
+    Attributes:
+        stage: the stage of :func:`aortaiga.reconstruct` it was raised in (``"load"``,
+            ``"tracking"``, ``"sections"``, ``"loft"``, ...; the ``timings_s`` keys of
+            report.json), set by ``reconstruct``; ``None`` outside it or before its stages.
+    """
+
+    stage: str | None = None
 
 
 class InputError(AortaigaError, ValueError):

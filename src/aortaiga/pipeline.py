@@ -33,8 +33,8 @@ from . import __version__
 from ._atomic import PHANTOM_PREFIX, OwnedFolder, StagedOutputs, atomic_write, atomic_write_text, remove_abandoned
 from ._budget import check_reconstruct
 from ._figure_job import FigureJob, figure_data
-from .errors import (FittingError, GeometryError, InputError, OrientationError, OutputFolderError, SeedError,
-                     TrackingError)
+from .errors import (AortaigaError, FittingError, GeometryError, InputError, OrientationError,
+                     OutputFolderError, SeedError, TrackingError)
 from .file_commands import patch_elements
 from .fitting import FitOptions, LoftOptions, interpolate_closed, loft
 from .fitting.image import refine_to_image
@@ -350,7 +350,12 @@ class _StageClock:
     def __call__(self, name: str) -> Iterator[None]:
         self.timings[name] = time.perf_counter()
         self.say(f"{name} ...")
-        yield
+        try:
+            yield
+        except AortaigaError as exc:
+            if exc.stage is None:  # the innermost stage names it
+                exc.stage = name
+            raise
         self.timings[name] = time.perf_counter() - self.timings[name]
 
     def rounded(self) -> dict[str, float]:
