@@ -126,8 +126,9 @@ class TrackingError(SegmentationError):
 
 
 # --- geometry / export / output folder --------------------------------------------------------
-class GeometryError(AortaigaError):
-    """Centerline or cross-section construction failed."""
+class GeometryError(InputError):
+    """Centerline or cross-section construction failed, or was given arguments it cannot use
+    (an :class:`InputError`, like :class:`FittingError`: bad geometry arguments are bad input)."""
 
 
 class ExportError(AortaigaError):
