@@ -37,6 +37,7 @@ PACKAGES = {
     "aortaiga.metrics": "distances, overlaps and the quality figures of a reconstruction",
     "aortaiga.errors": "the exception hierarchy",
     "aortaiga.batch": "cohorts on Dask",
+    "aortaiga.internal": "building blocks for code that extends aortaiga; no promise between releases",
 }
 
 
