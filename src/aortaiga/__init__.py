@@ -2,13 +2,10 @@
 
 All geometry is in millimetres in DICOM patient coordinates (LPS) unless a name says otherwise.
 
-Importing :mod:`aortaiga` imports nothing heavy: the public names below are loaded on first
-access (PEP 562), so ``import aortaiga``, :mod:`aortaiga.errors` and the command line's help
-start without JAX. Float64 stays guaranteed: :mod:`aortaiga._config` switches JAX to 64-bit mode
-(``jax_enable_x64``) when it is imported, and every module that uses JAX imports it before
-anything else touches JAX: using any computing part of aortaiga switches x64 on, process-wide.
-(Arrays a caller created in float32 before that stay float32; :func:`require_x64` raises if x64
-is switched off again.)
+Importing :mod:`aortaiga` imports nothing heavy: the public names below (``docs/api.md``) are
+loaded on first use (PEP 562), so ``import aortaiga``, :mod:`aortaiga.errors` and the command
+line's help start without JAX. The first use of a computing part switches JAX to float64,
+process-wide: see :mod:`aortaiga._config`, the one place where that is decided.
 """
 
 from __future__ import annotations

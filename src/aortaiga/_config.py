@@ -2,13 +2,16 @@
 
 Leaf module (imports nothing of aortaiga's but :mod:`aortaiga.errors`).
 
-aortaiga computes all geometry in float64 (millimetres, DICOM patient coordinates LPS).
-JAX defaults to float32, so importing :mod:`aortaiga` switches JAX to 64-bit mode with
-``jax.config.update("jax_enable_x64", True)``. This is a process-wide JAX setting; it is
-done on import so that a user who calls aortaiga with no setup gets float64 results. If
-somebody turns x64 off again afterwards, :func:`require_x64` (called by the numerical entry
-points) raises :class:`aortaiga.errors.PrecisionError` instead of silently computing in
-float32.
+**The one place where aortaiga decides float64.** aortaiga computes all geometry in float64
+(millimetres, DICOM patient coordinates LPS); JAX defaults to float32. Importing this module
+switches JAX to 64-bit mode (``jax.config.update("jax_enable_x64", True)``, process-wide), and
+every aortaiga module that uses JAX imports it before its first array, so the first use of any
+computing part of aortaiga (``aortaiga.NURBS``, ``aortaiga.reconstruct``, ``aortaiga.splines``,
+``fitting``, ``geometry``, ``iga``, ``imaging.image_field``) switches x64 on. ``import aortaiga``
+alone does not (it is lazy and imports no JAX). Arrays a caller made in float32 before that stay
+float32. If somebody turns x64 off again afterwards, :func:`require_x64` (called by the
+numerical entry points) raises :class:`aortaiga.errors.PrecisionError` instead of silently
+computing in float32.
 
 The persistent compilation cache is in :mod:`aortaiga._cache`.
 """
