@@ -16,6 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 from .._config import device_array, is_traced, require_x64
 from ..errors import ShapeError, WeightError
@@ -137,19 +138,19 @@ class NURBSData(eqx.Module):
     """Knots, control net, weights and static structure of a NURBS, validated on construction
     (see :class:`aortaiga.splines.NURBS`, which adds evaluation)."""
 
-    knots: tuple[jax.Array, ...]
-    control_points: jax.Array
-    weights: jax.Array
+    knots: tuple[Float[Array, " knots"], ...]
+    control_points: Float[Array, "*net dim"]
+    weights: Float[Array, "*net"]
     degrees: tuple[int, ...] = eqx.field(static=True)
     periodic: tuple[bool, ...] = eqx.field(static=True)
     rational: bool = eqx.field(static=True)
 
     def __init__(
         self,
-        knots: Sequence,
-        control_points,
+        knots: Sequence[Float[ArrayLike, " knots"]] | Float[ArrayLike, " knots"],
+        control_points: Float[ArrayLike, "*net dim"],
         degrees: Sequence[int] | int,
-        weights=None,
+        weights: Float[ArrayLike, "*net"] | None = None,
         periodic: Sequence[bool] | bool = False,
         rational: bool | None = None,
     ):
@@ -199,13 +200,21 @@ class NURBSData(eqx.Module):
         return tuple(out)
 
     @property
-    def homogeneous(self) -> jax.Array:
+    def homogeneous(self) -> Float[Array, "*net dim_plus_1"]:
         """Weighted control points ``(w P, w)``, shape ``(n_1, ..., n_d, dim + 1)``."""
         w = self.weights[..., None]
         return jnp.concatenate([self.control_points * w, w], axis=-1)
 
     @classmethod
-    def from_homogeneous(cls, knots, homogeneous, degrees, periodic=False, rational=True) -> "NURBSData":
+    def from_homogeneous(
+        cls,
+        knots: Sequence[Float[ArrayLike, " knots"]] | Float[ArrayLike, " knots"],
+        homogeneous: Float[ArrayLike, "*net dim_plus_1"],
+        degrees: Sequence[int] | int,
+        periodic: Sequence[bool] | bool = False,
+        rational: bool | None = True,
+    ) -> NURBSData:
+
         """Build from weighted control points ``(w P, w)`` of shape ``(..., dim + 1)``."""
         h = jnp.asarray(homogeneous, dtype=jnp.float64)
         w = h[..., -1]

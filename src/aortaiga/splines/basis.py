@@ -41,10 +41,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
 from ._core import basis_derivatives
+
+
 
 __all__ = [
     "find_span",
@@ -91,7 +94,9 @@ def _as_params(u) -> jax.Array:
     return u.astype(jnp.float64)
 
 
-def wrap_periodic_parameter(knots, degree: int, u) -> jax.Array:
+def wrap_periodic_parameter(
+    knots: Float[ArrayLike, " knots"], degree: int, u: Float[ArrayLike, "*batch"]
+) -> Float[Array, "*batch"]:
     """Wrap parameters into the domain of a periodic knot vector.
 
     ``u -> U[p] + (u - U[p]) mod T`` with period ``T = U[n] - U[p]``; the result lies in
@@ -150,7 +155,9 @@ def _pad_knots(U: jax.Array, p: int) -> tuple[jax.Array, jax.Array]:
     return U, n
 
 
-def find_span(knots, degree: int, u) -> jax.Array:
+def find_span(
+    knots: Float[ArrayLike, " knots"], degree: int, u: Float[ArrayLike, "*batch"]
+) -> Int[Array, "*batch"]:
     """Knot span index of each parameter (Piegl & Tiller A2.1, vectorized).
 
     Args:
@@ -181,7 +188,13 @@ def _basis_functions(U, n, u, p: int, nd: int, periodic: bool):
     return span.reshape(shape), vals.reshape(shape + (nd + 1, p + 1))
 
 
-def basis_functions(knots, degree: int, u, n_derivs: int = 0, periodic: bool = False):
+def basis_functions(
+    knots: Float[ArrayLike, " knots"],
+    degree: int,
+    u: Float[ArrayLike, "*batch"],
+    n_derivs: int = 0,
+    periodic: bool = False,
+) -> tuple[Int[Array, "*batch"], Float[Array, "*batch n_derivs_plus_1 p_plus_1"]]:
     """The ``p + 1`` non-zero basis functions and their derivatives (P&T A2.2 / A2.3).
 
     Args:
@@ -286,7 +299,13 @@ def _n_functions(U, p, periodic):
     return n - p if periodic else n
 
 
-def design_matrix(knots, degree: int, u, n_derivs: int = 0, periodic: bool = False) -> jax.Array:
+def design_matrix(
+    knots: Float[ArrayLike, " knots"],
+    degree: int,
+    u: Float[ArrayLike, "*batch"],
+    n_derivs: int = 0,
+    periodic: bool = False,
+) -> Float[Array, "*orders_batch n_functions"]:
     """Dense collocation matrix ``B[..., m, i] = N_i^{(d)}(u_m)``.
 
     Args:
@@ -317,8 +336,14 @@ def _design_matrix_coo(U, n, u, p: int, nd: int, periodic: bool):
     return rows, cols, data
 
 
-def design_matrix_sparse(knots, degree: int, u, n_derivs: int = 0, periodic: bool = False,
-                         format: str = "coo"):
+def design_matrix_sparse(
+    knots: Float[ArrayLike, " knots"],
+    degree: int,
+    u: Float[ArrayLike, "*batch"],
+    n_derivs: int = 0,
+    periodic: bool = False,
+    format: str = "coo",
+):
     """Sparse collocation matrix with exactly ``p + 1`` stored entries per row.
 
     Args:
@@ -354,7 +379,14 @@ def design_matrix_sparse(knots, degree: int, u, n_derivs: int = 0, periodic: boo
     raise InputError(f"format must be 'coo' or 'bcoo', got {format!r}")
 
 
-def design_matrix_csr(knots, degree: int, u, derivative: int = 0, periodic: bool = False):
+def design_matrix_csr(
+    knots: Float[ArrayLike, " knots"],
+    degree: int,
+    u: Float[ArrayLike, "*batch"],
+    derivative: int = 0,
+    periodic: bool = False,
+):
+
     """Host-side :class:`scipy.sparse.csr_array` of shape ``(M, n_f)`` for the
     ``derivative``-th derivatives (``u`` flattened; duplicates, if any, summed)."""
     import scipy.sparse as sps
@@ -492,14 +524,14 @@ class PiecewiseBasis(eqx.Module):
     """
 
     lookup: SpanLookup
-    centres: jax.Array
-    coeffs: jax.Array
-    first: jax.Array
+    centres: Float[Array, " ns"]
+    coeffs: Float[Array, "ns p_plus_1_squared"]
+    first: Int[Array, " ns"]
     degree: int = eqx.field(static=True)
     n_functions: int = eqx.field(static=True)
     periodic: bool = eqx.field(static=True)
 
-    def __init__(self, knots, degree: int, periodic: bool = False):
+    def __init__(self, knots: Float[ArrayLike, " knots"], degree: int, periodic: bool = False):
         p = _check_degree(degree)
         if is_traced(knots):
             raise InputError(
@@ -545,7 +577,9 @@ class PiecewiseBasis(eqx.Module):
         arrays, n_steps = self.locator
         return locate(self._wrap(u), arrays, n_steps)
 
-    def local(self, u, n_derivs: int = 0):
+    def local(
+        self, u: Float[ArrayLike, "*batch"], n_derivs: int = 0
+    ) -> tuple[Int[Array, "*batch"], Float[Array, "*batch n_derivs_plus_1 p_plus_1"]]:
         """``(first, values)``: ``first`` int32 of shape ``S`` (global index of local function
         0, i.e. ``span - p``) and ``values`` of shape ``S + (k + 1, p + 1)`` exactly as
         :func:`basis_functions` returns them."""
@@ -555,7 +589,9 @@ class PiecewiseBasis(eqx.Module):
         vals = horner(self.coeffs[s].reshape(-1, self.degree + 1, self.degree + 1), t, nd)
         return self.first[s].reshape(u.shape), vals.reshape(u.shape + (nd + 1, self.degree + 1))
 
-    def sparse(self, u, n_derivs: int = 0):
+    def sparse(
+        self, u: Float[ArrayLike, "*batch"], n_derivs: int = 0
+    ) -> tuple[Int[Array, " nnz"], Int[Array, " nnz"], Float[Array, "*orders nnz"]]:
         """``(rows, cols, data)`` exactly as :func:`design_matrix_sparse` with ``format="coo"``
         (periodic columns folded onto the ``n - p`` distinct functions)."""
         nd = _check_n_derivs(n_derivs)

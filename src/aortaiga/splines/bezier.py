@@ -24,12 +24,14 @@ global weights.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from math import comb
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._budget import check_extract
 from .._config import is_traced
@@ -115,7 +117,12 @@ def _blossom_extraction(u: np.ndarray, p: int) -> np.ndarray:
     return ops
 
 
-def extraction_operators(knots, degree: int, periodic: bool = False, method: str = "auto"):
+def extraction_operators(
+    knots: Float[ArrayLike, " knots"],
+    degree: int,
+    periodic: bool = False,
+    method: str = "auto",
+) -> tuple[Float[np.ndarray, "E p_plus_1 p_plus_1"], Int[np.ndarray, "E p_plus_1"], Float[np.ndarray, "E 2"]]:
     """Bézier extraction of one direction.
 
     Args:
@@ -174,11 +181,11 @@ class BezierExtraction:
 
     degrees: tuple[int, ...]
     periodic: tuple[bool, ...]
-    control_points: np.ndarray | jax.Array
-    weights: np.ndarray | jax.Array
-    ien: np.ndarray
-    operators: np.ndarray
-    param_bounds: np.ndarray
+    control_points: Float[np.ndarray | Array, "N dim"]
+    weights: Float[np.ndarray | Array, " N"]
+    ien: Int[np.ndarray, "E n_loc"]
+    operators: Float[np.ndarray, "E n_loc n_loc"]
+    param_bounds: Float[np.ndarray, "E d 2"]
     n_functions: tuple[int, ...] | None
     n_elements: tuple[int, ...]
 
@@ -267,7 +274,9 @@ def _xp(*arrays):
     return jnp if any(is_traced(a) for a in arrays) else np
 
 
-def bernstein(degree: int, xi, order: int = 0):
+def bernstein(
+    degree: int, xi: Float[ArrayLike, "*batch"], order: int = 0
+) -> Float[np.ndarray | Array, "order_plus_1 *batch p_plus_1"]:
     """Bernstein polynomials ``B_{b,p}(xi)`` on ``[0, 1]`` and their derivatives.
 
     Args:
@@ -302,7 +311,9 @@ def bernstein(degree: int, xi, order: int = 0):
     return xp.stack(out)
 
 
-def tensor_bernstein(degrees, xi):
+def tensor_bernstein(
+    degrees: Sequence[int], xi: Float[ArrayLike, "M d"]
+) -> tuple[Float[np.ndarray | Array, "M n_loc"], Float[np.ndarray | Array, "M n_loc d"]]:
     """Tensor-product Bernstein values and first derivatives on ``[0, 1]^d``.
 
     Args:
@@ -330,7 +341,13 @@ def tensor_bernstein(degrees, xi):
     return B, dB
 
 
-def element_basis(extraction: BezierExtraction, element: int, params, rational: bool = True):
+def element_basis(
+    extraction: BezierExtraction,
+    element: int,
+    params: Float[ArrayLike, "M d"],
+    rational: bool = True,
+) -> tuple[Float[np.ndarray | Array, "M n_loc"], Float[np.ndarray | Array, "M n_loc d"]]:
+
     """Basis functions of one element and their parametric gradients, from ``C^e B``.
 
     Args:

@@ -24,6 +24,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from ..errors import InputError
 from .knots import validate_knot_vector
@@ -61,7 +62,10 @@ def _positive(x, name: str) -> float:
     return v
 
 
-def orthonormal_frame(normal=(0.0, 0.0, 1.0), x_axis=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def orthonormal_frame(
+    normal: Float[ArrayLike, " 3"] = (0.0, 0.0, 1.0),
+    x_axis: Float[ArrayLike, " 3"] | None = None,
+) -> tuple[Float[np.ndarray, " 3"], Float[np.ndarray, " 3"], Float[np.ndarray, " 3"]]:
     """A right-handed orthonormal frame ``(e1, e2, n)`` with ``n = normal / |normal|``.
 
     ``e1`` is ``x_axis`` made orthogonal to ``n`` (Gram-Schmidt); if ``x_axis`` is ``None`` the
@@ -160,8 +164,15 @@ def _curve_from_unit(arc: _UnitArc, at: _Placement, periodic: bool = False,
     return NURBS((knots,), P, (2,), weights=wts, periodic=(bool(periodic),), rational=True)
 
 
-def circular_arc(radius: float, start_angle: float, end_angle: float, center=(0.0, 0.0, 0.0),
-                 normal=(0.0, 0.0, 1.0), x_axis=None, n_arcs: int | None = None) -> NURBS:
+def circular_arc(
+    radius: float,
+    start_angle: float,
+    end_angle: float,
+    center: Float[ArrayLike, " 3"] = (0.0, 0.0, 0.0),
+    normal: Float[ArrayLike, " 3"] = (0.0, 0.0, 1.0),
+    x_axis: Float[ArrayLike, " 3"] | None = None,
+    n_arcs: int | None = None,
+) -> NURBS:
     """Exact circular arc (P&T A7.1), rational quadratic, open clamped knots on ``[0, 1]``.
 
     Args:
@@ -181,8 +192,14 @@ def circular_arc(radius: float, start_angle: float, end_angle: float, center=(0.
     return _curve_from_unit(arc, _Placement(c, e1, e2, r, r))
 
 
-def circle(radius: float, center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), x_axis=None,
-           periodic: bool = False, n_arcs: int = 4) -> NURBS:
+def circle(
+    radius: float,
+    center: Float[ArrayLike, " 3"] = (0.0, 0.0, 0.0),
+    normal: Float[ArrayLike, " 3"] = (0.0, 0.0, 1.0),
+    x_axis: Float[ArrayLike, " 3"] | None = None,
+    periodic: bool = False,
+    n_arcs: int = 4,
+) -> NURBS:
     """Exact full circle, rational quadratic (the 9-point circle for ``n_arcs = 4``).
 
     Args:
@@ -199,8 +216,15 @@ def circle(radius: float, center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), x_axis
     return ellipse(r, r, center, normal, x_axis, periodic, n_arcs)
 
 
-def ellipse(semi_axis_1: float, semi_axis_2: float, center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0),
-            x_axis=None, periodic: bool = False, n_arcs: int = 4) -> NURBS:
+def ellipse(
+    semi_axis_1: float,
+    semi_axis_2: float,
+    center: Float[ArrayLike, " 3"] = (0.0, 0.0, 0.0),
+    normal: Float[ArrayLike, " 3"] = (0.0, 0.0, 1.0),
+    x_axis: Float[ArrayLike, " 3"] | None = None,
+    periodic: bool = False,
+    n_arcs: int = 4,
+) -> NURBS:
     """Exact full ellipse ``c + a cos(t) e1 + b sin(t) e2`` (an affine image of the circle;
     rational curves are affinely invariant, so it is exact).
 
@@ -220,8 +244,15 @@ def ellipse(semi_axis_1: float, semi_axis_2: float, center=(0.0, 0.0, 0.0), norm
     return _curve_from_unit(arc, _Placement(c, e1, e2, a, b), periodic, int(n_arcs))
 
 
-def cylinder(radius: float, length: float, base_center=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0),
-             x_axis=None, periodic: bool = False, n_arcs: int = 4) -> NURBS:
+def cylinder(
+    radius: float,
+    length: float,
+    base_center: Float[ArrayLike, " 3"] = (0.0, 0.0, 0.0),
+    axis: Float[ArrayLike, " 3"] = (0.0, 0.0, 1.0),
+    x_axis: Float[ArrayLike, " 3"] | None = None,
+    periodic: bool = False,
+    n_arcs: int = 4,
+) -> NURBS:
     """Exact tube around a straight axis (circular cylinder) as a rational surface.
 
     ``S(u, v) = base_center + r (cos θ(u) e1 + sin θ(u) e2) + v L a``, u around (rational
@@ -249,9 +280,16 @@ def _segments_around_and_along(n_arcs) -> tuple[int, int | None]:
     return n_arcs[0], n_arcs[1]
 
 
-def torus_sector(major_radius: float, minor_radius: float, sweep: float, center=(0.0, 0.0, 0.0),
-                 normal=(0.0, 0.0, 1.0), x_axis=None, periodic: bool = False,
-                 n_arcs: int | tuple[int, int | None] = 4) -> NURBS:
+def torus_sector(
+    major_radius: float,
+    minor_radius: float,
+    sweep: float,
+    center: Float[ArrayLike, " 3"] = (0.0, 0.0, 0.0),
+    normal: Float[ArrayLike, " 3"] = (0.0, 0.0, 1.0),
+    x_axis: Float[ArrayLike, " 3"] | None = None,
+    periodic: bool = False,
+    n_arcs: int | tuple[int, int | None] = 4,
+) -> NURBS:
     """Exact tube around a circular-arc axis (torus sector) as a rational biquadratic surface.
 
     The axis is the arc ``A(φ) = center + R (cos φ e1 + sin φ e2)``, ``φ ∈ [0, sweep]``
@@ -294,8 +332,14 @@ def torus_sector(major_radius: float, minor_radius: float, sweep: float, center=
     return NURBS((section.knots[0], kv), P, (2, 2), weights=W, periodic=(bool(periodic), False), rational=True)
 
 
-def cylindrical_shell(radius: float, length: float, half_angle: float, center=(0.0, 0.0, 0.0),
-                      axis=(1.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> NURBS:
+def cylindrical_shell(
+    radius: float,
+    length: float,
+    half_angle: float,
+    center: Float[ArrayLike, " 3"] = (0.0, 0.0, 0.0),
+    axis: Float[ArrayLike, " 3"] = (1.0, 0.0, 0.0),
+    up: Float[ArrayLike, " 3"] = (0.0, 0.0, 1.0),
+) -> NURBS:
     """Exact open cylindrical shell patch (e.g. the Scordelis–Lo roof).
 
     ``S(u, v) = center + v L a + R (sin φ(u) s + cos φ(u) up)`` with ``φ`` from ``+half_angle``

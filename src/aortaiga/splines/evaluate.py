@@ -28,6 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 from .._config import is_traced, require_x64
 from ..errors import InputError, ShapeError
@@ -99,7 +100,7 @@ class PiecewisePolynomial(eqx.Module):
     """
 
     basis: PiecewiseBasis
-    coeffs: jax.Array
+    coeffs: Float[Array, "ns row"]
     rational: bool = eqx.field(static=True)
 
     @property
@@ -115,12 +116,16 @@ class PiecewisePolynomial(eqx.Module):
         loc, n_steps = self.basis.locator
         return _span_polynomials(self.coeffs, self.basis._wrap(u), loc, n_steps, self.degree, nd)
 
-    def __call__(self, u) -> jax.Array:
+    def __call__(self, u: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch dim"]:
         """Points, shape ``u.shape + (dim,)``."""
         u = _as_params(u)
         return _pp_points(self, u.reshape(-1)).reshape(u.shape + (self.dim,))
 
-    def derivatives(self, u, order: int = 1) -> jax.Array:
+    def derivatives(
+        self,
+        u: Float[ArrayLike, "*batch"],
+        order: int = 1,
+    ) -> Float[Array, "*batch order_plus_1 dim"]:
         """``C^{(k)}(u)`` for ``k = 0 .. order``: shape ``u.shape + (order + 1, dim)``."""
         nd = _check_order(order)
         u = _as_params(u)
@@ -260,7 +265,11 @@ def curve_evaluator(spline: NURBSData) -> PiecewisePolynomial:
     return piecewise_polynomial(pb, spline.control_points, spline.weights if spline.rational else None)
 
 
-def piecewise_polynomial(basis: PiecewiseBasis, control_points, weights=None) -> PiecewisePolynomial:
+def piecewise_polynomial(
+    basis: PiecewiseBasis,
+    control_points: Float[ArrayLike, "n dim"],
+    weights: Float[ArrayLike, " n"] | None = None,
+) -> PiecewisePolynomial:
     """A curve on a fixed :class:`~aortaiga.splines.basis.PiecewiseBasis` from its net.
 
     Args:
@@ -346,7 +355,7 @@ def _use_fast_path(spline: NURBSData) -> bool:
     return spline.pdim == 1 and not is_traced(spline.knots[0])
 
 
-def evaluate(spline: NURBSData, *params) -> jax.Array:
+def evaluate(spline: NURBSData, *params: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch dim"]:
     """Points of a curve, surface or volume.
 
     Args:
@@ -380,7 +389,9 @@ def _general_derivatives(spline: NURBSData, flat: tuple[jax.Array, ...], nd: int
     return rational_derivatives(a, (nd,) * spline.pdim) if spline.rational else a
 
 
-def derivatives(spline: NURBSData, *params, order: int = 1) -> jax.Array:
+def derivatives(
+    spline: NURBSData, *params: Float[ArrayLike, "*batch"], order: int = 1
+) -> Float[Array, "*batch_orders dim"]:
     """All partial derivatives up to ``order`` in each direction.
 
     Args:
@@ -410,7 +421,9 @@ def derivatives(spline: NURBSData, *params, order: int = 1) -> jax.Array:
     return out.reshape(shape + (nd + 1,) * d + (spline.dim,))
 
 
-def normals(surface: NURBSData, u, v) -> jax.Array:
+def normals(
+    surface: NURBSData, u: Float[ArrayLike, "*batch"], v: Float[ArrayLike, "*batch"]
+) -> Float[Array, "*batch 3"]:
     """Unit normals ``S_u x S_v / |S_u x S_v|`` of a surface in 3-D, shape ``S + (3,)``.
 
     The orientation follows the parametrization (right-hand rule in ``u, v``). At degenerate
@@ -426,7 +439,8 @@ def normals(surface: NURBSData, u, v) -> jax.Array:
     return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
 
 
-def evaluate_grid(spline: NURBSData, *axes) -> jax.Array:
+def evaluate_grid(spline: NURBSData, *axes: Float[ArrayLike, " m"]) -> Float[Array, "*grid dim"]:
+
     """Points on the tensor grid of 1-d parameter arrays.
 
     Args:

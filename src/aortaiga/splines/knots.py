@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from jaxtyping import ArrayLike, Float, Int
 
 from ..errors import KnotVectorError
 
@@ -50,19 +51,19 @@ def _as_1d(knots, name: str = "knot vector") -> np.ndarray:
     return arr
 
 
-def n_control_points(knots, degree: int) -> int:
+def n_control_points(knots: Float[ArrayLike, " knots"], degree: int) -> int:
     """Number of control points ``len(knots) - degree - 1`` that go with a knot vector."""
     return int(np.asarray(knots).shape[0]) - int(degree) - 1
 
 
-def domain(knots, degree: int) -> tuple[float, float]:
+def domain(knots: Float[ArrayLike, " knots"], degree: int) -> tuple[float, float]:
     """The parametric domain ``(U[p], U[n])`` of a knot vector."""
     u = np.asarray(knots, dtype=np.float64)
     n = n_control_points(u, degree)
     return float(u[degree]), float(u[n])
 
 
-def unique_knots(knots, tol: float = 0.0) -> np.ndarray:
+def unique_knots(knots: Float[ArrayLike, " knots"], tol: float = 0.0) -> Float[np.ndarray, " distinct"]:
     """Distinct knot values in increasing order (values closer than ``tol`` are merged)."""
     u = _as_1d(knots)
     if u.size == 0:
@@ -71,7 +72,9 @@ def unique_knots(knots, tol: float = 0.0) -> np.ndarray:
     return u[keep]
 
 
-def knot_multiplicities(knots, tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def knot_multiplicities(
+    knots: Float[ArrayLike, " knots"], tol: float = 0.0
+) -> tuple[Float[np.ndarray, " distinct"], Int[np.ndarray, " distinct"]]:
     """``(values, multiplicities)`` of the distinct knots."""
     u = _as_1d(knots)
     if u.size == 0:
@@ -83,12 +86,12 @@ def knot_multiplicities(knots, tol: float = 0.0) -> tuple[np.ndarray, np.ndarray
 
 
 def validate_knot_vector(
-    knots,
+    knots: Float[ArrayLike, " knots"],
     degree: int,
     n_control: int | None = None,
     periodic: bool = False,
     name: str = "knot vector",
-) -> np.ndarray:
+) -> Float[np.ndarray, " knots"]:
     """Check a knot vector and return it as a float64 NumPy array.
 
     Args:
@@ -163,7 +166,12 @@ def validate_knot_vector(
     return u
 
 
-def open_knot_vector(interior: Sequence[float], degree: int, lo: float = 0.0, hi: float = 1.0) -> np.ndarray:
+def open_knot_vector(
+    interior: Sequence[float] | Float[np.ndarray, " interior"],
+    degree: int,
+    lo: float = 0.0,
+    hi: float = 1.0,
+) -> Float[np.ndarray, " knots"]:
     """Clamped knot vector ``[lo]*(p+1) + interior + [hi]*(p+1)``.
 
     ``interior`` must lie strictly inside ``(lo, hi)``, be non-decreasing and have
@@ -177,7 +185,12 @@ def open_knot_vector(interior: Sequence[float], degree: int, lo: float = 0.0, hi
     return validate_knot_vector(u, p)
 
 
-def open_uniform_knot_vector(n_control: int, degree: int, lo: float = 0.0, hi: float = 1.0) -> np.ndarray:
+def open_uniform_knot_vector(
+    n_control: int,
+    degree: int,
+    lo: float = 0.0,
+    hi: float = 1.0,
+) -> Float[np.ndarray, " knots"]:
     """Clamped uniform knot vector for ``n_control`` control points (``n_control > degree``)."""
     p = int(degree)
     n = int(n_control)
@@ -188,7 +201,9 @@ def open_uniform_knot_vector(n_control: int, degree: int, lo: float = 0.0, hi: f
     return open_knot_vector(inner, p, lo, hi)
 
 
-def periodic_knot_vector(breakpoints: Sequence[float], degree: int) -> np.ndarray:
+def periodic_knot_vector(
+    breakpoints: Sequence[float] | Float[np.ndarray, " m_plus_1"], degree: int
+) -> Float[np.ndarray, " knots"]:
     """Unclamped periodic knot vector from the breakpoints of one period.
 
     Args:
@@ -218,7 +233,10 @@ def periodic_knot_vector(breakpoints: Sequence[float], degree: int) -> np.ndarra
     return validate_knot_vector(u, p, n_control=m + p, periodic=True)
 
 
-def uniform_periodic_knot_vector(n_segments: int, degree: int, lo: float = 0.0, hi: float | None = None) -> np.ndarray:
+def uniform_periodic_knot_vector(
+    n_segments: int, degree: int, lo: float = 0.0, hi: float | None = None
+) -> Float[np.ndarray, " knots"]:
+
     """Uniform periodic knot vector with ``n_segments`` equal segments on ``[lo, hi]``.
 
     ``hi`` defaults to ``lo + n_segments`` (unit knot spacing, the reference's convention).

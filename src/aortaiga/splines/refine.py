@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 from .._budget import check_refine
 from .._config import is_traced
@@ -345,7 +346,13 @@ def _clamp_target(direction: _Direction) -> _Target:
 # =========================================================================================
 # Public host-side helpers
 # =========================================================================================
-def refinement_operator(knots, degree: int, new_knots, new_degree: int, periodic: bool = False) -> np.ndarray:
+def refinement_operator(
+    knots: Float[ArrayLike, " knots"],
+    degree: int,
+    new_knots: Float[ArrayLike, " new_knots"],
+    new_degree: int,
+    periodic: bool = False,
+) -> Float[np.ndarray, "n_new n"]:
     """Exact change of basis between two nested spline spaces of one direction.
 
     Args:
@@ -401,14 +408,18 @@ def refinement_operator(knots, degree: int, new_knots, new_degree: int, periodic
     return T
 
 
-def inserted_knot_vector(knots, degree: int, insert: Sequence[float], periodic: bool = False) -> np.ndarray:
+def inserted_knot_vector(
+    knots: Float[ArrayLike, " knots"], degree: int, insert: Sequence[float], periodic: bool = False
+) -> Float[np.ndarray, " new_knots"]:
     """The knot vector after inserting ``insert`` (values may repeat; periodic images are
     implied for periodic directions)."""
     d = _Direction.from_knots(knots, degree, periodic)
     return _make_target(d, insert, 0).knot_vector()
 
 
-def elevated_knot_vector(knots, degree: int, t: int, periodic: bool = False) -> np.ndarray:
+def elevated_knot_vector(
+    knots: Float[ArrayLike, " knots"], degree: int, t: int, periodic: bool = False
+) -> Float[np.ndarray, " new_knots"]:
     """The knot vector of degree ``p + t`` after elevation: every distinct knot gains ``t``
     copies (open knot vectors must be clamped)."""
     d = _Direction.from_knots(knots, degree, periodic)
@@ -417,7 +428,9 @@ def elevated_knot_vector(knots, degree: int, t: int, periodic: bool = False) -> 
     return _make_target(d, (), t).knot_vector()
 
 
-def uniform_split_knots(knots, degree: int, n: int, periodic: bool = False) -> np.ndarray:
+def uniform_split_knots(
+    knots: Float[ArrayLike, " knots"], degree: int, n: int, periodic: bool = False
+) -> Float[np.ndarray, " n_split"]:
     """Knots that split every element (non-empty span of the domain) into ``n`` equal parts.
 
     Returns:
@@ -524,7 +537,12 @@ class RefinementPlan:
     degrees: tuple
     periodic: tuple
 
-    def apply(self, control_points, weights=None):
+    def apply(
+        self,
+        control_points: Float[ArrayLike, "*net dim"],
+        weights: Float[ArrayLike, "*net"] | None = None,
+    ) -> tuple[Float[Array, "*new_net dim"], Float[Array, "*new_net"] | None]:
+
         """Refined ``(control_points, weights)``; shapes ``(n_1', ..., dim)`` and
         ``(n_1', ...)`` (weights ``None`` in -> ``None`` out: non-rational)."""
         cp = jnp.asarray(control_points)

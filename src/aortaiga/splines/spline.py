@@ -21,6 +21,8 @@ and its checks; this module adds evaluation).
 
 from __future__ import annotations
 
+from jaxtyping import Array, ArrayLike, Float
+
 from ._nurbs_data import NURBSData
 from .evaluate import derivatives as _derivatives
 from .evaluate import evaluate as _evaluate
@@ -38,28 +40,52 @@ class NURBS(NURBSData):
     bool); ``rational`` ``None`` decides from the weights (rational unless all are 1).
     """
 
-    def __call__(self, *params):
+    def __call__(self, *params: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch dim"]:
         """Points at parameters; see :func:`aortaiga.splines.evaluate.evaluate`."""
         return _evaluate(self, *params)
 
-    def derivatives(self, *params, order: int = 1):
+    def derivatives(
+        self,
+        *params: Float[ArrayLike, "*batch"],
+        order: int = 1,
+    ) -> Float[Array, "*batch_orders dim"]:
         """All partial derivatives up to ``order``; see
         :func:`aortaiga.splines.evaluate.derivatives`."""
         return _derivatives(self, *params, order=order)
 
 
-def curve(knots, control_points, degree: int, weights=None, periodic: bool = False) -> NURBS:
+def curve(
+    knots: Float[ArrayLike, " knots"],
+    control_points: Float[ArrayLike, "n dim"],
+    degree: int,
+    weights: Float[ArrayLike, " n"] | None = None,
+    periodic: bool = False,
+) -> NURBS:
     """A curve: ``control_points`` shape ``(n, dim)``, ``knots`` shape ``(n + p + 1,)``."""
     return NURBS((knots,), control_points, (degree,), weights=weights, periodic=(periodic,))
 
 
-def surface(knots_u, knots_v, control_points, degrees: tuple[int, int], weights=None,
-            periodic: tuple[bool, bool] = (False, False)) -> NURBS:
+def surface(
+    knots_u: Float[ArrayLike, " knots_u"],
+    knots_v: Float[ArrayLike, " knots_v"],
+    control_points: Float[ArrayLike, "n_u n_v dim"],
+    degrees: tuple[int, int],
+    weights: Float[ArrayLike, "n_u n_v"] | None = None,
+    periodic: tuple[bool, bool] = (False, False),
+) -> NURBS:
     """A surface: ``control_points`` shape ``(n_u, n_v, dim)``."""
     return NURBS((knots_u, knots_v), control_points, degrees, weights=weights, periodic=periodic)
 
 
-def volume(knots_u, knots_v, knots_w, control_points, degrees: tuple[int, int, int], weights=None,
-           periodic: tuple[bool, bool, bool] = (False, False, False)) -> NURBS:
+def volume(
+    knots_u: Float[ArrayLike, " knots_u"],
+    knots_v: Float[ArrayLike, " knots_v"],
+    knots_w: Float[ArrayLike, " knots_w"],
+    control_points: Float[ArrayLike, "n_u n_v n_w dim"],
+    degrees: tuple[int, int, int],
+    weights: Float[ArrayLike, "n_u n_v n_w"] | None = None,
+    periodic: tuple[bool, bool, bool] = (False, False, False),
+) -> NURBS:
+
     """A volume: ``control_points`` shape ``(n_u, n_v, n_w, dim)``."""
     return NURBS((knots_u, knots_v, knots_w), control_points, degrees, weights=weights, periodic=periodic)
