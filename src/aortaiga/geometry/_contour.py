@@ -15,6 +15,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 from scipy import interpolate as _si
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import pdist as _pdist
@@ -48,15 +49,15 @@ class ContourResult:
         degree: its degree ``p``.
     """
 
-    points: np.ndarray
-    centroid: np.ndarray
+    points: Float[np.ndarray, "N 2"]
+    centroid: Float[np.ndarray, " 2"]
     area_mm2: float
     d_min_mm: float
     d_max_mm: float
-    dense: np.ndarray
+    dense: Float[np.ndarray, "K 2"]
     star_shaped: bool
-    knots: np.ndarray
-    control_points: np.ndarray
+    knots: Float[np.ndarray, " knots"]
+    control_points: Float[np.ndarray, "n_plus_p 2"]
     degree: int
 
     def spline(self):
@@ -233,7 +234,10 @@ def _resample_polar(knots, cp, degree, n_points, start_angle_rad) -> ContourResu
                          np.asarray(knots), np.asarray(cp), int(degree))
 
 
-def default_contour_control_points(contours: Sequence, knot_spacing_mm: float) -> int:
+def default_contour_control_points(
+    contours: Sequence[Float[ArrayLike, "M_i 2"]],
+    knot_spacing_mm: float,
+) -> int:
     """Control points of the circular regression shared by all sections: the median
     perimeter over ``knot_spacing_mm``, rounded up to a multiple of 4 (few compiled shapes),
     at least 12."""
@@ -243,7 +247,7 @@ def default_contour_control_points(contours: Sequence, knot_spacing_mm: float) -
 
 
 def process_contours(
-    contours: Sequence,
+    contours: Sequence[Float[ArrayLike, "M_i 2"]],
     *,
     n_points: int = 20,
     start_angle_rad: float = 0.0,
@@ -293,7 +297,8 @@ def process_contours(
             for i in range(len(prepared))]
 
 
-def process_contour(points2d, **kwargs) -> ContourResult:
+def process_contour(points2d: Float[ArrayLike, "M 2"], **kwargs) -> ContourResult:
+
     """:func:`process_contours` on one contour (same keyword arguments)."""
     return process_contours([points2d], **kwargs)[0]
 

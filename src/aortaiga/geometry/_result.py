@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from jaxtyping import ArrayLike, Bool, Float, Int, Shaped
 
 from .flags import FLAG_NEIGHBOUR
 from .flags import flag_names as _names_of_flags
@@ -35,17 +36,17 @@ class Sections:
         warnings: human-readable notes on dropped or flagged stations.
     """
 
-    stations_mm: np.ndarray
-    centres: np.ndarray
-    frames: np.ndarray
-    angles_rad: np.ndarray
-    points: np.ndarray
-    centroids: np.ndarray
-    d_min_mm: np.ndarray
-    d_max_mm: np.ndarray
-    areas_mm2: np.ndarray
-    flags: np.ndarray
-    segments: np.ndarray
+    stations_mm: Float[np.ndarray, " S"]
+    centres: Float[np.ndarray, "S 3"]
+    frames: Float[np.ndarray, "S 3 3"]
+    angles_rad: Float[np.ndarray, " N"]
+    points: Float[np.ndarray, "S N 3"]
+    centroids: Float[np.ndarray, "S 3"]
+    d_min_mm: Float[np.ndarray, " S"]
+    d_max_mm: Float[np.ndarray, " S"]
+    areas_mm2: Float[np.ndarray, " S"]
+    flags: Int[np.ndarray, " S"]
+    segments: Shaped[np.ndarray, " S"]
     contours: tuple = ()
     warnings: tuple = ()
 
@@ -58,7 +59,7 @@ class Sections:
         return int(self.points.shape[1])
 
     @property
-    def ok(self) -> np.ndarray:
+    def ok(self) -> Bool[np.ndarray, " S"]:
         """Boolean mask of unflagged sections, shape ``(S,)``."""
         return self.flags == 0
 
@@ -66,7 +67,7 @@ class Sections:
         """Names of the flags set on section ``i``."""
         return _names_of_flags(self.flags[i])
 
-    def select(self, keep) -> "Sections":
+    def select(self, keep: Bool[ArrayLike, " S"] | Int[ArrayLike, " K"]) -> Sections:
         """The sections where boolean/index array ``keep`` selects, in order."""
         idx = np.arange(len(self))[np.asarray(keep)]
         pick = lambda a: np.asarray(a)[idx]  # noqa: E731
@@ -79,7 +80,8 @@ class Sections:
             contours=tuple(self.contours[i] for i in idx) if self.contours else (),
         )
 
-    def without_bumps(self, tolerance: float = 0.35 / 3.0, window: int = 2) -> "Sections":
+    def without_bumps(self, tolerance: float = 0.35 / 3.0, window: int = 2) -> Sections:
+
         """The sections with outward bumps taken back: a point of a ``FLAG_NEIGHBOUR`` section
         whose polar radius (from its centroid) exceeds the median radius at the same angle of
         the ``window`` sections on each side by more than ``tolerance`` times its section's

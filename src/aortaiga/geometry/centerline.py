@@ -23,6 +23,7 @@ import dataclasses
 import math
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 from scipy import interpolate as _si
 from scipy.spatial import cKDTree
 
@@ -66,7 +67,7 @@ class Centerline:
 
     spline: object
     length_mm: float
-    residuals_mm: np.ndarray
+    residuals_mm: Float[np.ndarray, " P"]
     knot_spacing_mm: float
     _bspline: _si.BSpline = dataclasses.field(repr=False)
     _u_table: np.ndarray = dataclasses.field(repr=False)
@@ -83,7 +84,7 @@ class Centerline:
         nodes = u0[:, None] + half[:, None] * (_GL_NODES[None, :] + 1.0)
         return self._s_table[j] + half * (self._speed(nodes) @ _GL_WEIGHTS)
 
-    def parameter(self, s) -> np.ndarray:
+    def parameter(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, " *stations"]:
         """Spline parameter ``u`` at arclength ``s`` (mm), same shape as ``s``.
 
         Raises:
@@ -108,31 +109,36 @@ class Centerline:
         return u.reshape(s.shape)
 
     # --- evaluation at stations -------------------------------------------------------------
-    def points(self, s) -> np.ndarray:
+    def points(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, "*stations 3"]:
         """Centerline points at stations ``s`` (mm), shape ``s.shape + (3,)``, LPS mm."""
         return self._bspline(self.parameter(s))
 
-    def point(self, s: float) -> np.ndarray:
+    def point(self, s: float) -> Float[np.ndarray, " 3"]:
         """One centerline point, shape ``(3,)``, LPS mm."""
         return self.points(np.asarray([s], dtype=np.float64))[0]
 
-    def tangents(self, s) -> np.ndarray:
+    def tangents(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, "*stations 3"]:
         """Unit tangents (towards increasing ``s``) at stations ``s``, shape ``s.shape + (3,)``."""
         d = self._bspline(self.parameter(s), nu=1)
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
-    def tangent(self, s: float) -> np.ndarray:
+    def tangent(self, s: float) -> Float[np.ndarray, " 3"]:
         """One unit tangent, shape ``(3,)``."""
         return self.tangents(np.asarray([s], dtype=np.float64))[0]
 
-    def curvature(self, s) -> np.ndarray:
+    def curvature(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, " *stations"]:
         """Curvature ``kappa = |C' x C''| / |C'|^3`` (1/mm) at stations ``s``, shape ``s.shape``."""
         u = self.parameter(s)
         d1 = self._bspline(u, nu=1)
         d2 = self._bspline(u, nu=2)
         return np.linalg.norm(np.cross(d1, d2), axis=-1) / np.linalg.norm(d1, axis=-1) ** 3
 
-    def frames(self, s, reference=None, max_step_mm: float = 0.5) -> np.ndarray:
+    def frames(
+        self,
+        s: Float[ArrayLike, " S"],
+        reference: Float[ArrayLike, " 3"] | None = None,
+        max_step_mm: float = 0.5,
+    ) -> Float[np.ndarray, "S 3 3"]:
         """Rotation-minimizing frames at stations ``s`` (see :mod:`aortaiga.geometry.frames`).
 
         The double-reflection recursion runs from ``s = 0`` (the root, where the reference
@@ -161,7 +167,10 @@ class Centerline:
         idx = np.clip(np.searchsorted(grid, s - 1e-9 * max(1.0, self.length_mm)), 0, grid.size - 1)
         return f[idx]
 
-    def sample(self, step_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    def sample(
+        self,
+        step_mm: float = 1.0,
+    ) -> tuple[Float[np.ndarray, " M"], Float[np.ndarray, "M 3"]]:
         """Stations ``s`` every ``~step_mm`` from 0 to ``L`` (both ends included) and the points
         there: ``(s (M,), points (M, 3))`` — the rows of ``centerline.csv``."""
         if not (step_mm > 0 and math.isfinite(step_mm)):
@@ -170,8 +179,12 @@ class Centerline:
         s = np.linspace(0.0, self.length_mm, n)
         return s, self.points(s)
 
-    def stations(self, count: int | None = None, spacing_mm: float | None = None,
-                 margin_mm=0.0) -> np.ndarray:
+    def stations(
+        self,
+        count: int | None = None,
+        spacing_mm: float | None = None,
+        margin_mm: float | tuple[float, float] = 0.0,
+    ) -> Float[np.ndarray, " count"]:
         """Evenly spaced stations (mm) over ``[m0, L - m1]``, shape ``(count,)``, with
         ``margin_mm`` either one margin for both ends or ``(m0, m1)`` (root end, distal end).
 
@@ -193,7 +206,10 @@ class Centerline:
             raise GeometryError(f"at least 2 stations are needed, got {count}")
         return np.linspace(lo, hi, int(count))
 
-    def closest(self, points) -> tuple[np.ndarray, np.ndarray]:
+    def closest(
+        self,
+        points: Float[ArrayLike, "K 3"],
+    ) -> tuple[Float[np.ndarray, " K"], Float[np.ndarray, " K"]]:
         """Closest centerline point to each of ``points`` (LPS mm, ``(K, 3)``):
         ``(s (K,), distance_mm (K,))``. Dense search, then Newton on ``(C(u) - x) . C'(u) = 0``."""
         x = np.atleast_2d(np.asarray(points, dtype=np.float64))
@@ -218,12 +234,16 @@ class Centerline:
             u = np.clip(u - step, lo, hi)
         return u
 
-    def distance_to(self, points) -> np.ndarray:
+    def distance_to(self, points: Float[ArrayLike, "K 3"]) -> Float[np.ndarray, " K"]:
         """Distance (mm) from each of ``points`` (``(K, 3)``, LPS mm) to the curve, ``(K,)``."""
         return self.closest(points)[1]
 
 
-def centerline_from_spline(spline, residuals_mm=None, knot_spacing_mm: float = float("nan")) -> Centerline:
+def centerline_from_spline(
+    spline,
+    residuals_mm: Float[ArrayLike, " P"] | None = None,
+    knot_spacing_mm: float = float("nan"),
+) -> Centerline:
     """Wrap an open cubic (any degree) B-spline curve as a :class:`Centerline`, building its
     arclength table. The curve's parameter direction is the centerline's direction."""
     knots, cp, p = _spline_parts(spline)
@@ -370,7 +390,8 @@ def _smoothed_chord_parameters(x: np.ndarray, chord: np.ndarray) -> np.ndarray:
 
 
 def fit_centerline(
-    path_lps,
+    path_lps: Float[ArrayLike, "P 3"],
+
     *,
     radius_mm: float | None = None,
     knot_spacing_mm: float | None = None,

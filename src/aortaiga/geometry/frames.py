@@ -19,6 +19,7 @@ with global error ``O(h^4)`` in the sampling step ``h``:
 from __future__ import annotations
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from ..errors import GeometryError
 
@@ -41,7 +42,9 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
     return v / n
 
 
-def default_reference_normal(tangent, reference=None) -> np.ndarray:
+def default_reference_normal(
+    tangent: Float[ArrayLike, " 3"], reference: Float[ArrayLike, " 3"] | None = None
+) -> Float[np.ndarray, " 3"]:
     """The root's reference normal ``e1`` (unit, perpendicular to ``tangent``), shape ``(3,)``.
 
     Args:
@@ -72,7 +75,11 @@ def default_reference_normal(tangent, reference=None) -> np.ndarray:
     raise AssertionError("unreachable: three orthogonal candidates cannot all be parallel to t")
 
 
-def double_reflection_frames(points, tangents, reference=None) -> np.ndarray:
+def double_reflection_frames(
+    points: Float[ArrayLike, "M 3"],
+    tangents: Float[ArrayLike, "M 3"],
+    reference: Float[ArrayLike, " 3"] | None = None,
+) -> Float[np.ndarray, "M 3 3"]:
     """Rotation-minimizing frames at curve samples by the double-reflection method.
 
     Args:
@@ -120,7 +127,11 @@ def double_reflection_frames(points, tangents, reference=None) -> np.ndarray:
     return np.stack([r, e2, t], axis=-1)
 
 
-def parallel_transport_frames(points, tangents, reference=None) -> np.ndarray:
+def parallel_transport_frames(
+    points: Float[ArrayLike, "M 3"],
+    tangents: Float[ArrayLike, "M 3"],
+    reference: Float[ArrayLike, " 3"] | None = None,
+) -> Float[np.ndarray, "M 3 3"]:
     """Frames by discrete parallel transport (Bishop 1975; rotate ``e1`` by the minimal rotation
     taking ``t_i`` to ``t_{i+1}``). Only first-order accurate in the sample spacing; kept as an
     independent reference for :func:`double_reflection_frames` in tests and benchmarks.
@@ -151,7 +162,8 @@ def parallel_transport_frames(points, tangents, reference=None) -> np.ndarray:
     return np.stack([r, np.cross(t, r), t], axis=-1)
 
 
-def frame_twist(frames) -> np.ndarray:
+def frame_twist(frames: Float[ArrayLike, "M 3 3"]) -> Float[np.ndarray, " M_minus_1"]:
+
     """Signed rotation (radians) of ``e1`` about the tangent between consecutive frames, after
     removing the part forced by the tangent's turn (minimal rotation); shape ``(M - 1,)``.
 

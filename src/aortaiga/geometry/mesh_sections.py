@@ -8,6 +8,7 @@ then goes through the same per-contour steps as the image source.
 from __future__ import annotations
 
 import numpy as np
+from jaxtyping import ArrayLike, Float, Int
 
 from ..errors import GeometryError
 from ._assemble import SectionCandidate, drop_station, finish_sections, station_planes
@@ -99,10 +100,11 @@ def _enclosing_loop(v, f, centre, frame):
 
 def sections_from_mesh(
     centerline: Centerline,
-    vertices,
-    faces,
+    vertices: Float[ArrayLike, "V 3"],
+    faces: Int[ArrayLike, "F 3"],
     *,
     options: SectionOptions = SectionOptions(),
+
 ) -> Sections:
     """Lumen sections perpendicular to ``centerline`` from a closed lumen surface mesh.
 

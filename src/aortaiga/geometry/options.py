@@ -7,6 +7,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from ..errors import GeometryError
 
@@ -70,12 +71,12 @@ class SectionOptions:
         GeometryError: a value out of its range.
     """
 
-    stations: Sequence[float] | np.ndarray | None = None
+    stations: Sequence[float] | Float[np.ndarray, " S"] | None = None
     n_sections: int | None = None
     spacing_mm: float | None = None
     n_points: int = 20
     start_angle_deg: float = 0.0
-    reference: np.ndarray | None = None
+    reference: Float[ArrayLike, " 3"] | None = None
     plane_radius_mm: float | None = None
     max_plane_radius_mm: float | None = None
     pixel_mm: float | None = None
@@ -86,7 +87,8 @@ class SectionOptions:
     contour_knot_spacing_mm: float | None = None
     contour_control_points: int | None = None
     neighbour_tolerance: float = 0.35
-    segments: Sequence[str] | Callable[[np.ndarray], Sequence[str]] | None = None
+    segments: Sequence[str] | Callable[[Float[np.ndarray, " S"]], Sequence[str]] | None = None
+
     on_failure: str = "drop"
 
     def __post_init__(self):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 from scipy import ndimage as _ndi
 
 from ..errors import GeometryError
@@ -43,10 +44,10 @@ class ReformatCheck:
         projection_axis: the array axis projected along (0, 1 or 2).
     """
 
-    stations_mm: np.ndarray
-    centerline_lps: np.ndarray
-    sagittal_lps: np.ndarray
-    distances_mm: np.ndarray
+    stations_mm: Float[np.ndarray, " K"]
+    centerline_lps: Float[np.ndarray, "K 3"]
+    sagittal_lps: Float[np.ndarray, "K 3"]
+    distances_mm: Float[np.ndarray, " K"]
     coverage: float
     projection_axis: int
 
@@ -71,9 +72,10 @@ class ReformatCheck:
 def sagittal_check(
     centerline: Centerline,
     mask,
-    affine=None,
+    affine: Float[ArrayLike, "4 4"] | None = None,
     *,
     step_mm: float = 2.0,
+
     axis: int | None = None,
     half_length_mm: float = 40.0,
     min_projected_tangent: float = 0.5,

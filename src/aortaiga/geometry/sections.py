@@ -32,9 +32,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 from scipy import ndimage as _ndi
 
 from .. import _levels
@@ -107,7 +109,7 @@ def _image_mask_affine(image, affine, mask):
     return img, msk, aff
 
 
-def wall_level_from_mask(image, mask, affine=None) -> float:
+def wall_level_from_mask(image, mask, affine: Float[ArrayLike, "4 4"] | None = None) -> float:
     """The lumen wall's iso-intensity from a lumen mask: half-way between the median intensity
     of the mask's interior (eroded by one voxel; the whole mask when that leaves nothing) and
     that of a shell of the voxels three and four dilation steps outside it. Farther out than
@@ -340,11 +342,11 @@ def _find_contours(sampler: CropSampler, planes: StationPlanes, guard: _Curvatur
 def sample_sections(
     centerline: Centerline,
     image=None,
-    affine=None,
+    affine: Float[ArrayLike, "4 4"] | None = None,
     *,
-    level=None,
+    level: float | Callable[[Float[np.ndarray, " S"]], Float[ArrayLike, " S"]] | None = None,
     mask=None,
-    frames=None,
+    frames: Float[ArrayLike, "S 3 3"] | None = None,
     options: SectionOptions = SectionOptions(),
 ) -> Sections:
     """Lumen sections perpendicular to ``centerline`` from the intensity image and/or mask.
@@ -396,10 +398,11 @@ def sample_sections(
 def refine_centerline(
     centerline: Centerline,
     image=None,
-    affine=None,
+    affine: Float[ArrayLike, "4 4"] | None = None,
     *,
-    level=None,
+    level: float | Callable[[Float[np.ndarray, " S"]], Float[ArrayLike, " S"]] | None = None,
     mask=None,
+
     iterations: int = 2,
     tolerance_mm: float = 0.01,
     options: SectionOptions = SectionOptions(),

@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import numpy as np
+from jaxtyping import ArrayLike, Float, Shaped
 
 from .centerline import Centerline
 
 __all__ = ["label_segments"]
 
 
-def label_segments(centerline: Centerline, stations, radius_mm) -> np.ndarray:
+def label_segments(
+    centerline: Centerline,
+    stations: Float[ArrayLike, " S"],
+    radius_mm: Float[ArrayLike, " S"] | float,
+) -> Shaped[np.ndarray, " S"]:
+
     """Label stations ``"ascending"``, ``"arch"`` or ``"descending"`` from the geometry.
 
     A station belongs to the arch when the axial plane (constant LPS ``z``) through it cuts

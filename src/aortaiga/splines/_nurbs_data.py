@@ -140,7 +140,7 @@ class NURBSData(eqx.Module):
 
     knots: tuple[Float[Array, " knots"], ...]
     control_points: Float[Array, "*net dim"]
-    weights: Float[Array, "*net"]
+    weights: Float[Array, " *net"]
     degrees: tuple[int, ...] = eqx.field(static=True)
     periodic: tuple[bool, ...] = eqx.field(static=True)
     rational: bool = eqx.field(static=True)
@@ -150,7 +150,7 @@ class NURBSData(eqx.Module):
         knots: Sequence[Float[ArrayLike, " knots"]] | Float[ArrayLike, " knots"],
         control_points: Float[ArrayLike, "*net dim"],
         degrees: Sequence[int] | int,
-        weights: Float[ArrayLike, "*net"] | None = None,
+        weights: Float[ArrayLike, " *net"] | None = None,
         periodic: Sequence[bool] | bool = False,
         rational: bool | None = None,
     ):

@@ -95,8 +95,8 @@ def _as_params(u) -> jax.Array:
 
 
 def wrap_periodic_parameter(
-    knots: Float[ArrayLike, " knots"], degree: int, u: Float[ArrayLike, "*batch"]
-) -> Float[Array, "*batch"]:
+    knots: Float[ArrayLike, " knots"], degree: int, u: Float[ArrayLike, " *batch"]
+) -> Float[Array, " *batch"]:
     """Wrap parameters into the domain of a periodic knot vector.
 
     ``u -> U[p] + (u - U[p]) mod T`` with period ``T = U[n] - U[p]``; the result lies in
@@ -156,8 +156,8 @@ def _pad_knots(U: jax.Array, p: int) -> tuple[jax.Array, jax.Array]:
 
 
 def find_span(
-    knots: Float[ArrayLike, " knots"], degree: int, u: Float[ArrayLike, "*batch"]
-) -> Int[Array, "*batch"]:
+    knots: Float[ArrayLike, " knots"], degree: int, u: Float[ArrayLike, " *batch"]
+) -> Int[Array, " *batch"]:
     """Knot span index of each parameter (Piegl & Tiller A2.1, vectorized).
 
     Args:
@@ -191,10 +191,10 @@ def _basis_functions(U, n, u, p: int, nd: int, periodic: bool):
 def basis_functions(
     knots: Float[ArrayLike, " knots"],
     degree: int,
-    u: Float[ArrayLike, "*batch"],
+    u: Float[ArrayLike, " *batch"],
     n_derivs: int = 0,
     periodic: bool = False,
-) -> tuple[Int[Array, "*batch"], Float[Array, "*batch n_derivs_plus_1 p_plus_1"]]:
+) -> tuple[Int[Array, " *batch"], Float[Array, "*batch n_derivs_plus_1 p_plus_1"]]:
     """The ``p + 1`` non-zero basis functions and their derivatives (P&T A2.2 / A2.3).
 
     Args:
@@ -302,7 +302,7 @@ def _n_functions(U, p, periodic):
 def design_matrix(
     knots: Float[ArrayLike, " knots"],
     degree: int,
-    u: Float[ArrayLike, "*batch"],
+    u: Float[ArrayLike, " *batch"],
     n_derivs: int = 0,
     periodic: bool = False,
 ) -> Float[Array, "*orders_batch n_functions"]:
@@ -339,7 +339,7 @@ def _design_matrix_coo(U, n, u, p: int, nd: int, periodic: bool):
 def design_matrix_sparse(
     knots: Float[ArrayLike, " knots"],
     degree: int,
-    u: Float[ArrayLike, "*batch"],
+    u: Float[ArrayLike, " *batch"],
     n_derivs: int = 0,
     periodic: bool = False,
     format: str = "coo",
@@ -382,7 +382,7 @@ def design_matrix_sparse(
 def design_matrix_csr(
     knots: Float[ArrayLike, " knots"],
     degree: int,
-    u: Float[ArrayLike, "*batch"],
+    u: Float[ArrayLike, " *batch"],
     derivative: int = 0,
     periodic: bool = False,
 ):
@@ -578,8 +578,8 @@ class PiecewiseBasis(eqx.Module):
         return locate(self._wrap(u), arrays, n_steps)
 
     def local(
-        self, u: Float[ArrayLike, "*batch"], n_derivs: int = 0
-    ) -> tuple[Int[Array, "*batch"], Float[Array, "*batch n_derivs_plus_1 p_plus_1"]]:
+        self, u: Float[ArrayLike, " *batch"], n_derivs: int = 0
+    ) -> tuple[Int[Array, " *batch"], Float[Array, "*batch n_derivs_plus_1 p_plus_1"]]:
         """``(first, values)``: ``first`` int32 of shape ``S`` (global index of local function
         0, i.e. ``span - p``) and ``values`` of shape ``S + (k + 1, p + 1)`` exactly as
         :func:`basis_functions` returns them."""
@@ -590,7 +590,7 @@ class PiecewiseBasis(eqx.Module):
         return self.first[s].reshape(u.shape), vals.reshape(u.shape + (nd + 1, self.degree + 1))
 
     def sparse(
-        self, u: Float[ArrayLike, "*batch"], n_derivs: int = 0
+        self, u: Float[ArrayLike, " *batch"], n_derivs: int = 0
     ) -> tuple[Int[Array, " nnz"], Int[Array, " nnz"], Float[Array, "*orders nnz"]]:
         """``(rows, cols, data)`` exactly as :func:`design_matrix_sparse` with ``format="coo"``
         (periodic columns folded onto the ``n - p`` distinct functions)."""

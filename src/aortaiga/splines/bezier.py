@@ -28,7 +28,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from math import comb
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
@@ -275,7 +274,7 @@ def _xp(*arrays):
 
 
 def bernstein(
-    degree: int, xi: Float[ArrayLike, "*batch"], order: int = 0
+    degree: int, xi: Float[ArrayLike, " *batch"], order: int = 0
 ) -> Float[np.ndarray | Array, "order_plus_1 *batch p_plus_1"]:
     """Bernstein polynomials ``B_{b,p}(xi)`` on ``[0, 1]`` and their derivatives.
 

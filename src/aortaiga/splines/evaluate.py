@@ -116,14 +116,14 @@ class PiecewisePolynomial(eqx.Module):
         loc, n_steps = self.basis.locator
         return _span_polynomials(self.coeffs, self.basis._wrap(u), loc, n_steps, self.degree, nd)
 
-    def __call__(self, u: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch dim"]:
+    def __call__(self, u: Float[ArrayLike, " *batch"]) -> Float[Array, "*batch dim"]:
         """Points, shape ``u.shape + (dim,)``."""
         u = _as_params(u)
         return _pp_points(self, u.reshape(-1)).reshape(u.shape + (self.dim,))
 
     def derivatives(
         self,
-        u: Float[ArrayLike, "*batch"],
+        u: Float[ArrayLike, " *batch"],
         order: int = 1,
     ) -> Float[Array, "*batch order_plus_1 dim"]:
         """``C^{(k)}(u)`` for ``k = 0 .. order``: shape ``u.shape + (order + 1, dim)``."""
@@ -355,7 +355,7 @@ def _use_fast_path(spline: NURBSData) -> bool:
     return spline.pdim == 1 and not is_traced(spline.knots[0])
 
 
-def evaluate(spline: NURBSData, *params: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch dim"]:
+def evaluate(spline: NURBSData, *params: Float[ArrayLike, " *batch"]) -> Float[Array, "*batch dim"]:
     """Points of a curve, surface or volume.
 
     Args:
@@ -390,7 +390,7 @@ def _general_derivatives(spline: NURBSData, flat: tuple[jax.Array, ...], nd: int
 
 
 def derivatives(
-    spline: NURBSData, *params: Float[ArrayLike, "*batch"], order: int = 1
+    spline: NURBSData, *params: Float[ArrayLike, " *batch"], order: int = 1
 ) -> Float[Array, "*batch_orders dim"]:
     """All partial derivatives up to ``order`` in each direction.
 
@@ -422,7 +422,7 @@ def derivatives(
 
 
 def normals(
-    surface: NURBSData, u: Float[ArrayLike, "*batch"], v: Float[ArrayLike, "*batch"]
+    surface: NURBSData, u: Float[ArrayLike, " *batch"], v: Float[ArrayLike, " *batch"]
 ) -> Float[Array, "*batch 3"]:
     """Unit normals ``S_u x S_v / |S_u x S_v|`` of a surface in 3-D, shape ``S + (3,)``.
 

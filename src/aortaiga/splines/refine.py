@@ -540,8 +540,8 @@ class RefinementPlan:
     def apply(
         self,
         control_points: Float[ArrayLike, "*net dim"],
-        weights: Float[ArrayLike, "*net"] | None = None,
-    ) -> tuple[Float[Array, "*new_net dim"], Float[Array, "*new_net"] | None]:
+        weights: Float[ArrayLike, " *net"] | None = None,
+    ) -> tuple[Float[Array, "*new_net dim"], Float[Array, " *new_net"] | None]:
 
         """Refined ``(control_points, weights)``; shapes ``(n_1', ..., dim)`` and
         ``(n_1', ...)`` (weights ``None`` in -> ``None`` out: non-rational)."""

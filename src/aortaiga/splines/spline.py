@@ -40,13 +40,13 @@ class NURBS(NURBSData):
     bool); ``rational`` ``None`` decides from the weights (rational unless all are 1).
     """
 
-    def __call__(self, *params: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch dim"]:
+    def __call__(self, *params: Float[ArrayLike, " *batch"]) -> Float[Array, "*batch dim"]:
         """Points at parameters; see :func:`aortaiga.splines.evaluate.evaluate`."""
         return _evaluate(self, *params)
 
     def derivatives(
         self,
-        *params: Float[ArrayLike, "*batch"],
+        *params: Float[ArrayLike, " *batch"],
         order: int = 1,
     ) -> Float[Array, "*batch_orders dim"]:
         """All partial derivatives up to ``order``; see
