@@ -106,13 +106,18 @@ wall, inside the branch), directions < 15 degrees, diameters within 5 %.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Bool, Float
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from .track_result import SectionRecord
 from .volume import Volume
+
 
 __all__ = ["BranchOptions", "BranchOstium", "find_branch_ostia", "SUPRA_AORTIC_NAMES"]
 
@@ -140,9 +145,10 @@ class BranchOstium:
 
     name: str
     s_mm: float
-    position_lps: np.ndarray
-    direction_lps: np.ndarray
+    position_lps: Float[np.ndarray, " 3"]
+    direction_lps: Float[np.ndarray, " 3"]
     diameter_mm: float
+
     segment: str
 
     def as_dict(self) -> dict:
@@ -226,9 +232,9 @@ class BranchOptions:
 
 def find_branch_ostia(
     volume: Volume,
-    mask: np.ndarray,
-    path_lps,
-    records,
+    mask: Bool[np.ndarray, "n0 n1 n2"],
+    path_lps: Float[npt.ArrayLike, "P 3"],
+    records: Sequence[SectionRecord],
     *,
     options: BranchOptions | None = None,
 ) -> tuple[BranchOstium, ...]:

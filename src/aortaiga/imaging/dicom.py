@@ -56,6 +56,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float, Real
 
 from .._resources import check_memory
 from ..errors import (
@@ -451,7 +453,7 @@ def _scan(path, *, warn: bool = True, keep_descriptions: bool = False) -> tuple[
 # ============================================================================================
 # Geometry
 # ============================================================================================
-def orientation_label(normal, tol: float = 1e-4) -> str:
+def orientation_label(normal: Float[npt.ArrayLike, " 3"], tol: float = 1e-4) -> str:
     """``"sagittal"``/``"coronal"``/``"axial"`` when the slice normal is within ``tol`` of the
     LPS x/y/z axis (|component| >= 1 - tol), else ``"oblique"``."""
     n = np.asarray(normal, dtype=np.float64)
@@ -754,7 +756,7 @@ def _decode(ds, path: Path) -> np.ndarray:
     return arr
 
 
-def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
+def rgb_to_gray(rgb: Real[npt.ArrayLike, " *shape 3"]) -> Float[np.ndarray, " *shape"]:
     """Luminosity gray value ``0.3 R + 0.6 G + 0.1 B`` of an ``(..., 3)`` array (float64)."""
     rgb = np.asarray(rgb, dtype=np.float64)
     return rgb @ np.asarray(RGB_WEIGHTS)
@@ -805,9 +807,10 @@ def load_series(
     resample_uneven: bool = False,
     *,
     spacing_tolerance: float = 0.01,
-    dtype=np.float32,
+    dtype: npt.DTypeLike = np.float32,
     keep_descriptions: bool = False,
 ) -> Volume:
+
     """Read one DICOM series into a :class:`Volume` (array ``(slice, row, column)``, LPS mm).
 
     Args:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float, Real
 
 from .._atomic import atomic_path
 from ..errors import InputError
@@ -37,7 +39,9 @@ def _as_float_image(image, name: str = "image") -> np.ndarray:
     return arr
 
 
-def minmax_scale(image, out_range: tuple[float, float] = (0.0, 255.0)) -> np.ndarray:
+def minmax_scale(
+    image: Real[npt.ArrayLike, " *shape"], out_range: tuple[float, float] = (0.0, 255.0)
+) -> Float[np.ndarray, " *shape"]:
     """Linear min-max scaling ("normalization", reference §4.1.1): ``lo + (x - min)/(max - min)
     * (hi - lo)``.
 
@@ -58,7 +62,9 @@ def minmax_scale(image, out_range: tuple[float, float] = (0.0, 255.0)) -> np.nda
     return lo + (hi - lo) * ((arr - mn) / (mx - mn))  # x = max gives exactly hi
 
 
-def gamma_correction(image, gamma: float, in_range: tuple[float, float] | None = None) -> np.ndarray:
+def gamma_correction(
+    image: Real[npt.ArrayLike, " *shape"], gamma: float, in_range: tuple[float, float] | None = None
+) -> Float[np.ndarray, " *shape"]:
     """Gamma correction ``I' = L * (I / L) ** gamma`` (reference §3.3.2, with ``L`` the top of
     the intensity range).
 
@@ -85,7 +91,10 @@ def gamma_correction(image, gamma: float, in_range: tuple[float, float] | None =
     return lo + (hi - lo) * unit**gamma
 
 
-def equalize_histogram(image, nbins: int = 256) -> np.ndarray:
+def equalize_histogram(
+    image: Real[npt.ArrayLike, " *shape"],
+    nbins: int = 256,
+) -> Float[np.ndarray, " *shape"]:
     """Global histogram equalization (reference §3.3.2: ``T(k) = (L-1) * CDF(k)``), via
     :func:`skimage.exposure.equalize_hist`.
 
@@ -103,8 +112,11 @@ def equalize_histogram(image, nbins: int = 256) -> np.ndarray:
 
 
 def equalize_adaptive(
-    image, kernel_size=None, clip_limit: float = 0.01, nbins: int = 256
-) -> np.ndarray:
+    image: Real[npt.ArrayLike, " *shape"],
+    kernel_size: int | tuple[int, ...] | None = None,
+    clip_limit: float = 0.01,
+    nbins: int = 256,
+) -> Float[np.ndarray, " *shape"]:
     """Contrast-limited adaptive histogram equalization (CLAHE; Zuiderveld 1994) via
     :func:`skimage.exposure.equalize_adapthist`.
 
@@ -133,8 +145,13 @@ def equalize_adaptive(
 
 
 def enhancement_figure(
-    image, path: str | os.PathLike, gamma: float = 0.6, title: str | None = None, dpi: int = 110
+    image: Real[npt.ArrayLike, "rows cols"],
+    path: str | os.PathLike,
+    gamma: float = 0.6,
+    title: str | None = None,
+    dpi: int = 110,
 ) -> os.PathLike:
+
     """Write a figure (PNG/PDF/SVG by extension) with the original slice and its gamma-corrected,
     globally equalized and CLAHE-equalized versions, each with its histogram beside the
     original's histogram (reference Figs. 4.2-4.5). Written atomically.

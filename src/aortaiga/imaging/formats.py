@@ -25,11 +25,14 @@ make every later stage fail in ways that do not point back to the file.
 
 from __future__ import annotations
 
+import os
 import warnings
 import zlib
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float, Shaped
 
 from .._atomic import atomic_path
 from .._resources import check_memory
@@ -186,7 +189,14 @@ def _volume_affine(affine: np.ndarray, path: Path, what: str) -> np.ndarray:
     return affine
 
 
-def write_nifti(volume_or_mask, path, *, affine=None, dtype=None) -> Path:
+def write_nifti(
+    volume_or_mask: Volume | Shaped[npt.ArrayLike, "n0 n1 n2"],
+    path: str | os.PathLike,
+    *,
+    affine: Float[npt.ArrayLike, "4 4"] | None = None,
+    dtype: npt.DTypeLike | None = None,
+) -> Path:
+
     """Write a volume or a mask as NIfTI (``.nii`` or ``.nii.gz``) atomically.
 
     The sform and qform (code 1, scanner) hold ``diag(-1, -1, 1, 1) @ affine_lps``, the RAS

@@ -25,6 +25,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 from scipy import ndimage
 
 from ..errors import InputError
@@ -43,12 +45,12 @@ class ImageField(eqx.Module):
         strides: ``(3,)`` int32, the flat strides of the region's array.
     """
 
-    values: jax.Array
-    index_of_lps: jax.Array
-    upper: jax.Array
-    strides: jax.Array
+    values: Float[Array, " N"]
+    index_of_lps: Float[Array, "3 4"]
+    upper: Float[Array, " 3"]
+    strides: Int[Array, " 3"]
 
-    def __call__(self, points: jax.Array) -> jax.Array:
+    def __call__(self, points: Float[ArrayLike, "*points 3"]) -> Float[Array, " *points"]:
         """Intensities at ``points`` ``(..., 3)`` LPS mm -> ``(...)``; differentiable in
         ``points`` (and in ``values``), with the exact gradient of the trilinear interpolant."""
         return _trilinear(self.values, self.index_of_lps, self.upper, self.strides, points)
@@ -131,16 +133,16 @@ class BoundaryEstimate:
         misfit: RMS of the profile model's residual.
     """
 
-    inside: np.ndarray
-    outside: np.ndarray
-    level: np.ndarray
-    contrast: np.ndarray
-    half_width_mm: np.ndarray
-    weight: np.ndarray
-    misfit: np.ndarray
+    inside: Float[np.ndarray, " M"]
+    outside: Float[np.ndarray, " M"]
+    level: Float[np.ndarray, " M"]
+    contrast: Float[np.ndarray, " M"]
+    half_width_mm: Float[np.ndarray, " M"]
+    weight: Float[np.ndarray, " M"]
+    misfit: Float[np.ndarray, " M"]
 
 
-def noise_sigma(array: np.ndarray) -> float:
+def noise_sigma(array: Real[npt.ArrayLike, "n0 n1 n2"]) -> float:
     """Noise standard deviation of a 3D image, per slice of axis 0 (Immerkaer 1996, with the
     median of ``|I * N|`` in place of its mean so that edges and textures do not count):
     ``sigma = 1.4826 * median|I * N| / 6``, ``N`` the 3 x 3 Laplacian-difference kernel."""
@@ -192,14 +194,14 @@ class LumenImage:
         smoothing_mm: the Gaussian's sigma in mm (0: none, the default).
     """
 
-    array: np.ndarray
-    affine: np.ndarray
+    array: Float[np.ndarray, "n0 n1 n2"]
+    affine: Float[np.ndarray, "4 4"]
     noise_sigma: float
     smoothed_noise_sigma: float
     smoothing_mm: float
 
     @property
-    def spacing(self) -> np.ndarray:
+    def spacing(self) -> Float[np.ndarray, " 3"]:
         return np.linalg.norm(self.affine[:3, :3], axis=0)
 
     def field(self) -> ImageField:
@@ -213,7 +215,7 @@ class LumenImage:
         return ImageField(jnp.asarray(values), jnp.asarray(inv), jnp.asarray(shape - 1.0),
                           jnp.asarray(strides))
 
-    def sample(self, points) -> np.ndarray:
+    def sample(self, points: Float[npt.ArrayLike, "*points 3"]) -> Float[np.ndarray, " *points"]:
         """Trilinear intensities at ``points`` ``(..., 3)`` LPS mm on the host (the field's
         values to round-off; clamped at the region's faces)."""
         p = np.asarray(points, dtype=np.float64)
@@ -222,31 +224,46 @@ class LumenImage:
         idx = np.clip(idx, 0.0, np.asarray(self.array.shape) - 1.0)
         return ndimage.map_coordinates(self.array, idx.T, order=1, mode="nearest").reshape(p.shape[:-1])
 
-    def in_grid(self, points) -> np.ndarray:
+    def in_grid(self, points: Float[npt.ArrayLike, "*points 3"]) -> Bool[np.ndarray, " *points"]:
         """Whether ``points`` ``(..., 3)`` LPS mm lie within the region's voxel centres (outside
         it :meth:`sample` repeats the face's values: no image)."""
         inv = np.linalg.inv(self.affine)
         idx = np.asarray(points, dtype=np.float64) @ inv[:3, :3].T + inv[:3, 3]
         return np.all((idx >= 0.0) & (idx <= np.asarray(self.array.shape) - 1.0), axis=-1)
 
-    def blur_sigma_mm(self, normals) -> np.ndarray:
+    def blur_sigma_mm(
+        self,
+        normals: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, " *points"]:
         """The edge's blur (standard deviation, mm) along unit ``normals`` ``(..., 3)`` as the
         trilinear field shows it: the voxel box's variance ``sum_i (n . a_i)^2 / 12``, twice
         that for the interpolation between voxel centres (a hat of half width one voxel, at a
         random offset to the edge: variance ``h^2 / 6``), and the smoothing Gaussian's."""
         return np.sqrt(3.0 * self.blur_variance_mm2(normals) - 2.0 * self.smoothing_mm**2)
 
-    def half_width_mm(self, normals) -> np.ndarray:
+    def half_width_mm(
+        self,
+        normals: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, " *points"]:
         """The edge ramp's half width along unit ``normals`` (2.5 blur sigmas: 99 % of the step)."""
         return 2.5 * np.maximum(self.blur_sigma_mm(normals), 1e-3)
 
-    def blur_variance_mm2(self, directions) -> np.ndarray:
+    def blur_variance_mm2(
+        self,
+        directions: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, " *points"]:
         """The image's blur variance (mm^2) along unit ``directions`` ``(..., 3)``: the voxel
         box's (``sum_i (d . a_i)^2 / 12``) and the smoothing Gaussian's."""
         axes = self.affine[:3, :3]
         return ((np.asarray(directions) @ axes) ** 2).sum(axis=-1) / 12.0 + self.smoothing_mm**2
 
-    def boundary(self, points, normals, inner_reach_mm, wall_mm: float = 2.0) -> BoundaryEstimate:
+    def boundary(
+        self,
+        points: Float[npt.ArrayLike, "M 3"],
+        normals: Float[npt.ArrayLike, "M 3"],
+        inner_reach_mm: Float[npt.ArrayLike, " M"],
+        wall_mm: float = 2.0,
+    ) -> BoundaryEstimate:
         """The lumen's and its wall's intensities at ``points`` ``(M, 3)`` (LPS mm, on or near
         the lumen's edge) along outward unit ``normals`` ``(M, 3)``.
 
@@ -293,7 +310,13 @@ class LumenImage:
         return BoundaryEstimate(inside, wall, level, contrast, hw, weight, rms)
 
 
-def lumen_image(volume: Volume, points_lps, margin_mm: float = 10.0, smoothing_mm: float | None = None) -> LumenImage:
+def lumen_image(
+    volume: Volume,
+    points_lps: Float[npt.ArrayLike, "M 3"],
+    margin_mm: float = 10.0,
+    smoothing_mm: float | None = None,
+) -> LumenImage:
+
     """The region of ``volume`` around ``points_lps`` ``(M, 3)`` (their bounding box in the
     volume's index space, grown by ``margin_mm``), as float64, smoothed by a Gaussian of
     ``smoothing_mm`` (isotropic in mm; default 0: the fit averages the noise over many

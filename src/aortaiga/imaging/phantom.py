@@ -147,6 +147,8 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Bool, Float, Int, UInt8
 from scipy import ndimage
 from scipy.interpolate import BSpline, CubicSpline, PchipInterpolator
 from scipy.spatial import cKDTree
@@ -449,11 +451,11 @@ class TubeTruth:
     """
 
     name: str
-    points: np.ndarray
-    arclength: np.ndarray
-    radius: np.ndarray
-    tangent: np.ndarray
-    segment: np.ndarray
+    points: Float[np.ndarray, "n 3"]
+    arclength: Float[np.ndarray, " n"]
+    radius: Float[np.ndarray, " n"]
+    tangent: Float[np.ndarray, "n 3"]
+    segment: Int[np.ndarray, " n"]
 
     def __post_init__(self):
         # Coarse KD-tree (a sample every ~2 mm: dense trees are slow to search) and a window
@@ -488,28 +490,31 @@ class TubeTruth:
             return np.interp(s, self.arclength, values)
         return np.stack([np.interp(s, self.arclength, values[:, k]) for k in range(values.shape[1])], -1)
 
-    def point_at(self, s) -> np.ndarray:
+    def point_at(self, s: Float[npt.ArrayLike, " *stations"]) -> Float[np.ndarray, "*stations 3"]:
         """Centerline point(s) ``c(s)``, ``(..., 3)`` LPS mm (s clipped to [0, length])."""
         return self._interp(s, self.points)
 
-    def radius_at(self, s) -> np.ndarray:
+    def radius_at(self, s: Float[npt.ArrayLike, " *stations"]) -> Float[np.ndarray, " *stations"]:
         """Ball radius ``r(s)`` in mm."""
         return self._interp(s, self.radius)
 
-    def tangent_at(self, s) -> np.ndarray:
+    def tangent_at(self, s: Float[npt.ArrayLike, " *stations"]) -> Float[np.ndarray, "*stations 3"]:
         return _unit(self._interp(s, self.tangent))
 
-    def radius_slope_at(self, s) -> np.ndarray:
+    def radius_slope_at(
+        self,
+        s: Float[npt.ArrayLike, " *stations"],
+    ) -> Float[np.ndarray, " *stations"]:
         """``dr/ds`` (dimensionless)."""
         return self._interp(s, np.gradient(self.radius, self.arclength))
 
-    def diameter_at(self, s) -> np.ndarray:
+    def diameter_at(self, s: Float[npt.ArrayLike, " *stations"]) -> Float[np.ndarray, " *stations"]:
         """Lumen diameter in the plane perpendicular to the centerline at ``s`` (mm):
         ``2 r / sqrt(1 - r'^2)`` (exact for a straight, linearly tapering section)."""
         k = self.radius_slope_at(s)
         return 2.0 * self.radius_at(s) / np.sqrt(1.0 - k**2)
 
-    def segment_at(self, s) -> np.ndarray:
+    def segment_at(self, s: Float[npt.ArrayLike, " *stations"]) -> Int[np.ndarray, " *stations"]:
         """Segment code (index into :data:`SEGMENTS`, -1 if none) at arclength ``s``."""
         i = np.clip(np.searchsorted(self.arclength, np.asarray(s, dtype=np.float64)), 0, len(self.arclength) - 1)
         return self.segment[i]
@@ -583,7 +588,10 @@ class TubeTruth:
             foot[idx[part]] = c0[rows, best] + tb[:, None] * u[rows, best]
         return d, s, foot
 
-    def signed_distance(self, points) -> np.ndarray:
+    def signed_distance(
+        self,
+        points: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, " *points"]:
         """Signed distance (mm, negative inside) of ``(..., 3)`` LPS points to the wall."""
         p = np.asarray(points, dtype=np.float64)
         return self.query(p.reshape(-1, 3))[0].reshape(p.shape[:-1])
@@ -910,19 +918,19 @@ class PhantomTruth:
     aorta: TubeTruth
     branches: dict[str, TubeTruth]
     pulmonary: dict[str, TubeTruth]
-    heart: dict[str, np.ndarray]
+    heart: dict[str, Float[np.ndarray, "..."]]
     segment_ranges: dict[str, tuple[float, float]]
     path_range: tuple[float, float]
     diaphragm_z: float
-    seed_lps: np.ndarray
-    seed_index: np.ndarray
+    seed_lps: Float[np.ndarray, " 3"]
+    seed_index: Float[np.ndarray, " 3"]
     pa_gap_mm: float
     shape: tuple[int, int, int]
-    affine: np.ndarray
-    aorta_fraction: np.ndarray
-    aorta_mask: np.ndarray
-    path_mask: np.ndarray
-    labels: np.ndarray
+    affine: Float[np.ndarray, "4 4"]
+    aorta_fraction: Float[np.ndarray, "n0 n1 n2"]
+    aorta_mask: Bool[np.ndarray, "n0 n1 n2"]
+    path_mask: Bool[np.ndarray, "n0 n1 n2"]
+    labels: UInt8[np.ndarray, "n0 n1 n2"]
     intensities: PhantomIntensities
     noise_sigma: float
     modality: str
@@ -936,7 +944,7 @@ class PhantomTruth:
         """``(s1, s2)`` aortic arclength range of the dissection flap (``None``: no dissection)."""
         return None if self.dissection is None else self.dissection.s_range
 
-    def lumen_part(self, points) -> np.ndarray:
+    def lumen_part(self, points: Float[npt.ArrayLike, "N 3"]) -> Int[np.ndarray, " N"]:
         """Per ``(N, 3)`` LPS point: 0 outside the aortic lumen (or inside the heart blood pool),
         1 true lumen, 2 false lumen, 3 dissection flap (:data:`LUMEN_PARTS`; without a
         dissection the whole lumen is true lumen). Agrees with :attr:`labels` at voxel centres."""
@@ -948,7 +956,7 @@ class PhantomTruth:
         part[self.heart_distance(p) < 0] = 0
         return part
 
-    def true_lumen(self, points) -> np.ndarray:
+    def true_lumen(self, points: Float[npt.ArrayLike, "N 3"]) -> Bool[np.ndarray, " N"]:
         """Whether ``(N, 3)`` LPS points lie in the true lumen: the aortic lumen outside the heart
         blood pool, less the false lumen and the flap of a dissection."""
         return self.lumen_part(points) == LUMEN_PARTS["true_lumen"]
@@ -958,22 +966,30 @@ class PhantomTruth:
         """The aortic centerline (alias of :attr:`aorta`)."""
         return self.aorta
 
-    def heart_distance(self, points) -> np.ndarray:
+    def heart_distance(
+        self,
+        points: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, " *points"]:
         """Approximate signed distance (mm) to the heart blood pool (first-order estimate)."""
         h = _Ellipsoid(self.heart["centre"], self.heart["semi_axes"], self.heart["rotation"])
         return h.distance(np.asarray(points, dtype=np.float64))
 
-    def signed_distance(self, points) -> np.ndarray:
+    def signed_distance(
+        self,
+        points: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, " *points"]:
         """Signed distance (mm, negative inside) of ``(..., 3)`` LPS points to the true aortic
         lumen wall (the canal surface; see :meth:`TubeTruth.query`)."""
         return self.aorta.signed_distance(points)
 
-    def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def closest(
+        self, points: Float[npt.ArrayLike, "N 3"]
+    ) -> tuple[Float[np.ndarray, " N"], Float[np.ndarray, " N"], Int[np.ndarray, " N"]]:
         """``(signed distance (N,), arclength s (N,), segment code (N,))`` of ``(N, 3)`` points."""
         d, s, _ = self.aorta.query(np.asarray(points, dtype=np.float64).reshape(-1, 3))
         return d, s, self.aorta.segment_at(s)
 
-    def in_path(self, s) -> np.ndarray:
+    def in_path(self, s: Float[npt.ArrayLike, " *stations"]) -> Bool[np.ndarray, " *stations"]:
         """Whether arclength(s) lie on the evaluated path."""
         s = np.asarray(s, dtype=np.float64)
         return (s >= self.path_range[0]) & (s <= self.path_range[1])
@@ -983,7 +999,8 @@ class PhantomTruth:
         :meth:`TubeTruth.surface_points`; returns ``(points, normals, s)``."""
         return self.aorta.surface_points(step_mm, self.path_range if s_range is None else s_range)
 
-    def path_centerline(self) -> tuple[np.ndarray, np.ndarray]:
+    def path_centerline(self) -> tuple[Float[np.ndarray, "n 3"], Float[np.ndarray, " n"]]:
+
         """``(points (n, 3), s (n,))`` the centerline samples on the evaluated path."""
         m = self.in_path(self.aorta.arclength)
         return self.aorta.points[m], self.aorta.arclength[m]

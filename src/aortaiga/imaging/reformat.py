@@ -19,6 +19,8 @@ import itertools
 from typing import Sequence
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float
 
 from ..errors import InputError
 from .volume import Volume
@@ -79,7 +81,9 @@ def permute_axes(volume: Volume, axes: Sequence[int], flip: Sequence[bool] = (Fa
     )
 
 
-def lps_permutation(volume: Volume, target_lps=_AXIAL_LPS, tol: float = 1e-4):
+def lps_permutation(
+    volume: Volume, target_lps: Sequence[int] = _AXIAL_LPS, tol: float = 1e-4
+) -> tuple[tuple[int, int, int], tuple[bool, bool, bool]] | None:
     """``(axes, flip)`` for :func:`permute_axes` such that new axis ``a`` runs along
     ``+LPS[target_lps[a]]``, or ``None`` when the volume's axes are not within ``tol`` (in
     direction-cosine components) of a signed permutation of the LPS axes."""
@@ -112,8 +116,9 @@ def _native_spacing_per_lps(volume: Volume) -> np.ndarray:
 
 def resample_to_grid(
     volume: Volume,
-    affine: np.ndarray,
+    affine: Float[npt.ArrayLike, "4 4"],
     shape: Sequence[int],
+
     order: int = 1,
     fill: float | None = None,
     slab_voxels: int = 4_000_000,

@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Bool, Float, Real
 from scipy import ndimage
 
 from ..errors import InputError, SeedError, SegmentationError
@@ -87,12 +89,12 @@ def _noise_gradient_scale(magnitude: np.ndarray) -> float:
 
 
 def canny_edges(
-    image,
+    image: Real[npt.ArrayLike, "rows cols"],
     sigma: float = 1.0,
     low_threshold: float | None = None,
     high_threshold: float | None = None,
-    mask=None,
-) -> np.ndarray:
+    mask: Bool[npt.ArrayLike, "rows cols"] | None = None,
+) -> Bool[np.ndarray, "rows cols"]:
     """Canny edges (Canny 1986: Gaussian smoothing, gradient, non-maximum suppression,
     hysteresis) via :func:`skimage.feature.canny`.
 
@@ -168,7 +170,7 @@ for _i, (_dr, _dc) in enumerate(_RING):
     _RING_WEIGHTS[1 + _dr, 1 + _dc] = 1 << _i
 
 
-def bridge_gaps(edges) -> np.ndarray:
+def bridge_gaps(edges: Bool[npt.ArrayLike, "rows cols"]) -> Bool[np.ndarray, "rows cols"]:
     """The reference's bridging rule (§3.3.3.2, like MATLAB ``bwmorph(.., 'bridge')``): set a
     0-pixel to 1 when its 8 neighbours hold two or more edge pieces that are not connected to
     each other, e.g. ``[[1,0,0],[1,0,1],[0,0,1]] -> centre set``.
@@ -191,13 +193,13 @@ def _endpoints(edges: np.ndarray) -> np.ndarray:
 
 
 def link_edges(
-    edges,
-    image=None,
+    edges: Bool[npt.ArrayLike, "rows cols"],
+    image: Real[npt.ArrayLike, "rows cols"] | None = None,
     sigma: float = 1.0,
     max_gap: float = 4.0,
     magnitude_tolerance: float = 0.5,
     angle_tolerance: float = np.pi / 4,
-) -> np.ndarray:
+) -> Bool[np.ndarray, "rows cols"]:
     """Close small gaps of an edge map (reference §3.3.3.2 and Fig. 4.7).
 
     1. :func:`bridge_gaps` (one-pixel gaps between pieces that nearly touch).
@@ -258,7 +260,11 @@ def link_edges(
     return out
 
 
-def fill_from_seed(edges, seed_rc, include_contour: bool = True) -> np.ndarray:
+def fill_from_seed(
+    edges: Bool[npt.ArrayLike, "rows cols"],
+    seed_rc: Real[npt.ArrayLike, " 2"],
+    include_contour: bool = True,
+) -> Bool[np.ndarray, "rows cols"]:
     """Seeded region growing inside a closed contour (reference §4.1.2): the 4-connected region
     of non-edge pixels that contains the seed, plus (by default) the contour pixels that bound it.
 
@@ -284,7 +290,13 @@ def fill_from_seed(edges, seed_rc, include_contour: bool = True) -> np.ndarray:
     return region
 
 
-def region_grow(image, seed_rc, low: float, high: float = np.inf, connectivity: int = 1) -> np.ndarray:
+def region_grow(
+    image: Real[npt.ArrayLike, " *shape"],
+    seed_rc: Real[npt.ArrayLike, " ndim"],
+    low: float,
+    high: float = np.inf,
+    connectivity: int = 1,
+) -> Bool[np.ndarray, " *shape"]:
     """Seeded region growing on intensities (reference §3.3.3.3): the connected set of pixels
     with ``low <= image <= high`` that contains the seed (4-connected for ``connectivity=1``,
     8-connected for 2). Works on 2D or 3D arrays (seed of matching length).
@@ -325,7 +337,7 @@ class SectionProperties:
         n_pixels: number of pixels.
     """
 
-    centroid_rc: np.ndarray
+    centroid_rc: Float[np.ndarray, " 2"]
     area_mm2: float
     d_min_mm: float
     d_max_mm: float
@@ -352,7 +364,9 @@ def _solidity(mask: np.ndarray) -> float:
     return float(min(1.0, mask.sum() / lattice))
 
 
-def section_properties(mask, spacing=(1.0, 1.0)) -> SectionProperties:
+def section_properties(
+    mask: Bool[npt.ArrayLike, "rows cols"], spacing: Float[npt.ArrayLike, " 2"] = (1.0, 1.0)
+) -> SectionProperties:
     """Centroid, area and the two diameters of a binary cross-section (mm with ``spacing``).
 
     Raises:
@@ -387,12 +401,13 @@ def section_properties(mask, spacing=(1.0, 1.0)) -> SectionProperties:
 
 
 def segment_cross_section(
-    image,
-    seed_rc,
-    spacing=(1.0, 1.0),
+    image: Real[npt.ArrayLike, "rows cols"],
+    seed_rc: Real[npt.ArrayLike, " 2"],
+    spacing: Float[npt.ArrayLike, " 2"] = (1.0, 1.0),
     sigma: float = 1.0,
     max_gap: float = 4.0,
-) -> tuple[np.ndarray, SectionProperties]:
+) -> tuple[Bool[np.ndarray, "rows cols"], SectionProperties]:
+
     """The reference's per-slice pipeline: Canny -> edge linking -> region growing inside the
     closed contour from ``seed_rc`` -> properties.
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Bool, Float, Int, Real
 from scipy import ndimage
 
 from .. import _levels
@@ -23,7 +25,10 @@ from .volume import Volume
 __all__ = ["lumen_surface", "estimate_lumen_level", "write_mesh", "mesh_signed_volume"]
 
 
-def estimate_lumen_level(image: np.ndarray, mask: np.ndarray) -> float:
+def estimate_lumen_level(
+    image: Real[np.ndarray, " *shape"],
+    mask: Bool[npt.ArrayLike, " *shape"],
+) -> float:
     """Lumen/background iso-level from the image: the midpoint between the median intensity of
     the mask eroded by one voxel (lumen) and that of a shell 2-3 voxels outside it (background).
     (:func:`aortaiga.geometry.wall_level_from_mask` takes its shell 3-4 voxels out.)
@@ -39,7 +44,10 @@ def estimate_lumen_level(image: np.ndarray, mask: np.ndarray) -> float:
     return _levels.midpoint_level(image, core, shell)
 
 
-def mesh_signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+def mesh_signed_volume(
+    vertices: Float[npt.ArrayLike, "V 3"],
+    faces: Int[npt.ArrayLike, "F 3"],
+) -> float:
     """Signed enclosed volume (mm^3) by the divergence theorem: positive when the faces are
     oriented counter-clockwise seen from outside (outward normals)."""
     v = np.asarray(vertices, np.float64)
@@ -69,12 +77,12 @@ def _largest_component(vertices: np.ndarray, faces: np.ndarray):
 
 def lumen_surface(
     volume: Volume,
-    mask,
-    level=None,
+    mask: Bool[npt.ArrayLike, "n0 n1 n2"],
+    level: float | None = None,
     smoothing_mm: float | None = None,
     neighbourhood_mm: float | None = None,
     largest_only: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[Float[np.ndarray, "V 3"], Int[np.ndarray, "F 3"]]:
     """Sub-voxel triangulated lumen surface of a segmented vessel.
 
     The field ``F = min(I_s, level + (level - b) * (1 - d / d0))`` is contoured at ``level``,
@@ -145,7 +153,10 @@ def lumen_surface(
     return verts_lps, faces
 
 
-def write_mesh(path: str | os.PathLike, vertices, faces) -> os.PathLike:
+def write_mesh(
+    path: str | os.PathLike, vertices: Float[npt.ArrayLike, "V 3"], faces: Int[npt.ArrayLike, "F 3"]
+) -> os.PathLike:
+
     """Write a triangle mesh (LPS mm) with meshio, atomically. The format follows the
     extension: ``.stl`` (binary), ``.vtu``, ``.vtk``, ``.ply``, ``.obj``, ...
 

@@ -50,6 +50,8 @@ import dataclasses
 from typing import Callable, NamedTuple, Optional
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float
 
 from .._plane_sampling import PlaneSampler
 from ..errors import InputError, TrackingError
@@ -140,11 +142,12 @@ class _Ends(NamedTuple):
 
 def track_aorta(
     volume: Volume,
-    seed_lps=None,
-    seed_index=None,
+    seed_lps: Float[npt.ArrayLike, " 3"] | None = None,
+    seed_index: Float[npt.ArrayLike, " 3"] | None = None,
     first_slice: int | None = None,
     last_slice: int | None = None,
-    progress: Callable[[int, np.ndarray], None] | None = None,
+    progress: Callable[[int, Float[np.ndarray, " 3"]], None] | None = None,
+
     axial: Volume | None = None,
     *,
     options: TrackOptions | None = None,

@@ -8,6 +8,8 @@ import dataclasses
 from typing import NamedTuple, Optional
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float
 from scipy import ndimage
 
 from ..errors import SeedError, SegmentationError, TrackingError
@@ -162,11 +164,12 @@ def _arch(stack: _AxialStack, arch: int, n_arch: int, axis_rc, max_radius_mm: fl
 
 def track_aorta_reference(
     volume: Volume,
-    seed_lps=None,
-    seed_index=None,
+    seed_lps: Float[npt.ArrayLike, " 3"] | None = None,
+    seed_index: Float[npt.ArrayLike, " 3"] | None = None,
     first_slice: int | None = None,
     last_slice: int | None = None,
     max_radius_mm: float = 25.0,
+
     arch_fraction: float = 0.17,
 ) -> TrackingResult:
     """The reference's semi-automatic axial algorithm (§4.1.3), for comparison with

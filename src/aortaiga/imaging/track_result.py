@@ -7,6 +7,7 @@ import dataclasses
 from typing import Optional
 
 import numpy as np
+from jaxtyping import Bool, Float, Int
 
 from .volume import Volume
 
@@ -33,8 +34,8 @@ class SectionRecord:
 
     index: int
     segment: str
-    centroid_lps: np.ndarray
-    normal_lps: np.ndarray
+    centroid_lps: Float[np.ndarray, " 3"]
+    normal_lps: Float[np.ndarray, " 3"]
     area_mm2: float
     d_min_mm: float
     d_max_mm: float
@@ -70,7 +71,7 @@ class TrackStop:
 
     end: str
     reason: str
-    point_lps: np.ndarray
+    point_lps: Float[np.ndarray, " 3"]
     s_mm: float
     at_field_edge: bool
     natural: bool
@@ -116,17 +117,18 @@ class TrackingResult:
             the path runs in a dissection's brighter (true) lumen (:mod:`aortaiga.imaging.dissection`).
     """
 
-    mask: np.ndarray
+    mask: Bool[np.ndarray, "n0 n1 n2"]
     records: tuple
-    path_lps: np.ndarray
-    radius_mm: np.ndarray
-    convergence: np.ndarray
-    convergence_slices: np.ndarray
+    path_lps: Float[np.ndarray, "P 3"]
+    radius_mm: Float[np.ndarray, " P"]
+    convergence: Float[np.ndarray, " S"]
+    convergence_slices: Int[np.ndarray, " S"]
     arch_slice: Optional[int]
     lumen_level: float
     volume: Volume
     stop_reasons: tuple
-    mask_axial: Optional[np.ndarray] = None
+    mask_axial: Optional[Bool[np.ndarray, "a0 a1 a2"]] = None
+
     stops: tuple = ()
     branch_ostia: tuple = ()
     dissection: tuple = ()

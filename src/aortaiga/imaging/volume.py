@@ -21,6 +21,8 @@ import dataclasses
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float, Shaped
 
 from .._plane_sampling import apply_affine  # one definition, shared with the plane sampler
 from ..errors import InputError
@@ -42,8 +44,8 @@ class Volume:
         meta: further non-identifying facts (transfer syntax, source format, ...).
     """
 
-    array: np.ndarray
-    affine: np.ndarray
+    array: Shaped[np.ndarray, "n0 n1 n2"]
+    affine: Float[np.ndarray, "4 4"]
     modality: str = ""
     manufacturer: str = ""
     series_description: str = ""
@@ -67,31 +69,38 @@ class Volume:
         return tuple(int(s) for s in self.array.shape)
 
     @property
-    def spacing(self) -> np.ndarray:
+    def spacing(self) -> Float[np.ndarray, " 3"]:
         """Step length in mm along each array axis, shape ``(3,)``."""
         return np.linalg.norm(self.affine[:3, :3], axis=0)
 
     @property
-    def directions(self) -> np.ndarray:
+    def directions(self) -> Float[np.ndarray, "3 3"]:
         """Unit LPS direction of each array axis, as the columns of a ``(3, 3)`` matrix."""
         return self.affine[:3, :3] / self.spacing
 
-    def index_to_lps(self, index) -> np.ndarray:
+    def index_to_lps(
+        self,
+        index: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, "*points 3"]:
         """Array indices ``(..., 3)`` (axis order, fractional allowed) -> LPS mm ``(..., 3)``."""
         idx = np.asarray(index, dtype=np.float64)
         return idx @ self.affine[:3, :3].T + self.affine[:3, 3]
 
-    def lps_to_index(self, points) -> np.ndarray:
+    def lps_to_index(
+        self,
+        points: Float[npt.ArrayLike, "*points 3"],
+    ) -> Float[np.ndarray, "*points 3"]:
         """LPS mm ``(..., 3)`` -> fractional array indices ``(..., 3)`` in axis order."""
         pts = np.asarray(points, dtype=np.float64)
         inv = np.linalg.inv(self.affine)
         return pts @ inv[:3, :3].T + inv[:3, 3]
 
-    def contains_index(self, index) -> bool:
+    def contains_index(self, index: Float[npt.ArrayLike, " 3"]) -> bool:
         """Whether a (fractional) index lies inside the grid (voxel centres 0..n-1)."""
         idx = np.asarray(index, dtype=np.float64)
         return bool(np.all(idx >= -0.5) and np.all(idx <= np.asarray(self.shape) - 0.5))
 
-    def with_array(self, array: np.ndarray, **meta) -> "Volume":
+    def with_array(self, array: Shaped[npt.ArrayLike, "n0 n1 n2"], **meta) -> Volume:
+
         """The same grid with other voxel values (e.g. a mask or an enhanced image)."""
         return dataclasses.replace(self, array=np.asarray(array), meta={**self.meta, **meta})
