@@ -532,10 +532,11 @@ class RefinementPlan:
     differentiated with respect to control points and weights.
     """
 
-    operators: tuple
-    knots: tuple
-    degrees: tuple
-    periodic: tuple
+    operators: tuple[Float[np.ndarray, "n_new n_old"] | None, ...]
+    knots: tuple[Float[np.ndarray, " knots"], ...]
+    degrees: tuple[int, ...]
+    periodic: tuple[bool, ...]
+
 
     def apply(
         self,
