@@ -614,7 +614,7 @@ def _info(group: _Group, spacing_tolerance: float = 0.01) -> SeriesInfo:
     )
 
 
-def list_series(path, *, spacing_tolerance: float = 0.01, keep_descriptions: bool = False) -> list[SeriesInfo]:
+def list_series(path: str | os.PathLike, *, spacing_tolerance: float = 0.01, keep_descriptions: bool = False) -> list[SeriesInfo]:
     """The image series under ``path`` (a folder, searched recursively, or one file).
 
     Largest first (by voxel count). Non-DICOM files are skipped with a warning. The free-text
@@ -628,7 +628,7 @@ def list_series(path, *, spacing_tolerance: float = 0.01, keep_descriptions: boo
     return [_info(g, spacing_tolerance) for g in groups]
 
 
-def describe_series(path, *, spacing_tolerance: float = 0.01, keep_descriptions: bool = False) -> str:
+def describe_series(path: str | os.PathLike, *, spacing_tolerance: float = 0.01, keep_descriptions: bool = False) -> str:
     """A human-readable listing of the series under ``path`` (for ``aortaiga info DIR``).
 
     One block per series: index, SeriesInstanceUID, modality, series number (with
@@ -802,7 +802,8 @@ def _select(groups: list[_Group], series, path) -> tuple[_Group, str]:
 
 
 def load_series(
-    path,
+    path: str | os.PathLike,
+
     series: str | int | None = None,
     resample_uneven: bool = False,
     *,

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import hashlib
+import os
 from pathlib import Path
 from typing import NamedTuple
 
@@ -333,7 +334,8 @@ def _instance_numbers(n_slices: int, shuffle: bool, rng) -> np.ndarray:
 
 def write_dicom_series(
     volume: Volume,
-    folder,
+    folder: str | os.PathLike,
+
     modality: str = "MR",
     orientation: str | None = None,
     *,

@@ -57,7 +57,7 @@ def _suffix(path: Path) -> str:
     return path.suffix.lower()
 
 
-def load_volume(path, **dicom_options) -> Volume:
+def load_volume(path: str | os.PathLike, **dicom_options) -> Volume:
     """Read a volume, dispatching on what ``path`` is.
 
     * a folder, a ``.dcm`` file, or a file with the DICOM preamble -> :func:`load_series`
@@ -138,7 +138,7 @@ def _require_finite(array: np.ndarray, path: Path, why: str) -> np.ndarray:
 # ============================================================================================
 # NIfTI
 # ============================================================================================
-def read_nifti(path) -> Volume:
+def read_nifti(path: str | os.PathLike) -> Volume:
     """A NIfTI-1/2 file -> :class:`Volume` (array ``(i, j, k)``, affine to LPS mm).
 
     The scaled data (``scl_slope``/``scl_inter`` applied by nibabel) keep their dtype when
@@ -387,7 +387,7 @@ def _metaimage_payload(fields, raw: bytes, data_start: int, path: Path, n_bytes:
     return payload
 
 
-def read_metaimage(path) -> Volume:
+def read_metaimage(path: str | os.PathLike) -> Volume:
     """A MetaImage file (``.mha`` with LOCAL data, or ``.mhd`` with a separate data file; raw or
     zlib-compressed) -> :class:`Volume` with array ``(k, j, i)`` in memory order and the LPS
     affine (see module docstring).
@@ -439,7 +439,7 @@ _SPACE_TO_LPS = {
 }
 
 
-def read_nrrd(path) -> Volume:
+def read_nrrd(path: str | os.PathLike) -> Volume:
     """An NRRD file (``.nrrd``/``.nhdr``) -> :class:`Volume`, array ``(k, j, i)``, LPS affine.
 
     Without ``space``/``space directions`` (a bare grid) the axes are taken as LPS with the

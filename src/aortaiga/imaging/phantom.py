@@ -520,7 +520,12 @@ class TubeTruth:
         return self.segment[i]
 
     # ---- distance ------------------------------------------------------------------------
-    def query(self, points, upper: float | None = None, refine_band: float | None = None):
+    def query(
+        self,
+        points: Float[npt.ArrayLike, "N 3"],
+        upper: float | None = None,
+        refine_band: tuple[float, float] | None = None,
+    ) -> tuple[Float[np.ndarray, " N"], Float[np.ndarray, " N"], Float[np.ndarray, "N 3"]]:
         """Signed distance to the tube wall and closest centerline foot.
 
         ``d(p) = min_s |p - c(s)| - r(s)`` over the polyline with radius linear per segment,
@@ -2310,8 +2315,9 @@ def _anatomy_truth(anat: _Anatomy) -> dict[str, Any]:
 def make_phantom(
     shape: Sequence[int] = DEFAULT_SHAPE,
     spacing: Sequence[float] = DEFAULT_SPACING,
-    orientation="axial",
+    orientation: str | Float[npt.ArrayLike, "3 3"] = "axial",
     modality: str = "MR",
+
     noise: float = 0.05,
     seed: int = 0,
     *,

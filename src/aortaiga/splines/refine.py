@@ -588,8 +588,13 @@ def _normalize_per_direction(value, pdim: int, default, what: str) -> list:
     return [default if v is None else v for v in value]
 
 
-def refinement_plan(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None,
-                    order: str = "p") -> "RefinementPlan":
+def refinement_plan(
+    spline: NURBS,
+    insert: Mapping[int | str, Sequence[float]] | Sequence[Sequence[float] | None] | None = None,
+    h: int | Sequence[int] = 1,
+    elevate: Mapping[int | str, int] | Sequence[int | None] | None = None,
+    order: str = "p",
+) -> RefinementPlan:
     """The per-direction operators of :func:`refine` (same arguments), to apply many times or
     inside ``jax.jit`` (where a :class:`NURBS`' knots are traced and cannot decide shapes)."""
     ops = _refine_ops(spline, insert, h, elevate, order)
@@ -602,7 +607,13 @@ def refinement_plan(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elev
 _MAX_DEGREE = 30
 
 
-def refine(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None, order: str = "p") -> NURBS:
+def refine(
+    spline: NURBS,
+    insert: Mapping[int | str, Sequence[float]] | Sequence[Sequence[float] | None] | None = None,
+    h: int | Sequence[int] = 1,
+    elevate: Mapping[int | str, int] | Sequence[int | None] | None = None,
+    order: str = "p",
+) -> NURBS:
     """Exact combined refinement: knot insertion, uniform h-refinement and degree elevation.
 
     Args:
@@ -719,7 +730,7 @@ def _refine_ops(spline: NURBS, insert, h, elevate, order) -> dict:
     return ops
 
 
-def insert_knots(spline: NURBS, direction, knots: Sequence[float]) -> NURBS:
+def insert_knots(spline: NURBS, direction: int | str, knots: Sequence[float]) -> NURBS:
     """Insert a list of knots in one direction at once (P&T A5.4); values may repeat."""
     k = _direction_index(direction, spline.pdim)
     ins = [()] * spline.pdim
@@ -727,7 +738,7 @@ def insert_knots(spline: NURBS, direction, knots: Sequence[float]) -> NURBS:
     return refine(spline, insert=ins)
 
 
-def insert_knot(spline: NURBS, direction, knot: float, times: int = 1) -> NURBS:
+def insert_knot(spline: NURBS, direction: int | str, knot: float, times: int = 1) -> NURBS:
     """Insert one knot ``times`` times in one direction (Boehm; P&T A5.1)."""
     if isinstance(times, bool) or not isinstance(times, (int, np.integer)) or times < 1:
         raise InputError(f"times must be a positive integer, got {times!r}")
@@ -740,7 +751,7 @@ def h_refine(spline: NURBS, n: int | Sequence[int]) -> NURBS:
     return refine(spline, h=n)
 
 
-def elevate_degree(spline: NURBS, direction, t: int = 1) -> NURBS:
+def elevate_degree(spline: NURBS, direction: int | str, t: int = 1) -> NURBS:
     """Raise the degree of one direction by ``t`` (P&T A5.9), keeping the continuity at every
     knot. An unclamped open direction is clamped first (same geometry on the domain)."""
     k = _direction_index(direction, spline.pdim)
@@ -749,7 +760,7 @@ def elevate_degree(spline: NURBS, direction, t: int = 1) -> NURBS:
     return refine(spline, elevate=elev)
 
 
-def clamp(spline: NURBS, direction) -> NURBS:
+def clamp(spline: NURBS, direction: int | str) -> NURBS:
     """Clamp an open, unclamped direction: end knots repeated ``p + 1`` times, same geometry
     on the domain (functions that vanish on the domain are dropped)."""
     k = _direction_index(direction, spline.pdim)
