@@ -25,11 +25,14 @@ make every later stage fail in ways that do not point back to the file.
 
 from __future__ import annotations
 
+import os
 import warnings
 import zlib
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
+from jaxtyping import Float, Shaped
 
 from .._atomic import atomic_path
 from .._resources import check_memory
@@ -54,7 +57,7 @@ def _suffix(path: Path) -> str:
     return path.suffix.lower()
 
 
-def load_volume(path, **dicom_options) -> Volume:
+def load_volume(path: str | os.PathLike, **dicom_options) -> Volume:
     """Read a volume, dispatching on what ``path`` is.
 
     * a folder, a ``.dcm`` file, or a file with the DICOM preamble -> :func:`load_series`
@@ -135,7 +138,7 @@ def _require_finite(array: np.ndarray, path: Path, why: str) -> np.ndarray:
 # ============================================================================================
 # NIfTI
 # ============================================================================================
-def read_nifti(path) -> Volume:
+def read_nifti(path: str | os.PathLike) -> Volume:
     """A NIfTI-1/2 file -> :class:`Volume` (array ``(i, j, k)``, affine to LPS mm).
 
     The scaled data (``scl_slope``/``scl_inter`` applied by nibabel) keep their dtype when
@@ -186,7 +189,14 @@ def _volume_affine(affine: np.ndarray, path: Path, what: str) -> np.ndarray:
     return affine
 
 
-def write_nifti(volume_or_mask, path, *, affine=None, dtype=None) -> Path:
+def write_nifti(
+    volume_or_mask: Volume | Shaped[npt.ArrayLike, "n0 n1 n2"],
+    path: str | os.PathLike,
+    *,
+    affine: Float[npt.ArrayLike, "4 4"] | None = None,
+    dtype: npt.DTypeLike | None = None,
+) -> Path:
+
     """Write a volume or a mask as NIfTI (``.nii`` or ``.nii.gz``) atomically.
 
     The sform and qform (code 1, scanner) hold ``diag(-1, -1, 1, 1) @ affine_lps``, the RAS
@@ -377,7 +387,7 @@ def _metaimage_payload(fields, raw: bytes, data_start: int, path: Path, n_bytes:
     return payload
 
 
-def read_metaimage(path) -> Volume:
+def read_metaimage(path: str | os.PathLike) -> Volume:
     """A MetaImage file (``.mha`` with LOCAL data, or ``.mhd`` with a separate data file; raw or
     zlib-compressed) -> :class:`Volume` with array ``(k, j, i)`` in memory order and the LPS
     affine (see module docstring).
@@ -429,7 +439,7 @@ _SPACE_TO_LPS = {
 }
 
 
-def read_nrrd(path) -> Volume:
+def read_nrrd(path: str | os.PathLike) -> Volume:
     """An NRRD file (``.nrrd``/``.nhdr``) -> :class:`Volume`, array ``(k, j, i)``, LPS affine.
 
     Without ``space``/``space directions`` (a bare grid) the axes are taken as LPS with the

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 from .._budget import check_refine
 from .._config import is_traced
@@ -345,7 +346,13 @@ def _clamp_target(direction: _Direction) -> _Target:
 # =========================================================================================
 # Public host-side helpers
 # =========================================================================================
-def refinement_operator(knots, degree: int, new_knots, new_degree: int, periodic: bool = False) -> np.ndarray:
+def refinement_operator(
+    knots: Float[ArrayLike, " knots"],
+    degree: int,
+    new_knots: Float[ArrayLike, " new_knots"],
+    new_degree: int,
+    periodic: bool = False,
+) -> Float[np.ndarray, "n_new n"]:
     """Exact change of basis between two nested spline spaces of one direction.
 
     Args:
@@ -401,14 +408,18 @@ def refinement_operator(knots, degree: int, new_knots, new_degree: int, periodic
     return T
 
 
-def inserted_knot_vector(knots, degree: int, insert: Sequence[float], periodic: bool = False) -> np.ndarray:
+def inserted_knot_vector(
+    knots: Float[ArrayLike, " knots"], degree: int, insert: Sequence[float], periodic: bool = False
+) -> Float[np.ndarray, " new_knots"]:
     """The knot vector after inserting ``insert`` (values may repeat; periodic images are
     implied for periodic directions)."""
     d = _Direction.from_knots(knots, degree, periodic)
     return _make_target(d, insert, 0).knot_vector()
 
 
-def elevated_knot_vector(knots, degree: int, t: int, periodic: bool = False) -> np.ndarray:
+def elevated_knot_vector(
+    knots: Float[ArrayLike, " knots"], degree: int, t: int, periodic: bool = False
+) -> Float[np.ndarray, " new_knots"]:
     """The knot vector of degree ``p + t`` after elevation: every distinct knot gains ``t``
     copies (open knot vectors must be clamped)."""
     d = _Direction.from_knots(knots, degree, periodic)
@@ -417,7 +428,9 @@ def elevated_knot_vector(knots, degree: int, t: int, periodic: bool = False) -> 
     return _make_target(d, (), t).knot_vector()
 
 
-def uniform_split_knots(knots, degree: int, n: int, periodic: bool = False) -> np.ndarray:
+def uniform_split_knots(
+    knots: Float[ArrayLike, " knots"], degree: int, n: int, periodic: bool = False
+) -> Float[np.ndarray, " n_split"]:
     """Knots that split every element (non-empty span of the domain) into ``n`` equal parts.
 
     Returns:
@@ -519,12 +532,18 @@ class RefinementPlan:
     differentiated with respect to control points and weights.
     """
 
-    operators: tuple
-    knots: tuple
-    degrees: tuple
-    periodic: tuple
+    operators: tuple[Float[np.ndarray, "n_new n_old"] | None, ...]
+    knots: tuple[Float[np.ndarray, " knots"], ...]
+    degrees: tuple[int, ...]
+    periodic: tuple[bool, ...]
 
-    def apply(self, control_points, weights=None):
+
+    def apply(
+        self,
+        control_points: Float[ArrayLike, "*net dim"],
+        weights: Float[ArrayLike, " *net"] | None = None,
+    ) -> tuple[Float[Array, "*new_net dim"], Float[Array, " *new_net"] | None]:
+
         """Refined ``(control_points, weights)``; shapes ``(n_1', ..., dim)`` and
         ``(n_1', ...)`` (weights ``None`` in -> ``None`` out: non-rational)."""
         cp = jnp.asarray(control_points)
@@ -569,8 +588,13 @@ def _normalize_per_direction(value, pdim: int, default, what: str) -> list:
     return [default if v is None else v for v in value]
 
 
-def refinement_plan(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None,
-                    order: str = "p") -> "RefinementPlan":
+def refinement_plan(
+    spline: NURBS,
+    insert: Mapping[int | str, Sequence[float]] | Sequence[Sequence[float] | None] | None = None,
+    h: int | Sequence[int] = 1,
+    elevate: Mapping[int | str, int] | Sequence[int | None] | None = None,
+    order: str = "p",
+) -> RefinementPlan:
     """The per-direction operators of :func:`refine` (same arguments), to apply many times or
     inside ``jax.jit`` (where a :class:`NURBS`' knots are traced and cannot decide shapes)."""
     ops = _refine_ops(spline, insert, h, elevate, order)
@@ -583,7 +607,13 @@ def refinement_plan(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elev
 _MAX_DEGREE = 30
 
 
-def refine(spline: NURBS, insert=None, h: int | Sequence[int] = 1, elevate=None, order: str = "p") -> NURBS:
+def refine(
+    spline: NURBS,
+    insert: Mapping[int | str, Sequence[float]] | Sequence[Sequence[float] | None] | None = None,
+    h: int | Sequence[int] = 1,
+    elevate: Mapping[int | str, int] | Sequence[int | None] | None = None,
+    order: str = "p",
+) -> NURBS:
     """Exact combined refinement: knot insertion, uniform h-refinement and degree elevation.
 
     Args:
@@ -700,7 +730,7 @@ def _refine_ops(spline: NURBS, insert, h, elevate, order) -> dict:
     return ops
 
 
-def insert_knots(spline: NURBS, direction, knots: Sequence[float]) -> NURBS:
+def insert_knots(spline: NURBS, direction: int | str, knots: Sequence[float]) -> NURBS:
     """Insert a list of knots in one direction at once (P&T A5.4); values may repeat."""
     k = _direction_index(direction, spline.pdim)
     ins = [()] * spline.pdim
@@ -708,7 +738,7 @@ def insert_knots(spline: NURBS, direction, knots: Sequence[float]) -> NURBS:
     return refine(spline, insert=ins)
 
 
-def insert_knot(spline: NURBS, direction, knot: float, times: int = 1) -> NURBS:
+def insert_knot(spline: NURBS, direction: int | str, knot: float, times: int = 1) -> NURBS:
     """Insert one knot ``times`` times in one direction (Boehm; P&T A5.1)."""
     if isinstance(times, bool) or not isinstance(times, (int, np.integer)) or times < 1:
         raise InputError(f"times must be a positive integer, got {times!r}")
@@ -721,7 +751,7 @@ def h_refine(spline: NURBS, n: int | Sequence[int]) -> NURBS:
     return refine(spline, h=n)
 
 
-def elevate_degree(spline: NURBS, direction, t: int = 1) -> NURBS:
+def elevate_degree(spline: NURBS, direction: int | str, t: int = 1) -> NURBS:
     """Raise the degree of one direction by ``t`` (P&T A5.9), keeping the continuity at every
     knot. An unclamped open direction is clamped first (same geometry on the domain)."""
     k = _direction_index(direction, spline.pdim)
@@ -730,7 +760,7 @@ def elevate_degree(spline: NURBS, direction, t: int = 1) -> NURBS:
     return refine(spline, elevate=elev)
 
 
-def clamp(spline: NURBS, direction) -> NURBS:
+def clamp(spline: NURBS, direction: int | str) -> NURBS:
     """Clamp an open, unclamped direction: end knots repeated ``p + 1`` times, same geometry
     on the domain (functions that vanish on the domain are dropped)."""
     k = _direction_index(direction, spline.pdim)
