@@ -76,7 +76,7 @@ def test_a_kernel_built_against_a_newer_jaxlib_is_refused():
     if so.KERNEL["available"]:
         from aortaiga.splines import _span_kernels
 
-        built = _span_kernels.built_with_jaxlib
+        built = getattr(_span_kernels, "built_with_jaxlib", "unknown")  # older builds did not record it
         assert built == "unknown" or (
             _ffi._version_tuple(built) <= _ffi._version_tuple(jaxlib.__version__))
 
