@@ -56,9 +56,21 @@ def test_every_public_name_resolves():
         aortaiga.nonsense  # noqa: B018
 
 
-@pytest.mark.parametrize("package", ["splines", "fitting", "iga", "geometry", "imaging"])
-def test_x64_is_on_once_a_jax_subpackage_is_imported(package):
-    done = _python("-c", f"import aortaiga.{package}, jax, jax.numpy as jnp; "
+# ``iga`` and ``imaging`` import their JAX-using names on first access: the check imports one
+# of those (and the iga modules on their own: none may rely on its package importing _config).
+@pytest.mark.parametrize("statement", [
+    "import aortaiga.splines",
+    "import aortaiga.fitting",
+    "from aortaiga.iga import solid_wall",
+    "from aortaiga.iga import read_nurbs",
+    "import aortaiga.iga.files",
+    "import aortaiga.iga.multipatch",
+    "import aortaiga.geometry",
+    "from aortaiga.imaging import ImageField",
+    "import aortaiga.imaging.image_field",
+])
+def test_x64_is_on_once_a_jax_subpackage_is_imported(statement):
+    done = _python("-c", f"{statement}; import jax, jax.numpy as jnp; "
                          "print(jax.config.read('jax_enable_x64'), jnp.zeros(1).dtype)")
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "True float64"
@@ -78,12 +90,22 @@ def test_quick_answers_import_nothing_heavy(argv, code, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-_IGA_EAGER = pytest.mark.xfail(reason="aortaiga.iga.files and aortaiga.imaging import JAX at module level "
-                                      "(the readers' schema checks and DICOM headers need none)", strict=False)
+@pytest.mark.parametrize("package", ["iga", "imaging"])
+def test_lazy_subpackage_names_resolve(package):
+    done = _python("-c", f"import aortaiga.{package} as m; [getattr(m, n) for n in m.__all__]; "
+                         "print(set(m.__all__) <= set(dir(m)), callable(m.__dict__.get('export', len)))")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "True True"
 
 
-@pytest.mark.parametrize("kind", [pytest.param("nurbs", marks=_IGA_EAGER), pytest.param("dicom", marks=_IGA_EAGER),
-                                  pytest.param("not-json", marks=_IGA_EAGER)])
+def test_iga_export_is_the_function_after_its_submodule_loads():
+    done = _python("-c", "import aortaiga.iga.export_stl; from aortaiga.iga import export; "
+                         "import aortaiga; print(export.__name__, aortaiga.export is export)")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "export True"
+
+
+@pytest.mark.parametrize("kind", ["nurbs", "dicom", "not-json"])
 def test_info_and_file_checks_import_no_jax(kind, tmp_path):
     if kind == "nurbs":
         path = tmp_path / "line.json"

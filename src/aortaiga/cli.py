@@ -63,11 +63,12 @@ def _add_refine(sub) -> None:
 
 
 def _run_refine(args) -> int:
-    _prepare_to_compute()
-    from .file_commands import refine_file
+    from .file_commands import check_input, refine_file
 
+    checked = check_input(args.input, args.output)  # the file's schema, before JAX is imported
+    _prepare_to_compute()
     out = refine_file(
-        args.input,
+        checked,
         args.output,
         insert={d: getattr(args, f"insert_{d}") for d in "uvw"},
         elevate={d: getattr(args, f"elevate_{d}") for d in "uvw"},
@@ -85,10 +86,11 @@ def _add_extract(sub) -> None:
 
 
 def _run_extract(args) -> int:
-    _prepare_to_compute()
-    from .file_commands import extract_file
+    from .file_commands import check_input, extract_file
 
-    print(extract_file(args.input, args.output))
+    checked = check_input(args.input, args.output)  # the file's schema, before JAX is imported
+    _prepare_to_compute()
+    print(extract_file(checked, args.output))
     return 0
 
 
@@ -125,10 +127,12 @@ def _add_export(sub) -> None:
 
 
 def _run_export(args) -> int:
-    _prepare_to_compute()
-    from .file_commands import export_file
+    from .file_commands import EXPORT_INPUTS, check_input, export_file
 
-    print(export_file(args.input, args.format, args.output, tolerance=args.tolerance))
+    # the file's schema, before JAX is imported
+    checked = check_input(args.input, args.output, formats=EXPORT_INPUTS)
+    _prepare_to_compute()
+    print(export_file(checked, args.format, args.output, tolerance=args.tolerance))
     return 0
 
 

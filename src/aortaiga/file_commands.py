@@ -1,30 +1,100 @@
 """The file commands of the command line: refine, extract, export and describe (``info``)
 ``aortaiga.nurbs`` / ``aortaiga.bezier`` / ``aortaiga.multipatch`` files, DICOM series and volumes.
 
-Every command writes its output atomically (nothing is written on error). The readers and
-writers (:mod:`aortaiga.iga`, :mod:`aortaiga.imaging`) are imported inside the commands: they
-import JAX, which a command that only validates or describes should not wait for.
+Every command writes its output atomically (nothing is written on error). A file's schema is
+checked first, on plain NumPy (:func:`check_input`, :mod:`aortaiga.iga._document_json`), and
+``info`` describes an ``aortaiga.nurbs``/``aortaiga.bezier`` file or a DICOM series from that
+alone; the splines, solids and writers (:mod:`aortaiga.iga`) are imported inside the commands
+that compute: they import JAX, which a command that only validates or describes should not
+wait for.
 """
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from ._atomic import check_writable
 from ._budget import check_extract
-from .errors import AortaigaError, ExportError, InputError
+from .errors import AortaigaError, ExportError, FileFormatError, InputError
+from .iga._document_json import (
+    BEZIER_FORMAT,
+    MULTIPATCH_FORMAT,
+    NURBS_FORMAT,
+    BezierFields,
+    NurbsFields,
+    check_bezier_object,
+    check_nurbs_object,
+    load_json,
+)
 
-__all__ = ["refine_file", "extract_file", "export_file", "describe", "patch_elements"]
+__all__ = ["CheckedFile", "check_input", "refine_file", "extract_file", "export_file", "describe",
+           "patch_elements"]
+
+
+class CheckedFile(NamedTuple):
+    """An aortaiga JSON file, read and its schema checked without JAX (:func:`check_input`).
+
+    Attributes:
+        source: the path as text (error messages name it).
+        content: the :class:`~aortaiga.iga._document_json.NurbsFields` of an ``aortaiga.nurbs``
+            file, the :class:`~aortaiga.iga._document_json.BezierFields` of an
+            ``aortaiga.bezier`` file, or the parsed object of an ``aortaiga.multipatch`` file
+            (checked when the solid is built: its patches are splines).
+    """
+
+    source: str
+    content: NurbsFields | BezierFields | dict
+
+
+def check_input(path: str | os.PathLike, output: str | os.PathLike | None = None, *,
+                formats: tuple[str, ...] = (NURBS_FORMAT,)) -> CheckedFile:
+    """Read the JSON file ``path`` and check its schema (without JAX), after checking that
+    ``output`` (if given) can be written.
+
+    Args:
+        path: an ``aortaiga.nurbs``, ``aortaiga.bezier`` or ``aortaiga.multipatch`` file.
+        output: the file the command will write.
+        formats: the format names the command reads; ``aortaiga.nurbs`` is the default, and any
+            other file is checked as one (its error names what the file is).
+
+    Raises:
+        FileFormatError: naming the file and the problem.
+        OSError: ``output`` cannot be written.
+    """
+    if output is not None:
+        check_writable(output)
+    obj, source = load_json(path)
+    fmt = obj.get("format") if isinstance(obj, dict) else None
+    if fmt == MULTIPATCH_FORMAT and fmt in formats:
+        return CheckedFile(source, obj)
+    if BEZIER_FORMAT in formats:
+        if fmt == BEZIER_FORMAT:
+            return CheckedFile(source, check_bezier_object(obj, source))
+        if fmt != NURBS_FORMAT:
+            raise FileFormatError(f"{source}: format is {fmt!r}, expected {NURBS_FORMAT!r} or {BEZIER_FORMAT!r}")
+    return CheckedFile(source, check_nurbs_object(obj, source))
+
+
+def _nurbs_document(input, output):
+    """The :class:`~aortaiga.iga.NurbsDocument` of ``input`` (a path, or what
+    :func:`check_input` returned for it), ``output`` checked writable first."""
+    from .iga.files import nurbs_document
+
+    checked = input if isinstance(input, CheckedFile) else check_input(input, output)
+    return nurbs_document(checked.content, checked.source)
 
 
 def refine_file(input, output, insert=None, elevate=None, h: int = 1, k_refine: bool = False):
     """Read an ``aortaiga.nurbs`` file, refine it exactly and write the result.
 
     Args:
-        input, output: paths (``output`` is written atomically; nothing is written on error).
+        input: the path, or what :func:`check_input` returned for it and ``output``.
+        output: the path to write (atomically; nothing is written on error).
         insert: ``{'u': [knots] | None, 'v': ..., 'w': ...}`` knots to insert.
         elevate: ``{'u': t, ...}`` degree elevation per direction.
         h: split every element into ``h`` parts (all directions).
@@ -33,11 +103,10 @@ def refine_file(input, output, insert=None, elevate=None, h: int = 1, k_refine: 
     Returns:
         The output path. Units, frame and meta are carried over unchanged.
     """
-    from .iga.files import read_nurbs_document, write_nurbs
+    doc = _nurbs_document(input, output)
+    from .iga.files import write_nurbs
     from .splines.refine import check_refinement_memory, refine
 
-    check_writable(output)
-    doc = read_nurbs_document(input)
     order = "k" if k_refine else "p"
     check_refinement_memory(doc.spline, insert, h, elevate, write_json=True)
     out = refine(doc.spline, insert=insert, h=h, elevate=elevate, order=order)
@@ -45,33 +114,31 @@ def refine_file(input, output, insert=None, elevate=None, h: int = 1, k_refine: 
 
 
 def extract_file(input, output):
-    """Read an ``aortaiga.nurbs`` file and write its Bézier extraction as ``aortaiga.bezier``
+    """Read an ``aortaiga.nurbs`` file (``input``: its path, or what :func:`check_input`
+    returned for it and ``output``) and write its Bézier extraction as ``aortaiga.bezier``
     (refused up front when it would not fit in memory: :func:`aortaiga._budget.check_extract`)."""
-    from .iga.files import read_nurbs_document, write_bezier
+    doc = _nurbs_document(input, output)
+    from .iga.files import write_bezier
     from .splines.bezier import bezier_extraction, element_count
 
-    check_writable(output)
-    doc = read_nurbs_document(input)
     check_extract(element_count(doc.spline), doc.spline.degrees, "extracting this spline")
     ext = bezier_extraction(doc.spline)
     return Path(write_bezier(output, ext, units=doc.units, frame=doc.frame, meta=doc.meta))
 
 
-def _describe_nurbs(doc) -> str:
-    """``info`` of an ``aortaiga.nurbs`` document: per direction degree, knots, continuity, counts."""
-    from .splines.knots import knot_multiplicities
-
-    s = doc.spline
+def _describe_nurbs(fields: NurbsFields) -> str:
+    """``info`` of an ``aortaiga.nurbs`` file: per direction degree, knots, continuity, counts."""
+    rational = not bool(np.all(fields.weights == 1.0))
+    shape = [int(n) for n in fields.control_points.shape[:-1]]
     lines = [
-        f"aortaiga.nurbs v1: {s.kind}, {'rational' if s.rational else 'non-rational'}, "
-        f"units {doc.units}, frame {doc.frame}, control net {list(s.shape)} (stored)"
+        f"aortaiga.nurbs v1: {fields.kind}, {'rational' if rational else 'non-rational'}, "
+        f"units {fields.units}, frame {fields.frame}, control net {shape} (stored)"
     ]
     n_fun, n_el = [], []
-    for k, (u, p, per) in enumerate(zip(s.knots, s.degrees, s.periodic)):
-        u = np.asarray(u)
+    for k, (u, p, per) in enumerate(zip(fields.knots, fields.degrees, fields.periodic)):
         n = u.size - p - 1
         lo, hi = float(u[p]), float(u[n])
-        vals, mult = knot_multiplicities(u)
+        vals, mult = _distinct_knots(u)
         inner = (vals > lo) & (vals < hi)
         cont = [f"C^{p - int(mu)} at {float(v)!r}" for v, mu in zip(vals[inner], mult[inner])]
         if per:
@@ -90,18 +157,27 @@ def _describe_nurbs(doc) -> str:
         lines.append(f"  knots: {u.tolist()}")
         lines.append(f"  continuity: {', '.join(cont) if cont else 'no interior knots (one polynomial piece)'}")
     lines.append(f"total: {int(np.prod(n_el))} elements, {int(np.prod(n_fun))} functions")
-    if doc.meta:
-        lines.append(f"meta keys: {', '.join(sorted(doc.meta))}")
+    if fields.meta:
+        lines.append(f"meta keys: {', '.join(sorted(fields.meta))}")
     return "\n".join(lines)
 
 
-def _describe_bezier(doc) -> str:
-    ext = doc.extraction
+def _distinct_knots(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(values, multiplicities)`` of the distinct knots of the non-decreasing ``u``: what
+    :func:`aortaiga.splines.knots.knot_multiplicities` returns, without importing the spline
+    package (and JAX) for it."""
+    idx = np.flatnonzero(np.concatenate([[True], np.diff(u) > 0]))
+    return u[idx], np.diff(np.concatenate([idx, [u.size]]))
+
+
+def _describe_bezier(fields: BezierFields) -> str:
+    """``info`` of an ``aortaiga.bezier`` file: degrees, elements, functions."""
+    n_local = int(np.prod([p + 1 for p in fields.degrees]))
     return "\n".join([
-        f"aortaiga.bezier v1: degrees {list(ext.degrees)}, periodic {list(ext.periodic)}, "
-        f"units {doc.units}, frame {doc.frame}",
-        f"elements: {ext.ien.shape[0]} ({' x '.join(map(str, ext.n_elements))}), "
-        f"{ext.n_local} functions per element, {ext.control_points.shape[0]} global functions",
+        f"aortaiga.bezier v1: degrees {list(fields.degrees)}, periodic {list(fields.periodic)}, "
+        f"units {fields.units}, frame {fields.frame}",
+        f"elements: {fields.ien.shape[0]} ({' x '.join(map(str, fields.n_elements))}), "
+        f"{n_local} functions per element, {fields.control_points.shape[0]} global functions",
     ])
 
 
@@ -130,7 +206,6 @@ def describe(path, *, keep_descriptions: bool = False) -> str:
     (:func:`aortaiga.imaging.formats.describe_volume_file`). A series or volume is described
     with the check of its header's orientation against the image
     (:mod:`aortaiga.imaging.orientation_check`)."""
-    from .iga.files import BezierDocument, read_json_file
     from .imaging import describe_series
     from .imaging.dicom import _has_preamble
     from .imaging.formats import VOLUME_SUFFIXES, describe_volume_file
@@ -140,11 +215,12 @@ def describe(path, *, keep_descriptions: bool = False) -> str:
         return describe_series(p, keep_descriptions=keep_descriptions) + _describe_series_orientation(p)
     if p.name.lower().endswith(VOLUME_SUFFIXES):
         return describe_volume_file(p)
-    solid = _read_solid(p)
-    if solid is not None:
-        return _describe_solid(solid)
-    doc = read_json_file(p)
-    return _describe_bezier(doc) if isinstance(doc, BezierDocument) else _describe_nurbs(doc)
+    checked = check_input(p, formats=(NURBS_FORMAT, BEZIER_FORMAT, MULTIPATCH_FORMAT))
+    if isinstance(checked.content, NurbsFields):
+        return _describe_nurbs(checked.content)
+    if isinstance(checked.content, BezierFields):
+        return _describe_bezier(checked.content)
+    return _describe_solid(_multipatch(checked))
 
 
 def _describe_solid(solid) -> str:
@@ -172,16 +248,15 @@ def patch_elements(patches) -> int:
     return sum(int(np.prod([np.unique(np.asarray(k)).size - 1 for k in p.knots])) for p in patches)
 
 
-def _read_solid(path):
-    """The :class:`~aortaiga.iga.MultiPatch` of an ``aortaiga.multipatch`` file, else ``None``
-    (the file is read again as ``aortaiga.nurbs``, whose reader names what is wrong)."""
-    from .iga.files import _load_json
-    from .iga.multipatch_files import MULTIPATCH_FORMAT, multipatch_from_dict
+def _multipatch(checked: CheckedFile):
+    """The :class:`~aortaiga.iga.MultiPatch` of a checked ``aortaiga.multipatch`` file."""
+    from .iga.multipatch_files import multipatch_from_dict
 
-    obj, source = _load_json(path)
-    if isinstance(obj, dict) and obj.get("format") == MULTIPATCH_FORMAT:
-        return multipatch_from_dict(obj, source)
-    return None
+    return multipatch_from_dict(checked.content, checked.source)
+
+
+#: the formats :func:`export_file` reads
+EXPORT_INPUTS = (NURBS_FORMAT, MULTIPATCH_FORMAT)
 
 
 def export_file(input, format: str, output, *, tolerance: float | None = None):
@@ -191,7 +266,7 @@ def export_file(input, format: str, output, *, tolerance: float | None = None):
     Args:
         input: ``aortaiga.nurbs`` v1 file (a surface in 3-D; a volume such as ``wall.json`` for
             ``mfem``/``vtu``), or ``aortaiga.multipatch`` v1 (``lumen_volume.json``: ``mfem``
-            or ``vtu``).
+            or ``vtu``); or what :func:`check_input` returned for it and ``output``.
         format: ``mfem | iga | bezier | gismo | kratos | vtu | iges | stl`` (see
             :mod:`aortaiga.iga.export`).
         output: the file to write (atomically; nothing is written on error).
@@ -205,17 +280,16 @@ def export_file(input, format: str, output, *, tolerance: float | None = None):
         FileFormatError: the input is not a valid ``aortaiga.nurbs`` file.
         ExportError: unknown format, or the spline cannot be written in it.
     """
+    checked = input if isinstance(input, CheckedFile) else check_input(input, output, formats=EXPORT_INPUTS)
     from .iga.export import export
-    from .iga.files import read_nurbs_document
 
-    check_writable(output)
     fmt = str(format).strip().lower()
-    solid = _read_solid(input)
-    if solid is not None:
+    if not isinstance(checked.content, NurbsFields):
+        solid = _multipatch(checked)
         if fmt not in ("mfem", "vtu"):
-            raise ExportError(f"{input} is a multi-patch solid: it can be written as mfem or vtu, not {fmt}")
+            raise ExportError(f"{checked.source} is a multi-patch solid: it can be written as mfem or vtu, not {fmt}")
         return Path(export(solid, fmt, output))
-    doc = read_nurbs_document(input)
+    doc = _nurbs_document(checked, output)
     options = {}
     if fmt in ("iges", "bezier"):
         options["units"] = doc.units

@@ -1,7 +1,14 @@
 """Imaging front end: volumes in LPS mm, enhancement, segmentation, tracking, surfaces.
 
 Stands alone: imports nothing of aortaiga's but the leaf modules ``errors``, ``_atomic``,
-``_plane_sampling``, ``_levels`` and ``_config`` (float64 JAX for ``image_field``)."""
+``_plane_sampling``, ``_levels`` and ``_config`` (float64 JAX for ``image_field``).
+
+The names of :mod:`~aortaiga.imaging.image_field`, the one module here built on JAX, are
+imported on first access (PEP 562): reading DICOM headers and volumes leaves JAX out."""
+
+from __future__ import annotations
+
+import importlib
 
 from .volume import Volume
 from .dicom import SeriesInfo, describe_series, list_series, load_series, orientation_label, rgb_to_gray
@@ -23,7 +30,10 @@ from .segment import (
 from .track import SectionRecord, TrackingResult, TrackOptions, TrackStop, track_aorta, track_aorta_reference
 from .branches import SUPRA_AORTIC_NAMES, BranchOptions, BranchOstium, find_branch_ostia
 from .surface import estimate_lumen_level, lumen_surface, mesh_signed_volume, write_mesh
-from .image_field import BoundaryEstimate, ImageField, LumenImage, lumen_image, noise_sigma
+
+#: public name -> module, imported on first access
+_LAZY = {name: "aortaiga.imaging.image_field"
+         for name in ("BoundaryEstimate", "ImageField", "LumenImage", "lumen_image", "noise_sigma")}
 
 __all__ = [
     # volumes and readers
@@ -92,3 +102,17 @@ __all__ = [
     "lumen_image",
     "noise_sigma",
 ]
+
+
+def __getattr__(name: str):
+    try:
+        module_name = _LAZY[name]
+    except KeyError:
+        raise AttributeError(f"module 'aortaiga.imaging' has no attribute {name!r}") from None
+    value = getattr(importlib.import_module(module_name), name)
+    globals()[name] = value  # later accesses skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
