@@ -296,3 +296,19 @@ def test_cli_entry_turns_numpy_huge_pages_off_unless_told_otherwise(monkeypatch)
         assert _get_madvise_hugepage() is False
     finally:
         _set_madvise_hugepage(before)
+
+
+def test_checked_input_feeds_the_file_commands(tmp_path, tube_file):
+    from aortaiga.file_commands import CheckedFile, check_input, export_file, extract_file
+
+    checked = check_input(tube_file, tmp_path / "a.bezier.json")
+    assert isinstance(checked, CheckedFile) and checked.source == str(tube_file)
+    assert checked.content.kind == "surface" and checked.content.meta == {"case": "cli"}
+    extract_file(checked, tmp_path / "a.bezier.json")
+    extract_file(tube_file, tmp_path / "b.bezier.json")
+    assert (tmp_path / "a.bezier.json").read_bytes() == (tmp_path / "b.bezier.json").read_bytes()
+    export_file(check_input(tube_file, tmp_path / "a.stl"), "stl", tmp_path / "a.stl")
+    export_file(tube_file, "stl", tmp_path / "b.stl")
+    assert (tmp_path / "a.stl").read_bytes() == (tmp_path / "b.stl").read_bytes()
+    with pytest.raises(errors.FileFormatError, match="this is an aortaiga.bezier file"):
+        check_input(tmp_path / "a.bezier.json")

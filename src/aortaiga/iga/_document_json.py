@@ -277,7 +277,8 @@ def check_nurbs_object(obj, source: str = "<aortaiga.nurbs object>") -> NurbsFie
     for k, u in enumerate(kv):
         if np.any(np.diff(u) < 0):
             i = int(np.flatnonzero(np.diff(u) < 0)[0])
-            r.fail(f"knots[{k}] is not non-decreasing (knot {i + 1} = {float(u[i + 1])!r} < knot {i} = {float(u[i])!r})")
+            r.fail(f"knots[{k}] is not non-decreasing "
+                   f"(knot {i + 1} = {float(u[i + 1])!r} < knot {i} = {float(u[i])!r})")
     cp = r.array(obj["control_points"], "control_points", (None,) * d + (3,))
     w = r.array(obj["weights"], "weights", cp.shape[:-1])
     if np.any(w <= 0):
