@@ -3,37 +3,46 @@
 Stands alone: imports nothing of aortaiga's but the leaf modules ``errors``, ``_atomic``,
 ``_plane_sampling``, ``_levels`` and ``_config`` (float64 JAX for ``image_field``).
 
-The names of :mod:`~aortaiga.imaging.image_field`, the one module here built on JAX, are
-imported on first access (PEP 562): reading DICOM headers and volumes leaves JAX out."""
+Every public name is imported from its module on first access (PEP 562): reading a DICOM
+header imports neither JAX (:mod:`~aortaiga.imaging.image_field` is the one module here built
+on it) nor the segmentation, tracking and phantom modules."""
 
 from __future__ import annotations
 
 import importlib
 
-from .volume import Volume
-from .dicom import SeriesInfo, describe_series, list_series, load_series, orientation_label, rgb_to_gray
-from .formats import load_volume, read_metaimage, read_nifti, read_nrrd, write_nifti
-from .reformat import lps_permutation, minmax_to_uint8, permute_axes, resample_to_grid, to_axial, uint8_to_intensity
-from .dicom_write import DicomWriteOptions, write_dicom_series
-from .phantom import PhantomAnatomy, PhantomTruth, TubeTruth, make_phantom, write_phantom_series
-from .enhance import enhancement_figure, equalize_adaptive, equalize_histogram, gamma_correction, minmax_scale
-from .segment import (
-    SectionProperties,
-    bridge_gaps,
-    canny_edges,
-    fill_from_seed,
-    link_edges,
-    region_grow,
-    section_properties,
-    segment_cross_section,
-)
-from .track import SectionRecord, TrackingResult, TrackOptions, TrackStop, track_aorta, track_aorta_reference
-from .branches import SUPRA_AORTIC_NAMES, BranchOptions, BranchOstium, find_branch_ostia
-from .surface import estimate_lumen_level, lumen_surface, mesh_signed_volume, write_mesh
+#: module -> the public names it gives this package (each imported on first access)
+_MODULE_NAMES = {
+    "volume": ("Volume",),
+    "dicom": (
+        "SeriesInfo", "describe_series", "list_series", "load_series", "orientation_label",
+        "rgb_to_gray"
+    ),
+    "formats": ("load_volume", "read_metaimage", "read_nifti", "read_nrrd", "write_nifti"),
+    "reformat": (
+        "lps_permutation", "minmax_to_uint8", "permute_axes", "resample_to_grid", "to_axial",
+        "uint8_to_intensity"
+    ),
+    "dicom_write": ("DicomWriteOptions", "write_dicom_series"),
+    "phantom": ("PhantomAnatomy", "PhantomTruth", "TubeTruth", "make_phantom", "write_phantom_series"),
+    "enhance": (
+        "enhancement_figure", "equalize_adaptive", "equalize_histogram", "gamma_correction",
+        "minmax_scale"
+    ),
+    "segment": (
+        "SectionProperties", "bridge_gaps", "canny_edges", "fill_from_seed", "link_edges",
+        "region_grow", "section_properties", "segment_cross_section"
+    ),
+    "track": (
+        "SectionRecord", "TrackingResult", "TrackOptions", "TrackStop", "track_aorta",
+        "track_aorta_reference"
+    ),
+    "branches": ("SUPRA_AORTIC_NAMES", "BranchOptions", "BranchOstium", "find_branch_ostia"),
+    "surface": ("estimate_lumen_level", "lumen_surface", "mesh_signed_volume", "write_mesh"),
+    "image_field": ("BoundaryEstimate", "ImageField", "LumenImage", "lumen_image", "noise_sigma"),
+}
+_LAZY = {name: f"aortaiga.imaging.{module}" for module, names in _MODULE_NAMES.items() for name in names}
 
-#: public name -> module, imported on first access
-_LAZY = {name: "aortaiga.imaging.image_field"
-         for name in ("BoundaryEstimate", "ImageField", "LumenImage", "lumen_image", "noise_sigma")}
 
 __all__ = [
     # volumes and readers
