@@ -13,6 +13,7 @@ descending labels), :mod:`.reformat` (the sagittal-projection check); private:
 (contours to :class:`Sections`), ``_result`` (:class:`Sections`).
 """
 
+from .. import _config  # noqa: F401  (float64 JAX: every spline fit geometry asks for runs in JAX)
 from ._contour import ContourResult, default_contour_control_points, process_contour, process_contours
 from ._result import Sections
 from .centerline import Centerline, centerline_from_spline, default_knot_spacing, fit_centerline
