@@ -114,7 +114,8 @@ def test_there_are_no_import_cycles():
 
 def test_the_spline_core_imports_only_its_leaves():
     graph = _graph()
-    allowed = {"aortaiga._config", "aortaiga.errors", "aortaiga._budget", "aortaiga._resources"}
+    allowed = {"aortaiga._config", "aortaiga.errors", "aortaiga._budget", "aortaiga._resources",
+               "aortaiga._spline_checks"}
     for name, targets in graph.items():
         if name.startswith("aortaiga.splines"):
             outside = {t for t in targets if not t.startswith("aortaiga.splines")} - allowed

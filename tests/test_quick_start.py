@@ -105,15 +105,19 @@ def test_iga_export_is_the_function_after_its_submodule_loads():
     assert done.stdout.strip() == "export True"
 
 
-@pytest.mark.parametrize("kind", ["nurbs", "dicom", "not-json"])
+@pytest.mark.parametrize("kind", ["nurbs", "bad-knots", "dicom", "not-json"])
 def test_info_and_file_checks_import_no_jax(kind, tmp_path):
-    if kind == "nurbs":
+    if kind in ("nurbs", "bad-knots"):
+        # bad-knots: valid JSON schema, but an interior knot of multiplicity 2 > degree 1, which
+        # only the spline's own checks see: info refuses it as reading the file would
         path = tmp_path / "line.json"
+        knots = [0, 0, 1, 1] if kind == "nurbs" else [0, 0, 0.5, 0.5, 1, 1]
         path.write_text(json.dumps({
-            "format": "aortaiga.nurbs", "version": 1, "kind": "curve", "degrees": [1], "knots": [[0, 0, 1, 1]],
-            "periodic": [False], "control_points": [[0, 0, 0], [1, 0, 0]], "weights": [1, 1], "units": "mm",
-            "frame": "LPS"}))
+            "format": "aortaiga.nurbs", "version": 1, "kind": "curve", "degrees": [1], "knots": [knots],
+            "periodic": [False], "control_points": [[i, 0, 0] for i in range(len(knots) - 2)],
+            "weights": [1] * (len(knots) - 2), "units": "mm", "frame": "LPS"}))
         result = _cli("info", path)
+        assert result["code"] == (0 if kind == "nurbs" else 2)
     elif kind == "dicom":
         (tmp_path / "empty").mkdir()
         result = _cli("info", tmp_path / "empty")

@@ -20,6 +20,7 @@ import numpy as np
 
 from ._atomic import check_writable
 from ._budget import check_extract
+from ._spline_checks import knot_multiplicities
 from .errors import AortaigaError, ExportError, FileFormatError, InputError
 from .iga._document_json import (
     BEZIER_FORMAT,
@@ -138,7 +139,7 @@ def _describe_nurbs(fields: NurbsFields) -> str:
     for k, (u, p, per) in enumerate(zip(fields.knots, fields.degrees, fields.periodic)):
         n = u.size - p - 1
         lo, hi = float(u[p]), float(u[n])
-        vals, mult = _distinct_knots(u)
+        vals, mult = knot_multiplicities(u)
         inner = (vals > lo) & (vals < hi)
         cont = [f"C^{p - int(mu)} at {float(v)!r}" for v, mu in zip(vals[inner], mult[inner])]
         if per:
@@ -160,14 +161,6 @@ def _describe_nurbs(fields: NurbsFields) -> str:
     if fields.meta:
         lines.append(f"meta keys: {', '.join(sorted(fields.meta))}")
     return "\n".join(lines)
-
-
-def _distinct_knots(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(values, multiplicities)`` of the distinct knots of the non-decreasing ``u``: what
-    :func:`aortaiga.splines.knots.knot_multiplicities` returns, without importing the spline
-    package (and JAX) for it."""
-    idx = np.flatnonzero(np.concatenate([[True], np.diff(u) > 0]))
-    return u[idx], np.diff(np.concatenate([idx, [u.size]]))
 
 
 def _describe_bezier(fields: BezierFields) -> str:

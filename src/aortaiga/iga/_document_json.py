@@ -22,7 +22,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .._resources import check_memory
-from ..errors import FileFormatError
+from .._spline_checks import check_periodic_seam, validate_knot_vector
+from ..errors import FileFormatError, InputError
 
 __all__ = [
     "NURBS_FORMAT",
@@ -291,7 +292,22 @@ def check_nurbs_object(obj, source: str = "<aortaiga.nurbs object>") -> NurbsFie
     units = r.text(obj, "units", True)
     frame = r.text(obj, "frame", True)
     meta = r.meta(obj)
+    _check_spline(kv, cp, degrees, w, periodic, source)
     return NurbsFields(tuple(kv), cp, tuple(degrees), w, tuple(periodic), units, frame, meta)
+
+
+def _check_spline(kv, cp, degrees, w, periodic, source: str) -> None:
+    """The spline's own checks (knot multiplicities, periodic spacing, the seam of a periodic
+    net), as :class:`aortaiga.splines.NURBS` runs them when it is built, in the same order and
+    with the same messages, but without JAX (:mod:`aortaiga._spline_checks`)."""
+    try:
+        for k, (u, p, per) in enumerate(zip(kv, degrees, periodic)):
+            validate_knot_vector(u, p, n_control=cp.shape[k], periodic=per, name=f"knot vector {k}")
+        for k, (p, per) in enumerate(zip(degrees, periodic)):
+            if per and p > 0:
+                check_periodic_seam(cp, w, k, p)
+    except InputError as exc:
+        raise FileFormatError(f"{source}: {exc}") from None
 
 
 def check_bezier_object(obj, source: str = "<aortaiga.bezier object>") -> BezierFields:

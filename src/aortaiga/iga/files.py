@@ -46,7 +46,6 @@ from ._document_json import (
     check_bezier_object,
     check_nurbs_object,
 )
-from ._document_json import JsonReader as _Reader  # noqa: F401  (aortaiga.iga.multipatch_files reads with it)
 from ._document_json import load_json as _load_json
 
 __all__ = [

@@ -22,13 +22,14 @@ from pathlib import Path
 
 from .._atomic import atomic_write_text
 from ..errors import FileFormatError, InputError
-from .files import FORMAT_VERSION, _dumps, _load_json, _Reader, nurbs_from_dict, nurbs_to_dict
+from ._document_json import FORMAT_VERSION, MULTIPATCH_FORMAT
+from ._document_json import JsonReader as _Reader
+from ._document_json import load_json as _load_json
+from .files import _dumps, nurbs_from_dict, nurbs_to_dict
 from .multipatch import SIDES, MultiPatch
 
 __all__ = ["MULTIPATCH_FORMAT", "multipatch_to_dict", "multipatch_from_dict", "write_multipatch",
            "read_multipatch"]
-
-MULTIPATCH_FORMAT = "aortaiga.multipatch"
 
 
 def multipatch_to_dict(solid: MultiPatch, units: str = "mm", frame: str = "LPS",

@@ -20,7 +20,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._config import device_array, is_traced, require_x64
 from ..errors import ShapeError, WeightError
-from .knots import validate_knot_vector
+from .._spline_checks import check_periodic_seam, validate_knot_vector
 
 __all__ = ["NURBSData"]
 
@@ -114,24 +114,8 @@ def _check_values(cp: jax.Array, w: jax.Array) -> None:
 
 def _check_seam(cp: jax.Array, w: jax.Array, k: int, p: int) -> None:
     """Periodic direction ``k`` of degree ``p``: the last ``p`` control points and weights
-    repeat the first ``p`` (concrete control points only)."""
-    head = np.take(np.asarray(cp), np.arange(p), axis=k)
-    tail = np.take(np.asarray(cp), np.arange(cp.shape[k] - p, cp.shape[k]), axis=k)
-    scale = max(1.0, float(np.max(np.abs(np.asarray(cp)))))
-    if not np.allclose(head, tail, rtol=0, atol=1e-12 * scale):
-        raise ShapeError(
-            f"direction {k} is periodic, so its last {p} control points must repeat "
-            f"its first {p} (append the first {p} rows of the net at its end)"
-        )
-    if not is_traced(w):
-        wn = np.asarray(w)
-        w_head = np.take(wn, np.arange(p), axis=k)
-        w_tail = np.take(wn, np.arange(wn.shape[k] - p, wn.shape[k]), axis=k)
-        if not np.allclose(w_head, w_tail, rtol=1e-12, atol=0):
-            raise WeightError(
-                f"direction {k} is periodic, so its last {p} weights must repeat its "
-                f"first {p} (the seam would open otherwise)"
-            )
+    repeat the first ``p`` (concrete control points only; weights only where concrete)."""
+    check_periodic_seam(np.asarray(cp), None if is_traced(w) else np.asarray(w), k, p)
 
 
 class NURBSData(eqx.Module):
