@@ -33,7 +33,7 @@ def test_top_level_exports_exactly_the_documented_names():
     namespace: dict = {}
     exec(f"from aortaiga import {', '.join(documented)}", namespace)
     assert all(namespace[name] is not None for name in documented)
-    with pytest.raises(AttributeError, match="no attribute"):
+    with pytest.raises(AttributeError, match="attribute"):
         aortaiga.not_a_public_name  # noqa: B018
 
 

@@ -52,7 +52,7 @@ def test_every_public_name_resolves():
     assert done.stdout.strip() == "True"
     for name in aortaiga.__all__:
         assert getattr(aortaiga, name) is not None
-    with pytest.raises(AttributeError, match="no attribute 'nonsense'"):
+    with pytest.raises(AttributeError, match="attribute '?nonsense"):
         aortaiga.nonsense  # noqa: B018
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from ..errors import ExportError
 
-__all__ = ["FORMATS", "export", "default_suffix", "check_options", "writer"]
+__all__ = ["FORMATS", "EXPORT_FORMATS", "export", "default_suffix", "check_options", "writer"]
 
 #: format name -> (module, writer function, default file suffix)
 FORMATS: dict[str, tuple[str, str, str]] = {
@@ -36,6 +36,7 @@ FORMATS: dict[str, tuple[str, str, str]] = {
     "iges": ("export_iges", "write_iges", ".igs"),
     "stl": ("export_stl", "write_stl", ".stl"),
 }
+EXPORT_FORMATS = FORMATS  # the name aortaiga.iga gives it
 
 
 def default_suffix(format: str) -> str:

@@ -9,7 +9,7 @@ on it) nor the segmentation, tracking and phantom modules."""
 
 from __future__ import annotations
 
-import importlib
+import lazy_loader as _lazy
 
 #: module -> the public names it gives this package (each imported on first access)
 _MODULE_NAMES = {
@@ -41,7 +41,6 @@ _MODULE_NAMES = {
     "surface": ("estimate_lumen_level", "lumen_surface", "mesh_signed_volume", "write_mesh"),
     "image_field": ("BoundaryEstimate", "ImageField", "LumenImage", "lumen_image", "noise_sigma"),
 }
-_LAZY = {name: f"aortaiga.imaging.{module}" for module, names in _MODULE_NAMES.items() for name in names}
 
 
 __all__ = [
@@ -112,16 +111,8 @@ __all__ = [
     "noise_sigma",
 ]
 
-
-def __getattr__(name: str):
-    try:
-        module_name = _LAZY[name]
-    except KeyError:
-        raise AttributeError(f"module 'aortaiga.imaging' has no attribute {name!r}") from None
-    value = getattr(importlib.import_module(module_name), name)
-    globals()[name] = value  # later accesses skip this function
-    return value
+__getattr__, _, _ = _lazy.attach(__name__, submod_attrs=_MODULE_NAMES)
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    return list(__all__)
