@@ -140,3 +140,21 @@ def test_padding_does_not_hide_a_failed_fit():
     w = np.r_[np.ones(8), np.zeros(24), np.ones(8)]
     with pytest.raises(FittingError, match="solve failed"):
         approximate_open(x, 20, 3, weights=w, options=OpenFitOptions(fix_ends=False, bucket=True))
+
+
+@pytest.mark.parametrize("b", [3, 9, 37, 70])
+def test_coarse_batches_pad_to_a_power_of_two_inside_the_fit(b):
+    # the same numbers as padding the batch by hand to a power of two (copies of the last
+    # member) and fitting that: what the section regression did before it asked the fit
+    assert [batch_bucket(n, coarse=True) for n in (1, 8, 9, 37, 64, 70)] == [8, 8, 16, 64, 64, 128]
+    rng = np.random.default_rng(b)
+    t = np.linspace(0.0, 2 * np.pi, 48, endpoint=False)
+    radii = 10.0 + rng.normal(0.0, 0.3, (b, 48))
+    stack = np.stack([radii * np.cos(t), 0.8 * radii * np.sin(t)], axis=-1)
+    size = max(8, 1 << (b - 1).bit_length())
+    by_hand = np.concatenate([stack, np.repeat(stack[-1:], size - b, axis=0)])
+    ref = approximate_closed(by_hand, 12, options=FitOptions(bucket=True))
+    fit = approximate_closed(stack, 12, options=FitOptions(bucket=True, coarse_batches=True))
+    assert np.asarray(fit.control_points).shape[0] == b
+    assert np.array_equal(np.asarray(fit.control_points), np.asarray(ref.control_points)[:b])
+    assert np.array_equal(np.asarray(fit.knots), np.asarray(ref.knots)[:b])

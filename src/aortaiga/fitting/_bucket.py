@@ -14,12 +14,11 @@ are dropped, padded points carry weight 0 and padded unknowns are fixed by ident
 traced calls (under ``jax.jit``/``grad``) always keep their exact shapes: there the caller's
 compilation is the one that matters.
 
-The bucketing rules live here; callers ask for them with ``FitOptions(bucket=True)``. Two
-older rules are kept as they are because any other padded size moves the fits' last bits
-(1e-14 mm: XLA's batched solves and the sums of the normal equations run over the padded
-axis): ragged section lists (:func:`~aortaiga.fitting.approximate_closed`) pad to
-:func:`ragged_length`, and ``aortaiga.geometry.sections`` pads its section batch to a power of
-two before asking for buckets (which then leave it as it is).
+The bucketing rules live here; callers ask for them with ``FitOptions(bucket=True)`` (and
+``coarse_batches=True`` for power-of-two batches, which the sections' contour regression
+asks for). Ragged section lists (:func:`~aortaiga.fitting.approximate_closed`) pad their point
+count to :func:`ragged_length` rather than :func:`bucket_size`: any other padded size moves
+the fits' last bits (1e-14 mm: the sums of the normal equations run over the padded axis).
 """
 
 from __future__ import annotations
@@ -42,11 +41,15 @@ def bucket_size(n: int, minimum: int = 8) -> int:
     return size
 
 
-def batch_bucket(b: int) -> int:
+def batch_bucket(b: int, coarse: bool = False) -> int:
     """Batch sizes: exact up to 8, then the next multiple of 8. Padding a batch costs its
     share of every steady-state call (unlike padding a compile-time size), so the buckets are
-    finer than :func:`bucket_size`'s (docs/performance.md has the cost of a coarser rule)."""
+    finer than :func:`bucket_size`'s (docs/performance.md has the cost of a coarser rule).
+    ``coarse``: the next power of two, at least 8 (``FitOptions(coarse_batches=True)``), for
+    batches whose size varies widely between calls."""
     b = int(b)
+    if coarse:
+        return max(8, 1 << (b - 1).bit_length())
     return b if b <= 8 else 8 * -(-b // 8)
 
 

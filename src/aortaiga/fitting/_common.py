@@ -244,12 +244,18 @@ class FitOptions:
             with different sizes share one compilation, also across processes through the
             persistent cache. For cold-start tools (the CLI); it costs steady-state time, so
             the default is exact shapes. Ignored under tracing.
+        coarse_batches: with ``bucket``, pad the batch size to a power of two (at least 8)
+            instead of the next multiple of 8 (:func:`aortaiga.fitting._bucket.batch_bucket`):
+            fewer compiled shapes where the batch size varies widely from call to call (the
+            sections' contour regression, whose batch is every station of a scan), at the cost
+            of more padded members per call.
     """
 
     solver: object = None
     linear_solver: object = None
     n_project: int = 0
     bucket: bool = False
+    coarse_batches: bool = False
 
     def __post_init__(self):
         _check_count(self.n_project, "n_project", 0, type(self).__name__)
@@ -261,7 +267,7 @@ class OpenFitOptions(FitOptions):
     only an open least-squares fit has.
 
     Attributes:
-        solver, linear_solver, n_project, bucket: as :class:`FitOptions`.
+        solver, linear_solver, n_project, bucket, coarse_batches: as :class:`FitOptions`.
         fix_ends: the curve starts at the first and ends at the last point exactly (The NURBS
             Book A9.7; default); ``False`` fits them like the others.
         smoothing_order: ``k`` of the energy ``int_0^1 |C^(k)(u)|^2 du`` that ``smoothing``

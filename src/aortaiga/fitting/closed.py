@@ -124,8 +124,9 @@ def _fit_batch(fn, batched: tuple, shared: tuple, cfg, options: FitOptions) -> C
     padded to the batch bucket first when ``options.bucket`` asks for it
     (:mod:`aortaiga.fitting._bucket`); the padded members are dropped from the fit."""
     b = batched[0].shape[0]
-    if options.bucket and all(is_concrete(x) for x in batched) and batch_bucket(b) != b:
-        batched = tuple(device_array(pad_batch(x, batch_bucket(b))) for x in batched)
+    size = batch_bucket(b, options.coarse_batches)
+    if options.bucket and all(is_concrete(x) for x in batched) and size != b:
+        batched = tuple(device_array(pad_batch(x, size)) for x in batched)
     fit = run_batch(fn, tuple(batched) + tuple(shared), cfg, cfg.p, True)
     return take_batch(fit, b) if fit.control_points.shape[0] != b else fit
 

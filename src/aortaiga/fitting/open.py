@@ -227,7 +227,7 @@ def interpolate_open(points, degree: int = 3, parametrization: str = "chord", *,
     b, m = flat.shape[:2]
     if _can_bucket(options, flat, prm):
         # bucketed batch and point counts (aortaiga.fitting._bucket): exact, see _interp_one
-        D, prm_p, _ = pad_points(flat, prm, None, bucket_size(m), batch_bucket(b))
+        D, prm_p, _ = pad_points(flat, prm, None, bucket_size(m), batch_bucket(b, options.coarse_batches))
         fit = run_batch(_interp_batch, (D, prm_p, np.asarray(m, dtype=np.int32), kind), cfg,
                         p, False)
         fit = _unpad(fit, b, m, m, p)
@@ -385,7 +385,7 @@ def approximate_open(points, n_control: int, degree: int = 3, parametrization: s
         # Bucketed batch, point and control-point counts (aortaiga.fitting._bucket), exact (see
         # _approx_one). The foot-point projection's step bound depends on the knot count, so
         # with n_project > 0 the control-point count is kept exact.
-        D, prm_p, w_p = pad_points(flat, prm, w, bucket_size(m), batch_bucket(b))
+        D, prm_p, w_p = pad_points(flat, prm, w, bucket_size(m), batch_bucket(b, options.coarse_batches))
         cfg = cfg._replace(n=bucket_size(n) if cfg.n_project == 0 else n)
         fit = run_batch(_approx_batch, (D, w_p, prm_p, np.asarray(m, dtype=np.int32),
                                         np.asarray(n, dtype=np.int32), lam, kind), cfg, p, False)

@@ -166,22 +166,20 @@ def _fit_closed_batch(contours: list, n_control: int, degree: int):
 
     JAX compiles the fit once per array shape, so the shapes are bucketed: every contour is
     resampled to ``4 n`` points equally spaced in arclength (``n`` = control points, a
-    multiple of 4) and the batch is padded to a power of two (at least 8) with copies of the
-    last contour. Repeated calls (centerline refinement, final sections, other patients) then
-    reuse the compiled fit.
+    multiple of 4) and the fit pads the batch to a power of two, at least 8
+    (``FitOptions(bucket=True, coarse_batches=True)``). Repeated calls (centerline refinement,
+    final sections, other patients) then reuse the compiled fit.
     """
     from ..fitting import FitOptions, approximate_closed
 
     m = 4 * int(n_control)
-    batch = [_resample_polyline(c, m) for c in contours]
-    size = max(8, 1 << (len(batch) - 1).bit_length())
-    stack = np.stack(batch + [batch[-1]] * (size - len(batch)))
+    stack = np.stack([_resample_polyline(c, m) for c in contours])
     try:
         fit = approximate_closed(stack, int(n_control), degree=int(degree),
-                                 options=FitOptions(n_project=0, bucket=True))
+                                 options=FitOptions(n_project=0, bucket=True, coarse_batches=True))
     except FittingError as exc:
         raise GeometryError(f"circular spline regression of the sections failed: {exc}") from None
-    return np.asarray(fit.knots)[: len(batch)], np.asarray(fit.control_points)[: len(batch)]
+    return np.asarray(fit.knots), np.asarray(fit.control_points)
 
 
 def _resample_polar(knots, cp, degree, n_points, start_angle_rad) -> ContourResult:
