@@ -15,7 +15,8 @@ from aortaiga.errors import InputError, ShapeError
 from aortaiga.splines import NURBS, derivatives, evaluate, torus_sector
 from aortaiga.splines import knots as kn
 from aortaiga.splines import design_matrix
-from aortaiga.splines.host import derivatives_host, design_matrix_host, evaluate_host
+from aortaiga.errors import KnotVectorError
+from aortaiga.splines.host import HostSpline, derivatives_host, design_matrix_host, evaluate_host, host_spline
 
 HYP = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -66,6 +67,57 @@ def test_curve_derivatives_match_scipy(seed, p, order):
     for k in range(order + 1):
         want = ref(u, nu=k) if k <= p else np.zeros((u.size, 2))
         np.testing.assert_allclose(D[:, k], want, atol=1e-9 * 10.0 ** k * max(1.0, np.abs(want).max()))
+
+
+@HYP
+@given(seed=st.integers(0, 2**31 - 1), p=st.integers(1, 3), q=st.integers(1, 3), r=st.integers(1, 3))
+def test_volume_derivatives_match_scipy(seed, p, q, r):
+    """The three-direction contraction against scipy's NdBSpline on the homogeneous net."""
+    rng = np.random.default_rng(seed)
+    ns = [d + 1 + int(rng.integers(0, 4)) for d in (p, q, r)]
+    knots = [random_open_knots(rng, n, d) for n, d in zip(ns, (p, q, r))]
+    P = rng.normal(size=(*ns, 3)) * 20.0
+    w = rng.uniform(0.5, 2.0, size=ns)
+    vol = NURBS(tuple(knots), P, (p, q, r), weights=w)
+    x = rng.uniform(0, 1, (150, 3))
+    D = host_spline(vol).derivatives(x[:, 0], x[:, 1], x[:, 2], order=1)
+    ref = NdBSpline(tuple(knots), np.concatenate([P * w[..., None], w[..., None]], -1), (p, q, r))
+    A = ref(x)
+    pt = A[:, :3] / A[:, 3:]
+    np.testing.assert_allclose(D[:, 0, 0, 0], pt, atol=1e-12 * np.abs(P).max())
+    for axis, nu in enumerate([(1, 0, 0), (0, 1, 0), (0, 0, 1)]):
+        Ad = ref(x, nu=nu)
+        want = (Ad[:, :3] - Ad[:, 3:] * pt) / A[:, 3:]
+        np.testing.assert_allclose(D[(slice(None),) + nu], want, atol=1e-10 * np.abs(P).max())
+
+
+def test_host_spline_is_kept_and_equals_the_nurbs_path():
+    """A HostSpline evaluates as its NURBS does; host_spline of one is itself; a periodic curve
+    built from arrays (HostSpline.curve) equals scipy's periodic BSpline and is checked."""
+    t = torus_sector(30.0, 8.0, 1.0, periodic=True)
+    h = host_spline(t)
+    assert host_spline(h) is h and h.pdim == 2 and h.dim == 3 and h.rational
+    rng = np.random.default_rng(5)
+    u, v = rng.uniform(0, 1, 50), rng.uniform(0, 1, 50)
+    np.testing.assert_array_equal(h.derivatives(u, v, order=2), derivatives_host(t, u, v, order=2))
+    np.testing.assert_array_equal(evaluate_host(h, u, v), evaluate_host(t, u, v))
+    p, n = 3, 14
+    U = kn.periodic_knot_vector(np.linspace(0.0, 1.0, n - p + 1), p)
+    P = rng.normal(size=(n - p, 2)) * 10.0
+    wrapped = np.concatenate([P, P[:p]])
+    c = HostSpline.curve(U, wrapped, p, periodic=True)
+    uu = rng.uniform(-2.0, 3.0, 200)  # any parameter, modulo the period
+    ref = BSpline(U, wrapped, p, extrapolate="periodic")
+    D = c.derivatives(uu, order=2)
+    for k in range(3):
+        np.testing.assert_allclose(D[:, k], ref(uu, nu=k), atol=1e-9 * 10.0 ** k)
+    np.testing.assert_allclose(c.evaluate(uu), ref(uu), atol=1e-12 * 10.0)
+    with pytest.raises(ShapeError, match="repeat"):
+        HostSpline.curve(U, np.concatenate([P, P[:p] + 1.0]), p, periodic=True)
+    with pytest.raises(KnotVectorError):
+        HostSpline.curve(U[::-1], wrapped, p, periodic=True)
+    with pytest.raises(ShapeError, match="control points"):
+        HostSpline.curve(U, wrapped[:, 0], p)
 
 
 def test_periodic_surface_equals_jax_path_and_wraps():
