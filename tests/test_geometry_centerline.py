@@ -168,6 +168,9 @@ def test_closest_point_and_distance():
     s_found, dist = cl.closest(off)
     assert np.allclose(s_found, st_, atol=1e-3)
     assert np.allclose(dist, 2.5, atol=1e-3)
+    near = cl.closest_points(off)  # the same points, without the arclength round trip
+    np.testing.assert_allclose(near, cl.points(s_found), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(near - off, axis=1), dist, atol=1e-12)
 
 
 def test_bad_input_raises_geometry_error():

@@ -847,7 +847,7 @@ def surface_regularity(samples, centerline) -> dict:
     jac = np.linalg.norm(cross, axis=-1)
     med = float(np.median(jac))
     # Outward: the normal points away from the closest centerline point.
-    c = centerline.points(centerline.closest(S.reshape(-1, 3))[0]).reshape(S.shape)
+    c = centerline.closest_points(S.reshape(-1, 3)).reshape(S.shape)
     outward = np.einsum("...k,...k->...", cross, S - c)
     frac_out = float(np.mean(outward > 0))
     rel = float(jac.min() / med) if med > 0 else 0.0
@@ -970,7 +970,7 @@ def reconstruction_quality(samples, curves: PlaneCurves, centerline, sections, m
     Args:
         samples: surface samples (``points`` ``(n, 3)``, ``S``/``Su``/``Sv`` ``(n_u, n_v, 3)``).
         curves: the surface's plane sections (:class:`PlaneCurves`).
-        centerline: the fitted centerline (``points``, ``closest``; :mod:`aortaiga.geometry`).
+        centerline: the fitted centerline (``closest_points``; :mod:`aortaiga.geometry`).
         sections: the sampled sections (:class:`aortaiga.geometry.Sections`).
         mesh: the marching-cubes lumen ``(vertices (V, 3), faces (F, 3))``.
         axial, mask: the axial stack (``affine``, ``spacing``) and the segmentation on its grid.

@@ -24,10 +24,10 @@ import math
 
 import numpy as np
 from jaxtyping import ArrayLike, Float
-from scipy import interpolate as _si
 from scipy.spatial import cKDTree
 
 from ..errors import FittingError, GeometryError
+from ..splines.host import HostSpline, host_spline
 from .frames import double_reflection_frames
 
 __all__ = ["Centerline", "fit_centerline", "centerline_from_spline", "default_knot_spacing"]
@@ -69,20 +69,30 @@ class Centerline:
     length_mm: float
     residuals_mm: Float[np.ndarray, " P"]
     knot_spacing_mm: float
-    _bspline: _si.BSpline = dataclasses.field(repr=False)
+    _host: HostSpline = dataclasses.field(repr=False)
     _u_table: np.ndarray = dataclasses.field(repr=False)
     _s_table: np.ndarray = dataclasses.field(repr=False)
 
     # --- parameter <-> arclength ------------------------------------------------------------
-    def _speed(self, u):
-        return np.linalg.norm(self._bspline(u, nu=1), axis=-1)
+    def _derivatives(self, u, order: int) -> np.ndarray:
+        """``C^(k)(u)`` for ``k = 0..order`` on the host: shape ``u.shape + (order + 1, 3)``."""
+        return self._host.derivatives(u, order=order)
 
-    def _arclength_from_table(self, u: np.ndarray) -> np.ndarray:
+    def _speed(self, u):
+        return np.linalg.norm(self._derivatives(u, 1)[..., 1, :], axis=-1)
+
+    def _arclength_from_table(self, u: np.ndarray, with_speed: bool = False):
+        """``s(u)`` by the table and a 10-point Gauss rule from its last node; with
+        ``with_speed`` also ``|C'(u)|`` (one evaluation for both, for Newton)."""
         j = np.clip(np.searchsorted(self._u_table, u, side="right") - 1, 0, self._u_table.size - 2)
         u0 = self._u_table[j]
         half = 0.5 * (u - u0)
         nodes = u0[:, None] + half[:, None] * (_GL_NODES[None, :] + 1.0)
-        return self._s_table[j] + half * (self._speed(nodes) @ _GL_WEIGHTS)
+        if with_speed:
+            nodes = np.concatenate([nodes, u[:, None]], axis=1)
+        speed = self._speed(nodes)
+        s = self._s_table[j] + half * (speed[:, :_GL_NODES.size] @ _GL_WEIGHTS)
+        return (s, speed[:, -1]) if with_speed else s
 
     def parameter(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, " *stations"]:
         """Spline parameter ``u`` at arclength ``s`` (mm), same shape as ``s``.
@@ -103,15 +113,18 @@ class Centerline:
         # Hermite start (du/ds = 1/|C'|), then Newton on s(u) - s = 0.
         u = np.interp(flat, self._s_table, self._u_table)
         lo, hi = self._u_table[0], self._u_table[-1]
+        tol = 1e-13 * max(1.0, self.length_mm)
         for _ in range(4):
-            f = self._arclength_from_table(u) - flat
-            u = np.clip(u - f / self._speed(u), lo, hi)
+            s_u, speed = self._arclength_from_table(u, with_speed=True)
+            if flat.size and np.max(np.abs(s_u - flat)) <= tol:
+                break  # converged (each step squares the error)
+            u = np.clip(u - (s_u - flat) / speed, lo, hi)
         return u.reshape(s.shape)
 
     # --- evaluation at stations -------------------------------------------------------------
     def points(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, "*stations 3"]:
         """Centerline points at stations ``s`` (mm), shape ``s.shape + (3,)``, LPS mm."""
-        return self._bspline(self.parameter(s))
+        return self._host.evaluate(self.parameter(s))
 
     def point(self, s: float) -> Float[np.ndarray, " 3"]:
         """One centerline point, shape ``(3,)``, LPS mm."""
@@ -119,7 +132,7 @@ class Centerline:
 
     def tangents(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, "*stations 3"]:
         """Unit tangents (towards increasing ``s``) at stations ``s``, shape ``s.shape + (3,)``."""
-        d = self._bspline(self.parameter(s), nu=1)
+        d = self._derivatives(self.parameter(s), 1)[..., 1, :]
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
     def tangent(self, s: float) -> Float[np.ndarray, " 3"]:
@@ -128,9 +141,8 @@ class Centerline:
 
     def curvature(self, s: Float[ArrayLike, " *stations"]) -> Float[np.ndarray, " *stations"]:
         """Curvature ``kappa = |C' x C''| / |C'|^3`` (1/mm) at stations ``s``, shape ``s.shape``."""
-        u = self.parameter(s)
-        d1 = self._bspline(u, nu=1)
-        d2 = self._bspline(u, nu=2)
+        d = self._derivatives(self.parameter(s), 2)
+        d1, d2 = d[..., 1, :], d[..., 2, :]
         return np.linalg.norm(np.cross(d1, d2), axis=-1) / np.linalg.norm(d1, axis=-1) ** 3
 
     def frames(
@@ -163,7 +175,8 @@ class Centerline:
         keep = np.concatenate([[True], np.diff(grid) > 1e-9 * max(1.0, self.length_mm)])
         grid = grid[keep]
         u = self.parameter(grid)
-        f = double_reflection_frames(self._bspline(u), self._bspline(u, nu=1), reference)
+        d = self._derivatives(u, 1)
+        f = double_reflection_frames(d[:, 0], d[:, 1], reference)
         idx = np.clip(np.searchsorted(grid, s - 1e-9 * max(1.0, self.length_mm)), 0, grid.size - 1)
         return f[idx]
 
@@ -215,23 +228,34 @@ class Centerline:
         x = np.atleast_2d(np.asarray(points, dtype=np.float64))
         u = self._closest_parameter(x)
         s = self._arclength_from_table(u)
-        return s, np.linalg.norm(self._bspline(u) - x, axis=-1)
+        return s, np.linalg.norm(self._host.evaluate(u) - x, axis=-1)
+
+    def closest_points(self, points: Float[ArrayLike, "K 3"]) -> Float[np.ndarray, "K 3"]:
+        """The closest centerline point (LPS mm) to each of ``points`` (``(K, 3)``): ``(K, 3)``,
+        what ``points(closest(points)[0])`` gives, without the arclength round trip."""
+        x = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        return self._host.evaluate(self._closest_parameter(x))
 
     def _closest_parameter(self, x: np.ndarray) -> np.ndarray:
         lo, hi = self._u_table[0], self._u_table[-1]
         n = max(64, int(self.length_mm / 0.5))
         ug = np.linspace(lo, hi, n)
-        cg = self._bspline(ug)
+        cg = self._host.evaluate(ug)
         # Nearest table point by k-d tree (the same argmin as a dense search, O(K log n)).
         u = ug[cKDTree(cg).query(x)[1]]
+        todo = np.arange(u.size)  # Newton only where it still moves (at most 8 steps)
         for _ in range(8):
-            c = self._bspline(u) - x
-            d1 = self._bspline(u, nu=1)
-            d2 = self._bspline(u, nu=2)
+            d = self._derivatives(u[todo], 2)
+            c, d1, d2 = d[:, 0] - x[todo], d[:, 1], d[:, 2]
             g = np.einsum("ij,ij->i", c, d1)
             h = np.einsum("ij,ij->i", d1, d1) + np.einsum("ij,ij->i", c, d2)
             step = np.where(h > 0, g / np.where(h > 0, h, 1.0), 0.0)
-            u = np.clip(u - step, lo, hi)
+            new = np.clip(u[todo] - step, lo, hi)
+            moved = np.abs(new - u[todo]) > 1e-14 * (hi - lo)
+            u[todo] = new
+            todo = todo[moved]
+            if not todo.size:
+                break
         return u
 
     def distance_to(self, points: Float[ArrayLike, "K 3"]) -> Float[np.ndarray, " K"]:
@@ -247,21 +271,24 @@ def centerline_from_spline(
     """Wrap an open cubic (any degree) B-spline curve as a :class:`Centerline`, building its
     arclength table. The curve's parameter direction is the centerline's direction."""
     knots, cp, p = _spline_parts(spline)
-    bspl = _si.BSpline(knots, cp, p, extrapolate=False)
+    host = host_spline(spline)
     n = cp.shape[0]
     hi = knots[n]
     spans = np.unique(knots[p:n + 1])
-    # Table nodes: every knot, each span split so that pieces are ~<= 1 mm long.
+    # Table nodes: every knot, each span split so that pieces are ~<= 1 mm long (the chord
+    # length of 8 pieces per span, all spans in one evaluation).
+    chords = np.linalg.norm(np.diff(host.evaluate(np.linspace(spans[:-1], spans[1:], 9, axis=-1)), axis=1),
+                            axis=2).sum(axis=1)
     pieces = []
-    for a, b in zip(spans[:-1], spans[1:]):
-        approx = float(np.sum(np.linalg.norm(np.diff(bspl(np.linspace(a, b, 9)), axis=0), axis=1)))
-        m = max(1, int(math.ceil(approx / 1.0)))
+    for a, b, approx in zip(spans[:-1], spans[1:], chords):
+        m = max(1, int(math.ceil(float(approx) / 1.0)))
         pieces.append(np.linspace(a, b, m + 1)[:-1])
     u_table = np.concatenate(pieces + [np.array([hi])])
 
     def gauss(a, b):  # 10-point Gauss-Legendre arclength of each piece [a, b]
         half = 0.5 * (b - a)
-        speed = np.linalg.norm(bspl(a[:, None] + half[:, None] * (_GL_NODES[None, :] + 1.0), nu=1), axis=-1)
+        nodes = a[:, None] + half[:, None] * (_GL_NODES[None, :] + 1.0)
+        speed = np.linalg.norm(host.derivatives(nodes, order=1)[..., 1, :], axis=-1)
         return half * (speed @ _GL_WEIGHTS), speed.min() if speed.size else np.inf
 
     # The speed |C'| is not a polynomial (a square root), and near a sharp bend it varies too
@@ -280,14 +307,15 @@ def centerline_from_spline(
         a, b = np.concatenate([a, mid[bad]]), np.concatenate([np.where(bad, mid, b), b[bad]])
         order = np.argsort(a)
         a, b = a[order], b[order]
+    else:  # still splitting after 20 rounds: the rule on the last pieces
+        whole = gauss(a, b)[0]
     u_table = np.concatenate([a, b[-1:]])
-    ds = gauss(a, b)[0]
-    s_table = np.concatenate([[0.0], np.cumsum(ds)])
+    s_table = np.concatenate([[0.0], np.cumsum(whole)])
     length = float(s_table[-1])
     if not length > 0:
         raise GeometryError("the centerline has zero length")
     res = np.zeros(0) if residuals_mm is None else np.asarray(residuals_mm, dtype=np.float64)
-    return Centerline(spline, length, res, float(knot_spacing_mm), bspl, u_table, s_table)
+    return Centerline(spline, length, res, float(knot_spacing_mm), host, u_table, s_table)
 
 
 def default_knot_spacing(radius_mm: float | None, path_length_mm: float, n_points: int) -> float:

@@ -144,7 +144,7 @@ def _curvature_guard(centerline: Centerline, planes: StationPlanes) -> _Curvatur
     s = planes.stations_mm
     kappa = centerline.curvature(s)
     u = centerline.parameter(s)
-    d2 = centerline._bspline(u, nu=2)
+    d2 = centerline._derivatives(u, 2)[:, 2]
     tang = planes.frames[:, :, 2]
     acc = d2 - np.einsum("ij,ij->i", d2, tang)[:, None] * tang
     acc_n = np.linalg.norm(acc, axis=1)
