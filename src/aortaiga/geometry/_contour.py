@@ -16,11 +16,11 @@ from collections.abc import Sequence
 
 import numpy as np
 from jaxtyping import ArrayLike, Float
-from scipy import interpolate as _si
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import pdist as _pdist
 
 from ..errors import FittingError, GeometryError
+from ..splines.host import HostSpline
 
 __all__ = [
     "ContourResult",
@@ -94,14 +94,6 @@ def _caliper_widths(p: np.ndarray) -> tuple[float, float]:
     proj = hull @ normals.T  # (V, E)
     widths = proj.max(axis=0) - proj.min(axis=0)
     return float(np.min(widths)), float(np.max(_pdist(hull)))
-
-
-def _closed_bspline(knots, control_points, degree) -> tuple[_si.BSpline, float, float]:
-    """A scipy evaluator of a periodic B-spline (wrapped net, unclamped periodic knots)."""
-    knots = np.asarray(knots, dtype=np.float64)
-    cp = np.asarray(control_points, dtype=np.float64)
-    n = cp.shape[0]
-    return _si.BSpline(knots, cp, degree, extrapolate="periodic"), float(knots[degree]), float(knots[n])
 
 
 def _wrap(a):
@@ -184,11 +176,13 @@ def _fit_closed_batch(contours: list, n_control: int, degree: int):
 
 def _resample_polar(knots, cp, degree, n_points, start_angle_rad) -> ContourResult:
     """Step 4b: dense samples, area, centroid, caliper widths and the polar resampling."""
-    bs, lo, hi = _closed_bspline(knots, cp, degree)
+    knots, cp = np.asarray(knots, dtype=np.float64), np.asarray(cp, dtype=np.float64)
+    curve = HostSpline.curve(knots, cp, int(degree), periodic=True)
+    lo, hi = float(knots[degree]), float(knots[cp.shape[0]])
     n_unique = cp.shape[0] - degree
     k = max(400, 24 * n_unique)
     u = np.linspace(lo, hi, k, endpoint=False)
-    dense = bs(u)
+    dense = curve.evaluate(u)
     area, centroid = polygon_area_centroid(dense)
     if area < 0:  # the fit reversed orientation (data were counter-clockwise): keep ccw
         dense, u = dense[::-1], u[::-1]
@@ -197,40 +191,53 @@ def _resample_polar(knots, cp, degree, n_points, start_angle_rad) -> ContourResu
         raise GeometryError("a section's regression spline encloses no area")
     d_min, d_max = _caliper_widths(dense)
     theta = start_angle_rad + 2 * np.pi * np.arange(int(n_points)) / int(n_points)
-    rel = dense - centroid
+    start, star = _polar_starts(u, dense - centroid, theta, hi - lo)
+    out = _polar_newton(curve, centroid, theta, start, hi - lo)
+    return ContourResult(out, centroid, float(area), d_min, d_max, dense, star,
+                         knots, cp, int(degree))
+
+
+def _polar_starts(u: np.ndarray, rel: np.ndarray, theta: np.ndarray, period: float):
+    """Where each polar ray ``theta`` (N,) leaves the dense samples ``rel`` (K, 2, about the
+    centroid, at parameters ``u``): the parameter interpolated in the crossing interval,
+    ``(N,)``, and whether every ray crossed once (star-shaped). A ray crossing more than once
+    takes the outermost crossing, the lumen's outline seen from the centroid."""
+    k = u.shape[0]
     phi = np.arctan2(rel[:, 1], rel[:, 0])
     nxt = np.roll(np.arange(k), -1)
     dphi = _wrap(phi[nxt] - phi)
     star = bool(np.all(dphi > 0))
-    out = np.empty((theta.size, 2))
-    period = hi - lo
-    for j, th in enumerate(theta):
-        f0 = _wrap(phi - th)
-        # Sign change of the wrapped angle between consecutive samples (not at the +-pi jump).
-        cross = np.flatnonzero((f0 <= 0) & (f0[nxt] > 0) & (np.abs(dphi) < np.pi / 2))
-        if cross.size == 0:
-            raise GeometryError("a polar ray misses the section contour (degenerate contour)")
-        if cross.size > 1:
-            star = False
-            # The outermost crossing: the lumen's outline seen from the centroid.
-            cross = cross[[int(np.argmax(np.linalg.norm(rel[cross], axis=1)))]]
-        i0 = int(cross[0])
-        du = (u[nxt[i0]] - u[i0] + 0.5 * period) % period - 0.5 * period
-        uu = u[i0] + (-f0[i0] / dphi[i0]) * du
-        for _ in range(8):  # Newton on wrap(phi(u) - theta) = 0
-            q = bs(uu) - centroid
-            dq = bs(uu, nu=1)
-            g = _wrap(math.atan2(q[1], q[0]) - th)
-            dg = (q[0] * dq[1] - q[1] * dq[0]) / (q @ q)
-            if dg == 0:
-                break
-            step = g / dg
-            uu -= step
-            if abs(step) < 1e-13 * period:
-                break
-        out[j] = bs(uu)
-    return ContourResult(out, centroid, float(area), d_min, d_max, dense, star,
-                         np.asarray(knots), np.asarray(cp), int(degree))
+    f0 = _wrap(phi[None, :] - theta[:, None])  # (N, K)
+    # Sign change of the wrapped angle between consecutive samples (not at the +-pi jump).
+    cross = (f0 <= 0) & (f0[:, nxt] > 0) & (np.abs(dphi) < np.pi / 2)[None, :]
+    count = cross.sum(axis=1)
+    if np.any(count == 0):
+        raise GeometryError("a polar ray misses the section contour (degenerate contour)")
+    star = star and bool(np.all(count == 1))
+    radius = np.linalg.norm(rel, axis=1)
+    i0 = np.argmax(np.where(cross, radius[None, :], -np.inf), axis=1)  # the first of the outermost
+    du = (u[nxt[i0]] - u[i0] + 0.5 * period) % period - 0.5 * period
+    f = f0[np.arange(theta.size), i0]
+    return u[i0] + (-f / dphi[i0]) * du, star
+
+
+def _polar_newton(curve: HostSpline, centroid, theta, u, period: float) -> np.ndarray:
+    """Newton on ``wrap(phi(u) - theta) = 0`` for all rays at once (at most 8 steps, a ray
+    stops when its step falls under ``1e-13`` of the period): the points, ``(N, 2)``."""
+    u = np.array(u, dtype=np.float64)
+    active = np.ones(u.shape, dtype=bool)
+    for _ in range(8):
+        d = curve.derivatives(u, order=1)
+        q, dq = d[:, 0] - centroid, d[:, 1]
+        g = _wrap(np.arctan2(q[:, 1], q[:, 0]) - theta)
+        dg = (q[:, 0] * dq[:, 1] - q[:, 1] * dq[:, 0]) / np.einsum("ij,ij->i", q, q)
+        active &= dg != 0
+        step = np.where(active, g / np.where(dg != 0, dg, 1.0), 0.0)
+        u -= step
+        active &= ~(np.abs(step) < 1e-13 * period)
+        if not np.any(active):
+            break
+    return curve.evaluate(u)
 
 
 def default_contour_control_points(
