@@ -54,3 +54,25 @@ def test_confusion_summary_pools_and_takes_the_worst_per_segment():
     assert out["arch"]["sensitivity_min"] == 0.5 and out["arch"]["accuracy"] == 60 / 110
     assert distance_stats([]) == {"mean": None, "median": None, "p95": None, "max": None, "n": 0}
     assert distance_stats([-3.0, 1.0])["max"] == 3.0
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_plane_sections_through_the_end_rings_are_valid(seed):
+    """Planes through a surface's boundary rings (the end sections a loft interpolates) meet
+    it along the whole ring, whatever the sign of the round-off in the plane distance: an
+    oblique tube, cut at both ends and in between, is valid everywhere and on the planes."""
+    from aortaiga.pipeline import plane_sections
+    from aortaiga.splines import cylinder
+
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    base = rng.uniform(-150, 150, 3)
+    length = float(rng.uniform(20, 200))
+    tube = cylinder(float(rng.uniform(5, 20)), length, base, axis, periodic=True)
+    t = np.array([0.0, 0.3, 0.7, 1.0]) * length
+    centres = base + t[:, None] * axis
+    curves = plane_sections(tube, centres, np.broadcast_to(axis, centres.shape))
+    assert curves.valid.all()
+    np.testing.assert_allclose((curves.points - centres[:, None]) @ axis, 0.0, atol=1e-9)

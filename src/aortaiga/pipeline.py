@@ -1247,7 +1247,10 @@ def plane_sections(surface, centres, normals, n_u: int = 180, iterations: int = 
     dist2 = ((flat * flat).sum(axis=1)[None, :] - 2.0 * (c @ flat.T)
              + (c * c).sum(axis=1)[:, None]).reshape(shape)
     # pick, per (plane, u), the sign change closest to the plane centre
-    # A plane through a boundary ring of the surface has f == 0 there: that counts as a crossing.
+    # A plane through a boundary ring of the surface (the end sections, which the loft
+    # interpolates) has f == 0 there up to round-off: that counts as a crossing whatever the
+    # sign of the round-off, so |f| below 1e-9 of the coordinates' size is zero.
+    f = np.where(np.abs(f) <= 1e-9 * max(1.0, float(np.max(np.abs(flat)))), 0.0, f)
     cross = f[..., :-1] * f[..., 1:] <= 0
     score = np.where(cross, dist2[..., :-1], np.inf)
     j = np.argmin(score, axis=-1)
