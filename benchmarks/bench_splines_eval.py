@@ -39,6 +39,7 @@ from aortaiga.splines import (
     piecewise_polynomial,
 )
 from aortaiga.splines.basis import horner
+from aortaiga.splines.host import host_spline
 from aortaiga.splines.span_ops import KERNEL
 
 
@@ -151,8 +152,11 @@ def main() -> None:
     grad_sorted = jax.jit(jax.grad(loss))
     comp["grad_sorted"] = first_call(grad_sorted, jnp.asarray(P), u_sorted, g)
 
+    host = host_spline(c)  # NumPy, no compilation (the Centerline's and the section fits' path)
+    err_h = float(np.max(np.abs(host.evaluate(u_np) - ref(u_np))))
     fns = {
         "scipy_call": (ref, (u_np,)),
+        "host_eval": (host.evaluate, (u_np,)),
         "eval_fast": (ev_jit, (ev, u)),
         "eval_coxdeboor": (gen_jit, (c, u)),
         "scipy_design_matrix": (lambda x: BSpline.design_matrix(x, U, p), (u_np,)),
@@ -195,6 +199,7 @@ def main() -> None:
          f"max |err| vs scipy {err:.1e} mm; build {build_s * 1e3:.0f} ms once")
     line("aortaiga evaluate, traced knots (A2.2)", "eval_coxdeboor", "scipy_call",
          f"max |err| {err_gen:.1e} mm")
+    line("aortaiga HostSpline.evaluate (NumPy)", "host_eval", "scipy_call", f"max |err| {err_h:.1e} mm")
     if "splinepy_evaluate" in best:
         line("splinepy BSpline.evaluate", "splinepy_evaluate", "scipy_call",
              f"max |err| {err_sp:.1e} mm")
