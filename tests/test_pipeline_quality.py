@@ -76,3 +76,48 @@ def test_plane_sections_through_the_end_rings_are_valid(seed):
     curves = plane_sections(tube, centres, np.broadcast_to(axis, centres.shape))
     assert curves.valid.all()
     np.testing.assert_allclose((curves.points - centres[:, None]) @ axis, 0.0, atol=1e-9)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), tilt_deg=st.floats(0.0, 55.0))
+def test_end_sections_turn_towards_the_tracker_end_planes(seed, tilt_deg):
+    """The end sections turn towards the tracker's (oblique) end planes as far as keeps them
+    clear of their neighbours, and the inset covers the rest of the tilt: a straight vessel
+    whose tracker ends are tilted by ``tilt_deg``."""
+    from types import SimpleNamespace
+
+    from aortaiga.geometry import centerline_from_spline
+    from aortaiga.pipeline import CenterlineStage, _end_planes, _end_tilted_frames
+    from aortaiga.splines import NURBS
+
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    length, radius, voxel = float(rng.uniform(60, 300)), float(rng.uniform(5, 18)), float(rng.uniform(0.5, 3))
+    pts = np.linspace(0.0, length, 6)[:, None] * axis + rng.uniform(-100, 100, 3)
+    knots = np.r_[0, 0, 0, 0, 1 / 3, 2 / 3, 1, 1, 1, 1]
+    cl = centerline_from_spline(NURBS((knots,), pts, (3,)))
+    side = np.cross(axis, rng.normal(size=3))
+    side /= np.linalg.norm(side)
+    t = np.radians(tilt_deg)
+    n0 = np.cos(t) * axis + np.sin(t) * side
+    n1 = -(np.cos(t) * axis - np.sin(t) * side)  # either orientation is accepted
+    track = SimpleNamespace(records=[SimpleNamespace(normal_lps=n0), SimpleNamespace(normal_lps=n1)])
+    n_sections = int(rng.integers(5, 80))
+    ends = _end_planes(SimpleNamespace(spacing=np.full(3, voxel)), track,
+                       CenterlineStage(cl, radius), n_sections)
+    max_tilt = np.arctan(0.7 * length / (n_sections - 1) / radius)
+    np.testing.assert_allclose(ends.max_tilt_rad, max_tilt)
+    want = np.minimum(0.25 * length, radius * np.tan(max(t - max_tilt, 0.0)) + voxel)
+    np.testing.assert_allclose(ends.margin_mm, want, rtol=1e-9)
+    stations = cl.stations(count=n_sections, margin_mm=ends.margin_mm)
+    frames = _end_tilted_frames(cl, stations, ends)
+    plain = cl.frames(stations)
+    np.testing.assert_allclose(frames[1:-1], plain[1:-1], atol=1e-12)
+    for k, n in ((0, n0), (-1, -n1)):
+        F = frames[k]
+        np.testing.assert_allclose(F.T @ F, np.eye(3), atol=1e-12)
+        turned = np.arccos(np.clip(F[:, 2] @ plain[k][:, 2], -1, 1))
+        np.testing.assert_allclose(turned, min(t, max_tilt), atol=1e-7)
+        left = np.arccos(np.clip(F[:, 2] @ n, -1, 1))  # what the inset covers
+        np.testing.assert_allclose(left, max(t - max_tilt, 0.0), atol=1e-7)

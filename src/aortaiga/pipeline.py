@@ -708,11 +708,12 @@ def _sections(loaded: Loaded, track: TrackingResult, centerline: CenterlineStage
     """Perpendicular sections along the centerline, untangled where neighbours cut each other,
     with the failed and still crossing interior sections left out."""
     n_sections = _section_count(loaded.volume, centerline, options)
-    margin = _end_margins(loaded.axial, track, centerline)
-    stations = centerline.centerline.stations(count=n_sections, margin_mm=margin)
-    sections = _sample_untangled(loaded.axial, track, centerline, stations, options)
+    ends = _end_planes(loaded.axial, track, centerline, n_sections)
+    stations = centerline.centerline.stations(count=n_sections, margin_mm=ends.margin_mm)
+    frames = _end_tilted_frames(centerline.centerline, stations, ends)
+    sections = _sample_untangled(loaded.axial, track, centerline, stations, options, frames)
     sections, left_out = _leave_out_failed(sections, options.degree)
-    return SectionsStage(sections, n_sections, margin, left_out)
+    return SectionsStage(sections, n_sections, ends.margin_mm, left_out)
 
 
 def _section_count(volume, centerline: CenterlineStage, options: ReconstructOptions) -> int:
@@ -726,23 +727,61 @@ def _section_count(volume, centerline: CenterlineStage, options: ReconstructOpti
     return n_sections
 
 
-def _end_margins(axial, track: TrackingResult, centerline: CenterlineStage) -> np.ndarray:
-    """The inset ``(2,)`` mm of the end stations so that the end sections are whole.
+class _EndPlanes(NamedTuple):
+    """The inset ``margin_mm`` ``(2,)`` of the end stations and the tracker's end normals
+    ``(2, 3)`` (pointing along the centerline) with the largest tilt ``max_tilt_rad`` ``(2,)``
+    the end sections may take towards them."""
 
-    The mask ends where tracking stopped, cut by the end planes of the tracker, which need not
-    be perpendicular to the fitted centerline's ends: the inset is the radius times the tilt
-    between the two (plus a voxel).
+    margin_mm: np.ndarray
+    normals: np.ndarray
+    max_tilt_rad: np.ndarray
+
+
+def _end_planes(axial, track: TrackingResult, centerline: CenterlineStage, n_sections: int) -> _EndPlanes:
+    """Where the end sections go so that they are whole, and how they are tilted.
+
+    The mask ends where tracking stopped, cut by the tracker's end planes, which need not be
+    perpendicular to the fitted centerline's ends (at the root the valve plane is oblique to
+    the ascending aorta). An end section tilted towards the tracker's end plane can sit close
+    to it; a perpendicular one must be inset by the radius times the tilt between the two. The
+    end section turns towards the tracker's plane as far as keeps its far edge
+    ``_UNTANGLE_MARGIN`` of the station spacing clear of its neighbour's plane, and the inset
+    covers the rest of the tilt (plus a voxel), so the end sections reach as far along the
+    vessel as the mask does.
     """
-    cl, radius = centerline.centerline, centerline.radius_mm
+    cl, radius = centerline.centerline, (centerline.radius_mm or 10.0)
     ends = cl.tangents(np.array([0.0, cl.length_mm]))
-    normals = np.array([track.records[0].normal_lps, track.records[-1].normal_lps])
-    tilt = np.arccos(np.clip(np.abs(np.sum(ends * normals, axis=1)), 0.0, 1.0))
-    return np.minimum(0.25 * cl.length_mm,
-                      (radius or 10.0) * np.tan(np.minimum(tilt, np.radians(60.0))) + float(axial.spacing.max()))
+    normals = np.array([track.records[0].normal_lps, track.records[-1].normal_lps], dtype=np.float64)
+    normals *= np.where(np.sum(ends * normals, axis=1) < 0, -1.0, 1.0)[:, None]
+    tilt = np.minimum(np.arccos(np.clip(np.sum(ends * normals, axis=1), 0.0, 1.0)), np.radians(60.0))
+    spacing = cl.length_mm / max(1, n_sections - 1)
+    max_tilt = np.full(2, np.arctan((1.0 - _UNTANGLE_MARGIN) * spacing / radius))
+    rest = np.maximum(tilt - max_tilt, 0.0)
+    margin = np.minimum(0.25 * cl.length_mm, radius * np.tan(rest) + float(axial.spacing.max()))
+    return _EndPlanes(margin, normals, max_tilt)
+
+
+def _end_tilted_frames(cl: Centerline, stations, ends: _EndPlanes) -> np.ndarray:
+    """The rotation-minimizing frames at ``stations`` with the two end frames turned towards
+    the tracker's end normals, by at most ``ends.max_tilt_rad`` (a rotation about
+    ``t x n``, so the in-plane axes move as little as they can): ``(S, 3, 3)``."""
+    frames = cl.frames(stations)
+    for i, k in ((0, 0), (1, len(frames) - 1)):
+        t, n = frames[k, :, 2], ends.normals[i]
+        axis = np.cross(t, n)
+        sin = np.linalg.norm(axis)
+        angle = min(float(np.arctan2(sin, float(t @ n))), float(ends.max_tilt_rad[i]))
+        if sin < 1e-12 or angle <= 0.0:
+            continue
+        a = axis / sin
+        K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        R = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)  # Rodrigues
+        frames[k] = R @ frames[k]
+    return frames
 
 
 def _sample_untangled(axial, track: TrackingResult, centerline: CenterlineStage, stations,
-                      options: ReconstructOptions) -> Sections:
+                      options: ReconstructOptions, frames=None) -> Sections:
     """The sections at ``stations``, sampled again with tilted frames where two neighbouring
     planes cut each other's section.
 
@@ -750,6 +789,7 @@ def _sample_untangled(axial, track: TrackingResult, centerline: CenterlineStage,
     out leaves a gap the loft bridges with a crease: the interior one is tilted towards its
     neighbours' mean normal and every station sampled again (up to three times, as a tilted
     plane may come close to its other neighbour); what still crosses is left out afterwards.
+    ``frames`` ``(S, 3, 3)``: the first frames (default the rotation-minimizing ones).
     """
     cl, radius = centerline.centerline, centerline.radius_mm
     levels, mask = _local_levels(track, cl), track.mask_axial
@@ -757,8 +797,7 @@ def _sample_untangled(axial, track: TrackingResult, centerline: CenterlineStage,
                                      convex_hull=options.convex_hull,
                                      start_angle_deg=options.start_angle_deg,
                                      segments=_segment_labels(cl, track, radius or 10.0))
-    sections = sample_sections(cl, axial, level=levels, mask=mask, options=section_options)
-    frames = None
+    sections = sample_sections(cl, axial, level=levels, mask=mask, frames=frames, options=section_options)
     for _ in range(3):
         frames = _untangled_frames(cl, stations, sections, _HARD_FLAGS, frames)
         if frames is None:
