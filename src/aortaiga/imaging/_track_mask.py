@@ -78,10 +78,16 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     # centre is nearest: at the root the ventricle lies beyond the first plane's side too).
     end = len(Cd) - 1
     keep &= ~((j == 0) & (along < -0.5 * fine)) & ~((j == end) & (along > 0.5 * fine))
+    # An end plane's own normal can be tilted far from the path (at the root the last centres
+    # are pulled towards the ventricle's opening, the re-cut plane follows their chord): the
+    # wedge between it and the plane across the path's direction lies beyond the tracked tube,
+    # so the end is cut by both.
     for c_end, t_end, r_end, sign in ((C[0], T[0], R[0].max(), -1.0), (C[-1], T[-1], R[-1].max(), 1.0)):
         d_end = pts - c_end
         near_end = np.einsum("ij,ij->i", d_end, d_end) <= (2.5 * r_end + margin_mm) ** 2
-        keep &= ~(near_end & (sign * (d_end @ t_end) > 0.5 * fine))
+        t_out = _end_direction(C, r_end, sign)
+        beyond = (sign * (d_end @ t_end) > 0.5 * fine) | (d_end @ t_out > 0.5 * fine)
+        keep &= ~(near_end & beyond)
     mask[tuple(idx[keep].T)] = True
     # One connected lumen, holes (noise dips below the level) filled.
     sl = tuple(slice(lo, hi) for lo, hi in zip(a, b))
@@ -91,3 +97,14 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
         mask[sl] = lab == (1 + int(np.argmax(sizes)))
     mask[sl] = ndimage.binary_fill_holes(mask[sl])
     return mask
+
+
+def _end_direction(C: np.ndarray, reach_mm: float, sign: float) -> np.ndarray:
+    """The path's direction at one of its ends, pointing out of the path (``sign`` -1: the first
+    centre, +1: the last): the chord to the end centre from the centre ``reach_mm`` of path
+    inside (the end section's radius: over a radius the centroids' scatter does not swing it)."""
+    P = C[::-1] if sign > 0 else C
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    inner = np.array([np.interp(min(reach_mm, s[-1]), s, P[:, k]) for k in range(3)])
+    t = P[0] - inner
+    return t / max(float(np.linalg.norm(t)), 1e-12)
