@@ -23,7 +23,7 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     C = np.array([p.centre for p in planes])
     T = np.array([p.normal for p in planes])
     U = np.array([p.sec.u for p in planes])
-    R = np.array([p.sec.profile for p in planes])  # (P, A)
+    R = _without_bumps(np.array([p.sec.profile for p in planes]), float(np.min(vol.spacing)))  # (P, A)
     L = np.array([0.5 * (p.sec.lumen + p.sec.band_background) for p in planes])
     # Densify along the path (nearest-point lookups then see a near-continuous centreline).
     seg = np.linalg.norm(np.diff(C, axis=0), axis=1)
@@ -108,3 +108,14 @@ def _end_direction(C: np.ndarray, reach_mm: float, sign: float) -> np.ndarray:
     inner = np.array([np.interp(min(reach_mm, s[-1]), s, P[:, k]) for k in range(3)])
     t = P[0] - inner
     return t / max(float(np.linalg.norm(t)), 1e-12)
+
+
+def _without_bumps(profiles: np.ndarray, tol_mm: float) -> np.ndarray:
+    """Polar radius profiles ``(P, A)`` with outward bumps narrower than a quarter turn clipped
+    to the circular running median over a quarter turn plus ``tol_mm`` (one voxel): a branch's
+    base that a section kept (bridged at its ostium) stays out of the mask, while the aorta's
+    own wall, smooth around (the sinuses are a third of a turn each), is kept."""
+    A = profiles.shape[1]
+    k = (A // 4) | 1
+    med = ndimage.median_filter(profiles, size=(1, k), mode="wrap")
+    return np.minimum(profiles, med + tol_mm)
