@@ -79,3 +79,25 @@ def test_branch_base_kept_by_a_section_stays_out_of_the_mask():
     rho = np.hypot(got[:, 0], got[:, 1])
     assert rho.max() <= R_TUBE + 1.0 + 0.35 + 0.5  # (before: the branch's first 6 mm)
     assert np.count_nonzero(np.abs(got[:, 2] - 40.0) <= 4.0) > 0.8 * np.pi * R_TUBE**2 * 9
+
+
+def test_wide_short_branch_base_clipped_along_the_path():
+    """A branch base wide around (a third of a turn, wider than the quarter turn of the median
+    around) but short along the path (two planes, as the brachiocephalic trunk's can be): each
+    ray's median along the path clips it."""
+    aff, shape, pts = _grid((80, 56, 56))
+    x, y, z = pts.T
+    tube = np.hypot(x, y) <= R_TUBE
+    branch = (np.abs(z - 41.0) <= 1.5) & (x > 0) & (np.abs(np.arctan2(y, x)) <= np.radians(60.0))
+    image = np.where(tube | branch, LUMEN, TISSUE).reshape(shape).astype(np.float32)
+    planes = []
+    for zc in np.arange(4.0, 76.0, 2.0):
+        pl = _plane([0, 0, zc], [0, 0, 1], np.full(N_RAYS, R_TUBE))
+        if zc in (40.0, 42.0):
+            th = np.arange(N_RAYS) * 2 * np.pi / N_RAYS
+            d = np.cos(th) * pl.sec.u[0] + np.sin(th) * pl.sec.w[0]
+            pl.sec.profile = np.where(d > np.cos(np.radians(60.0)), R_TUBE + 4.0, R_TUBE)
+        planes.append(pl)
+    got = _mask_points(aff, image, planes)
+    rho = np.hypot(got[:, 0], got[:, 1])
+    assert rho.max() <= R_TUBE + 1.0 + 0.35 + 0.5  # (around only: the base's 4 mm stay)

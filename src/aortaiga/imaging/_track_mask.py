@@ -23,7 +23,7 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     C = np.array([p.centre for p in planes])
     T = np.array([p.normal for p in planes])
     U = np.array([p.sec.u for p in planes])
-    R = _without_bumps(np.array([p.sec.profile for p in planes]), float(np.min(vol.spacing)))  # (P, A)
+    R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.min(vol.spacing)))  # (P, A)
     L = np.array([0.5 * (p.sec.lumen + p.sec.band_background) for p in planes])
     # Densify along the path (nearest-point lookups then see a near-continuous centreline).
     seg = np.linalg.norm(np.diff(C, axis=0), axis=1)
@@ -110,12 +110,24 @@ def _end_direction(C: np.ndarray, reach_mm: float, sign: float) -> np.ndarray:
     return t / max(float(np.linalg.norm(t)), 1e-12)
 
 
-def _without_bumps(profiles: np.ndarray, tol_mm: float) -> np.ndarray:
-    """Polar radius profiles ``(P, A)`` with outward bumps narrower than a quarter turn clipped
-    to the circular running median over a quarter turn plus ``tol_mm`` (one voxel): a branch's
-    base that a section kept (bridged at its ostium) stays out of the mask, while the aorta's
-    own wall, smooth around (the sinuses are a third of a turn each), is kept."""
+def _without_bumps(profiles: np.ndarray, centres: np.ndarray, tol_mm: float) -> np.ndarray:
+    """Polar radius profiles ``(P, A)`` of the planes at ``centres`` with the bumps of a branch's
+    base that a section kept (an ostium bridged only partly) clipped to the tube's own wall plus
+    ``tol_mm`` (one voxel): around, the circular running median over a quarter turn (a narrow
+    base); along the path, each ray's running median over half a radius of path to either side
+    (an ostium is short along the path, however wide around: on the label-driven cases the
+    brachiocephalic trunk's base is about 60 degrees wide but two planes long). A median keeps
+    the wall's own slow changes, widening and narrowing (the sinuses are a third of a turn each
+    and longer than a radius), and clips only the short, local maxima."""
     A = profiles.shape[1]
     k = (A // 4) | 1
-    med = ndimage.median_filter(profiles, size=(1, k), mode="wrap")
-    return np.minimum(profiles, med + tol_mm)
+    around = ndimage.median_filter(profiles, size=(1, k), mode="wrap")
+    out = np.minimum(profiles, around + tol_mm)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    half = 0.5 * np.median(profiles, axis=1)  # half the section's radius, mm
+    along = np.empty_like(out)
+    for i in range(len(s)):
+        near = np.abs(s - s[i]) <= half[i]
+        along[i] = np.median(out[near], axis=0)
+    return np.minimum(out, along + tol_mm)
+
