@@ -1,6 +1,7 @@
 """The tracked aorta's voxel mask: the voxels brighter than the local lumen level that lie inside
-the measured polar radius profile of the nearest tracked plane, between the two end planes
-(see :mod:`aortaiga.imaging.track`)."""
+the measured polar radius profile of the nearest tracked plane (its branch-base bumps clipped),
+between the two ends, each cut by its plane and across the path's direction (see
+:mod:`aortaiga.imaging.track`)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     C = np.array([p.centre for p in planes])
     T = np.array([p.normal for p in planes])
     U = np.array([p.sec.u for p in planes])
-    R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.min(vol.spacing)))  # (P, A)
+    R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.max(vol.spacing)))  # (P, A)
     L = np.array([0.5 * (p.sec.lumen + p.sec.band_background) for p in planes])
     # Densify along the path (nearest-point lookups then see a near-continuous centreline).
     seg = np.linalg.norm(np.diff(C, axis=0), axis=1)
@@ -113,12 +114,13 @@ def _end_direction(C: np.ndarray, reach_mm: float, sign: float) -> np.ndarray:
 def _without_bumps(profiles: np.ndarray, centres: np.ndarray, tol_mm: float) -> np.ndarray:
     """Polar radius profiles ``(P, A)`` of the planes at ``centres`` with the bumps of a branch's
     base that a section kept (an ostium bridged only partly) clipped to the tube's own wall plus
-    ``tol_mm`` (one voxel): around, the circular running median over a quarter turn (a narrow
-    base); along the path, each ray's running median over half a radius of path to either side
-    (an ostium is short along the path, however wide around: on the label-driven cases the
-    brachiocephalic trunk's base is about 60 degrees wide but two planes long). A median keeps
-    the wall's own slow changes, widening and narrowing (the sinuses are a third of a turn each
-    and longer than a radius), and clips only the short, local maxima."""
+    ``tol_mm`` (one voxel, its largest side: a profile resampled from thick slices is no finer,
+    and the wall's own shape within it is kept): around, the circular running median over a
+    quarter turn (a narrow base); along the path, each ray's running median over half a radius
+    of path to either side (an ostium is short along the path, however wide around: on the
+    label-driven cases the brachiocephalic trunk's base is about 60 degrees wide but two planes
+    long). A median keeps the wall's own slow changes, widening and narrowing (the sinuses are
+    a third of a turn each and longer than a radius), and clips only short, local maxima."""
     A = profiles.shape[1]
     k = (A // 4) | 1
     around = ndimage.median_filter(profiles, size=(1, k), mode="wrap")
