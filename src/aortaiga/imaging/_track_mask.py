@@ -1,6 +1,7 @@
 """The tracked aorta's voxel mask: the voxels brighter than the local lumen level that lie inside
-the measured polar radius profile of the nearest tracked plane, between the two end planes
-(see :mod:`aortaiga.imaging.track`)."""
+the measured polar radius profile of the nearest tracked plane (its branch-base bumps clipped),
+between the two ends, each cut by its plane and across the path's direction (see
+:mod:`aortaiga.imaging.track`)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     C = np.array([p.centre for p in planes])
     T = np.array([p.normal for p in planes])
     U = np.array([p.sec.u for p in planes])
-    R = np.array([p.sec.profile for p in planes])  # (P, A)
+    R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.max(vol.spacing)))  # (P, A)
     L = np.array([0.5 * (p.sec.lumen + p.sec.band_background) for p in planes])
     # Densify along the path (nearest-point lookups then see a near-continuous centreline).
     seg = np.linalg.norm(np.diff(C, axis=0), axis=1)
@@ -78,10 +79,16 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     # centre is nearest: at the root the ventricle lies beyond the first plane's side too).
     end = len(Cd) - 1
     keep &= ~((j == 0) & (along < -0.5 * fine)) & ~((j == end) & (along > 0.5 * fine))
+    # An end plane's own normal can be tilted far from the path (at the root the last centres
+    # are pulled towards the ventricle's opening, the re-cut plane follows their chord): the
+    # wedge between it and the plane across the path's direction lies beyond the tracked tube,
+    # so the end is cut by both.
     for c_end, t_end, r_end, sign in ((C[0], T[0], R[0].max(), -1.0), (C[-1], T[-1], R[-1].max(), 1.0)):
         d_end = pts - c_end
         near_end = np.einsum("ij,ij->i", d_end, d_end) <= (2.5 * r_end + margin_mm) ** 2
-        keep &= ~(near_end & (sign * (d_end @ t_end) > 0.5 * fine))
+        t_out = _end_direction(C, r_end, sign)
+        beyond = (sign * (d_end @ t_end) > 0.5 * fine) | (d_end @ t_out > 0.5 * fine)
+        keep &= ~(near_end & beyond)
     mask[tuple(idx[keep].T)] = True
     # One connected lumen, holes (noise dips below the level) filled.
     sl = tuple(slice(lo, hi) for lo, hi in zip(a, b))
@@ -91,3 +98,38 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
         mask[sl] = lab == (1 + int(np.argmax(sizes)))
     mask[sl] = ndimage.binary_fill_holes(mask[sl])
     return mask
+
+
+def _end_direction(C: np.ndarray, reach_mm: float, sign: float) -> np.ndarray:
+    """The path's direction at one of its ends, pointing out of the path (``sign`` -1: the first
+    centre, +1: the last): the chord to the end centre from the centre ``reach_mm`` of path
+    inside (the end section's radius: over a radius the centroids' scatter does not swing it)."""
+    P = C[::-1] if sign > 0 else C
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    inner = np.array([np.interp(min(reach_mm, s[-1]), s, P[:, k]) for k in range(3)])
+    t = P[0] - inner
+    return t / max(float(np.linalg.norm(t)), 1e-12)
+
+
+def _without_bumps(profiles: np.ndarray, centres: np.ndarray, tol_mm: float) -> np.ndarray:
+    """Polar radius profiles ``(P, A)`` of the planes at ``centres`` with the bumps of a branch's
+    base that a section kept (an ostium bridged only partly) clipped to the tube's own wall plus
+    ``tol_mm`` (one voxel, its largest side: a profile resampled from thick slices is no finer,
+    and the wall's own shape within it is kept): around, the circular running median over a
+    quarter turn (a narrow base); along the path, each ray's running median over half a radius
+    of path to either side (an ostium is short along the path, however wide around: on the
+    label-driven cases the brachiocephalic trunk's base is about 60 degrees wide but two planes
+    long). A median keeps the wall's own slow changes, widening and narrowing (the sinuses are
+    a third of a turn each and longer than a radius), and clips only short, local maxima."""
+    A = profiles.shape[1]
+    k = (A // 4) | 1
+    around = ndimage.median_filter(profiles, size=(1, k), mode="wrap")
+    out = np.minimum(profiles, around + tol_mm)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    half = 0.5 * np.median(profiles, axis=1)  # half the section's radius, mm
+    along = np.empty_like(out)
+    for i in range(len(s)):
+        near = np.abs(s - s[i]) <= half[i]
+        along[i] = np.median(out[near], axis=0)
+    return np.minimum(out, along + tol_mm)
+
