@@ -83,12 +83,10 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     # are pulled towards the ventricle's opening, the re-cut plane follows their chord): the
     # wedge between it and the plane across the path's direction lies beyond the tracked tube,
     # so the end is cut by both.
-    for c_end, t_end, r_end, sign in ((C[0], T[0], R[0].max(), -1.0), (C[-1], T[-1], R[-1].max(), 1.0)):
+    for c_end, r_end, cuts in ((C[0], R[0].max(), _end_cuts(C, T, R, 0)), (C[-1], R[-1].max(), _end_cuts(C, T, R, 1))):
         d_end = pts - c_end
         near_end = np.einsum("ij,ij->i", d_end, d_end) <= (2.5 * r_end + margin_mm) ** 2
-        t_out = _end_direction(C, r_end, sign)
-        beyond = (sign * (d_end @ t_end) > 0.5 * fine) | (d_end @ t_out > 0.5 * fine)
-        keep &= ~(near_end & beyond)
+        keep &= ~(near_end & np.any(d_end @ cuts.T > 0.5 * fine, axis=1))
     mask[tuple(idx[keep].T)] = True
     # One connected lumen, holes (noise dips below the level) filled.
     sl = tuple(slice(lo, hi) for lo, hi in zip(a, b))
@@ -98,6 +96,25 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
         mask[sl] = lab == (1 + int(np.argmax(sizes)))
     mask[sl] = ndimage.binary_fill_holes(mask[sl])
     return mask
+
+
+def mask_end_cuts(vol: Volume, planes: list[TrackedPlane]) -> np.ndarray:
+    """The outward unit normals of the planes through the end centres that cut :func:`build_mask`'s
+    mask at its two ends: ``(2, 2, 3)``, ``[end][cut]`` with end 0 the first plane's, 1 the
+    last's, and the cuts the end plane itself and the plane across the path's direction there
+    (they coincide where the end plane is square to the path)."""
+    C = np.array([p.centre for p in planes])
+    T = np.array([p.normal for p in planes])
+    R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.max(vol.spacing)))
+    return np.stack([_end_cuts(C, T, R, 0), _end_cuts(C, T, R, 1)])
+
+
+def _end_cuts(C: np.ndarray, T: np.ndarray, R: np.ndarray, end: int) -> np.ndarray:
+    """``(2, 3)``: the outward normals of end ``end``'s two cuts (its plane's, and the path's
+    direction over the end section's largest radius)."""
+    sign = -1.0 if end == 0 else 1.0
+    k = 0 if end == 0 else -1
+    return np.stack([sign * T[k], _end_direction(C, float(R[k].max()), sign)])
 
 
 def _end_direction(C: np.ndarray, reach_mm: float, sign: float) -> np.ndarray:

@@ -59,7 +59,7 @@ from .._plane_sampling import PlaneSampler
 from ..errors import InputError, TrackingError
 from ._track_dissection import dissection_at_seed
 from ._track_follow import descending_pass, follow, refine
-from ._track_mask import build_mask
+from ._track_mask import build_mask, mask_end_cuts
 from ._track_path import trim_to_waist
 from ._track_seed import CT_BLOOD_HU, init_at_seed, vessel_direction
 from ._track_state import AxialPass, TrackedPlane, TrackStart
@@ -347,6 +347,7 @@ def _result(run: _Tracking, planes: list, axial_pass: AxialPass, ends: _Ends) ->
         branch_ostia=ostia,
         dissection=_dissected_ranges(path, [p.dissected for p in planes]),
         stops=_stops(ax, path, records, ends.reasons, ends.over_arch, _beside_lung(run.sampler, planes[-1], air)),
+        mask_end_cuts=mask_end_cuts(ax, planes),
     )
 
 
