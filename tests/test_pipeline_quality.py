@@ -78,12 +78,13 @@ def test_plane_sections_through_the_end_rings_are_valid(seed):
     np.testing.assert_allclose((curves.points - centres[:, None]) @ axis, 0.0, atol=1e-9)
 
 
-@settings(max_examples=20, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), tilt_deg=st.floats(0.0, 55.0))
-def test_end_sections_turn_towards_the_tracker_end_planes(seed, tilt_deg):
-    """The end sections turn towards the tracker's (oblique) end planes as far as keeps them
-    clear of their neighbours, and the inset covers the rest of the tilt: a straight vessel
-    whose tracker ends are tilted by ``tilt_deg``."""
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), tilt_deg=st.floats(0.0, 55.0), two_cuts=st.booleans())
+def test_end_sections_turn_towards_the_mask_end_cuts(seed, tilt_deg, two_cuts):
+    """The end sections turn towards the bisector of the planes that cut the mask's ends (the
+    tracker's end plane, tilted by ``tilt_deg``, and, with ``two_cuts``, the plane across the
+    path) as far as keeps them clear of their neighbours, and the inset covers what is left
+    against the farther cut: a straight vessel."""
     from types import SimpleNamespace
 
     from aortaiga.geometry import centerline_from_spline
@@ -100,24 +101,31 @@ def test_end_sections_turn_towards_the_tracker_end_planes(seed, tilt_deg):
     side = np.cross(axis, rng.normal(size=3))
     side /= np.linalg.norm(side)
     t = np.radians(tilt_deg)
-    n0 = np.cos(t) * axis + np.sin(t) * side
-    n1 = -(np.cos(t) * axis - np.sin(t) * side)  # either orientation is accepted
-    track = SimpleNamespace(records=[SimpleNamespace(normal_lps=n0), SimpleNamespace(normal_lps=n1)])
+    n0 = np.cos(t) * axis + np.sin(t) * side  # the end planes, along the vessel
+    n1 = np.cos(t) * axis - np.sin(t) * side
+    if two_cuts:  # outward normals, as the tracker reports them
+        cuts = np.array([[-n0, -axis], [n1, axis]])
+        track = SimpleNamespace(mask_end_cuts=cuts)
+        target = t / 2
+    else:  # the end sections' planes, either orientation
+        track = SimpleNamespace(mask_end_cuts=None, path_lps=pts,
+                                records=[SimpleNamespace(normal_lps=n0), SimpleNamespace(normal_lps=-n1)])
+        target = t
     n_sections = int(rng.integers(5, 80))
     ends = _end_planes(SimpleNamespace(spacing=np.full(3, voxel)), track,
                        CenterlineStage(cl, radius), n_sections)
     max_tilt = np.arctan(0.7 * length / (n_sections - 1) / radius)
     np.testing.assert_allclose(ends.max_tilt_rad, max_tilt)
-    want = np.minimum(0.25 * length, radius * np.tan(max(t - max_tilt, 0.0)) + voxel)
-    np.testing.assert_allclose(ends.margin_mm, want, rtol=1e-9)
+    turned = min(target, max_tilt)
+    left = max(t - turned, turned) if two_cuts else t - turned
+    want = np.minimum(0.25 * length, radius * np.tan(left) + voxel)
+    np.testing.assert_allclose(ends.margin_mm, want, rtol=1e-7, atol=1e-6)  # arccos near 1: ~1e-8 rad
     stations = cl.stations(count=n_sections, margin_mm=ends.margin_mm)
     frames = _end_tilted_frames(cl, stations, ends)
     plain = cl.frames(stations)
     np.testing.assert_allclose(frames[1:-1], plain[1:-1], atol=1e-12)
-    for k, n in ((0, n0), (-1, -n1)):
+    for k, n in ((0, n0), (-1, n1)):
         F = frames[k]
         np.testing.assert_allclose(F.T @ F, np.eye(3), atol=1e-12)
-        turned = np.arccos(np.clip(F[:, 2] @ plain[k][:, 2], -1, 1))
-        np.testing.assert_allclose(turned, min(t, max_tilt), atol=1e-7)
-        left = np.arccos(np.clip(F[:, 2] @ n, -1, 1))  # what the inset covers
-        np.testing.assert_allclose(left, max(t - max_tilt, 0.0), atol=1e-7)
+        np.testing.assert_allclose(np.arccos(np.clip(F[:, 2] @ plain[k][:, 2], -1, 1)), turned, atol=1e-7)
+        np.testing.assert_allclose(np.arccos(np.clip(F[:, 2] @ n, -1, 1)), t - turned, atol=1e-7)

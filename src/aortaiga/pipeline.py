@@ -728,9 +728,9 @@ def _section_count(volume, centerline: CenterlineStage, options: ReconstructOpti
 
 
 class _EndPlanes(NamedTuple):
-    """The inset ``margin_mm`` ``(2,)`` of the end stations and the tracker's end normals
-    ``(2, 3)`` (pointing along the centerline) with the largest tilt ``max_tilt_rad`` ``(2,)``
-    the end sections may take towards them."""
+    """The inset ``margin_mm`` ``(2,)`` of the end stations, the normals ``(2, 3)`` (along the
+    centerline) the end sections turn towards, and how far they may turn, ``max_tilt_rad``
+    ``(2,)``."""
 
     margin_mm: np.ndarray
     normals: np.ndarray
@@ -740,43 +740,66 @@ class _EndPlanes(NamedTuple):
 def _end_planes(axial, track: TrackingResult, centerline: CenterlineStage, n_sections: int) -> _EndPlanes:
     """Where the end sections go so that they are whole, and how they are tilted.
 
-    The mask ends where tracking stopped, cut by the tracker's end planes, which need not be
-    perpendicular to the fitted centerline's ends (at the root the valve plane is oblique to
-    the ascending aorta). An end section tilted towards the tracker's end plane can sit close
-    to it; a perpendicular one must be inset by the radius times the tilt between the two. The
-    end section turns towards the tracker's plane as far as keeps its far edge
-    ``_UNTANGLE_MARGIN`` of the station spacing clear of its neighbour's plane, and the inset
-    covers the rest of the tilt (plus a voxel), so the end sections reach as far along the
-    vessel as the mask does.
+    The mask ends where tracking stopped, cut at each end by the tracker's end plane and across
+    the path's direction (``track.mask_end_cuts``; the end plane alone where the tracker does
+    not say), and these need not be perpendicular to the fitted centerline's ends (at the root
+    the end plane is tilted towards the ventricle's opening). A section whose plane makes the
+    angle ``a`` with a cut must sit the radius times ``tan(a)`` inside it. The end section
+    turns towards the bisector of its end's cuts (the plane that keeps clear of both soonest)
+    as far as keeps its far edge ``_UNTANGLE_MARGIN`` of the station spacing clear of its
+    neighbour's plane; the inset covers what is left against the farther cut, plus a voxel.
     """
     cl, radius = centerline.centerline, (centerline.radius_mm or 10.0)
-    ends = cl.tangents(np.array([0.0, cl.length_mm]))
-    normals = np.array([track.records[0].normal_lps, track.records[-1].normal_lps], dtype=np.float64)
-    normals *= np.where(np.sum(ends * normals, axis=1) < 0, -1.0, 1.0)[:, None]
-    tilt = np.minimum(np.arccos(np.clip(np.sum(ends * normals, axis=1), 0.0, 1.0)), np.radians(60.0))
+    tangents = cl.tangents(np.array([0.0, cl.length_mm]))
+    cuts = _mask_end_cuts(track)
     spacing = cl.length_mm / max(1, n_sections - 1)
-    max_tilt = np.full(2, np.arctan((1.0 - _UNTANGLE_MARGIN) * spacing / radius))
-    rest = np.maximum(tilt - max_tilt, 0.0)
-    margin = np.minimum(0.25 * cl.length_mm, radius * np.tan(rest) + float(axial.spacing.max()))
-    return _EndPlanes(margin, normals, max_tilt)
+    max_tilt = float(np.arctan((1.0 - _UNTANGLE_MARGIN) * spacing / radius))
+    normals, margin = np.empty((2, 3)), np.empty(2)
+    for end, t in enumerate(tangents):
+        n = cuts[end] * (1.0 if end else -1.0)  # along the centerline, like t
+        bisector = n.sum(axis=0)
+        normals[end] = bisector / np.linalg.norm(bisector)
+        m = _turned(t, normals[end], max_tilt) @ t
+        left = np.arccos(np.clip(n @ m, -1.0, 1.0)).max()
+        margin[end] = min(0.25 * cl.length_mm,
+                          radius * np.tan(min(left, np.radians(60.0))) + float(axial.spacing.max()))
+    return _EndPlanes(margin, normals, np.full(2, max_tilt))
+
+
+def _mask_end_cuts(track: TrackingResult) -> np.ndarray:
+    """``(2, K, 3)`` outward normals of the planes that cut the mask at its ends: the tracker's
+    (:attr:`TrackingResult.mask_end_cuts`), or its end sections' planes."""
+    if getattr(track, "mask_end_cuts", None) is not None:
+        return np.asarray(track.mask_end_cuts, dtype=np.float64)
+    first, last = (np.asarray(r.normal_lps, dtype=np.float64) for r in (track.records[0], track.records[-1]))
+    path = np.asarray(track.path_lps, dtype=np.float64) if len(track.path_lps) > 1 else None
+    out = [first, last]
+    if path is not None:  # orient them outwards, by the path's ends
+        out[0] = first if (path[0] - path[1]) @ first >= 0 else -first
+        out[1] = last if (path[-1] - path[-2]) @ last >= 0 else -last
+    return np.stack(out)[:, None, :]
+
+
+def _turned(t: np.ndarray, n: np.ndarray, max_angle: float) -> np.ndarray:
+    """The rotation ``(3, 3)`` that turns the unit vector ``t`` towards ``n`` by their angle, at
+    most ``max_angle``, about ``t x n`` (Rodrigues; the identity where they are parallel)."""
+    axis = np.cross(t, n)
+    sin = float(np.linalg.norm(axis))
+    angle = min(float(np.arctan2(sin, float(t @ n))), float(max_angle))
+    if sin < 1e-12 or angle <= 0.0:
+        return np.eye(3)
+    a = axis / sin
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
 def _end_tilted_frames(cl: Centerline, stations, ends: _EndPlanes) -> np.ndarray:
     """The rotation-minimizing frames at ``stations`` with the two end frames turned towards
-    the tracker's end normals, by at most ``ends.max_tilt_rad`` (a rotation about
-    ``t x n``, so the in-plane axes move as little as they can): ``(S, 3, 3)``."""
+    ``ends.normals``, by at most ``ends.max_tilt_rad`` (about ``t x n``, so the in-plane axes
+    move as little as they can): ``(S, 3, 3)``."""
     frames = cl.frames(stations)
     for i, k in ((0, 0), (1, len(frames) - 1)):
-        t, n = frames[k, :, 2], ends.normals[i]
-        axis = np.cross(t, n)
-        sin = np.linalg.norm(axis)
-        angle = min(float(np.arctan2(sin, float(t @ n))), float(ends.max_tilt_rad[i]))
-        if sin < 1e-12 or angle <= 0.0:
-            continue
-        a = axis / sin
-        K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-        R = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)  # Rodrigues
-        frames[k] = R @ frames[k]
+        frames[k] = _turned(frames[k, :, 2], ends.normals[i], ends.max_tilt_rad[i]) @ frames[k]
     return frames
 
 
