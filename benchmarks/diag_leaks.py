@@ -38,7 +38,7 @@ def _per_voxel(vol, planes, margin_mm, pts):
     plane), the signed distance along that plane's normal, and the radius beyond its profile."""
     from scipy.spatial import cKDTree
 
-    from aortaiga.imaging.tube_section import N_RAYS
+    from aortaiga.imaging._track_mask import tube_position
 
     C = np.array([p.centre for p in planes])
     T = np.array([p.normal for p in planes])
@@ -65,14 +65,7 @@ def _per_voxel(vol, planes, margin_mm, pts):
     Ud /= np.linalg.norm(Ud, axis=1, keepdims=True)
     Wd = np.cross(Td, Ud)
     _, j = cKDTree(Cd).query(pts)
-    d = pts - Cd[j]
-    along = np.sum(d * Td[j], axis=1)
-    du, dw = np.sum(d * Ud[j], axis=1), np.sum(d * Wd[j], axis=1)
-    rho = np.hypot(du, dw)
-    th = np.mod(np.arctan2(dw, du), 2 * np.pi) * (N_RAYS / (2 * np.pi))
-    k0 = np.floor(th).astype(int) % N_RAYS
-    ft = th - np.floor(th)
-    r_th = (1 - ft) * Rd[j, k0] + ft * Rd[j, (k0 + 1) % N_RAYS]
+    along, rho, r_th = tube_position(pts, (Cd, Td, Ud, Wd, Rd), j)  # the mask's own rule
     s_path = np.concatenate([[0.0], np.cumsum(seg)])
     s_d = (1 - F) * s_path[I] + F * s_path[J]
     return dict(plane=np.rint(I[j] + F[j]).astype(int), along=along, beyond=rho - r_th - margin_mm,

@@ -65,15 +65,7 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     dist, j = tree.query(pts, distance_upper_bound=reach)
     ok = np.isfinite(dist)
     idx, pts, j = idx[ok], pts[ok], j[ok]
-    d = pts - Cd[j]
-    along = np.sum(d * Td[j], axis=1)
-    du, dw = np.sum(d * Ud[j], axis=1), np.sum(d * Wd[j], axis=1)
-    rho = np.hypot(du, dw)
-    theta = np.mod(np.arctan2(dw, du), 2 * np.pi) * (_N_ANGLES / (2 * np.pi))
-    k0 = np.floor(theta).astype(int) % _N_ANGLES
-    k1 = (k0 + 1) % _N_ANGLES
-    ft = theta - np.floor(theta)
-    r_th = (1 - ft) * Rd[j, k0] + ft * Rd[j, k1]
+    along, rho, r_th = tube_position(pts, (Cd, Td, Ud, Wd, Rd), j)
     keep = (rho <= r_th + margin_mm) & (sub[tuple((idx - a).T)] >= Ld[j])
     # Beyond the end planes nothing belongs to the tracked aorta (near each end, whichever
     # centre is nearest: at the root the ventricle lies beyond the first plane's side too).
@@ -96,6 +88,24 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
         mask[sl] = lab == (1 + int(np.argmax(sizes)))
     mask[sl] = ndimage.binary_fill_holes(mask[sl])
     return mask
+
+
+def tube_position(pts: np.ndarray, frames: tuple, j: np.ndarray):
+    """Where points ``pts`` ``(K, 3)`` (LPS mm) lie against the densified tube ``frames`` =
+    ``(centres, normals, u, w, profiles)`` at their nearest centres ``j`` ``(K,)``: the distance
+    along that centre's normal, the radius about it and the profile's radius in that direction
+    (interpolated between its rays), ``(K,)`` each."""
+    Cd, Td, Ud, Wd, Rd = frames
+    d = pts - Cd[j]
+    along = np.sum(d * Td[j], axis=1)
+    du, dw = np.sum(d * Ud[j], axis=1), np.sum(d * Wd[j], axis=1)
+    rho = np.hypot(du, dw)
+    theta = np.mod(np.arctan2(dw, du), 2 * np.pi) * (_N_ANGLES / (2 * np.pi))
+    k0 = np.floor(theta).astype(int) % _N_ANGLES
+    k1 = (k0 + 1) % _N_ANGLES
+    ft = theta - np.floor(theta)
+    r_th = (1 - ft) * Rd[j, k0] + ft * Rd[j, k1]
+    return along, rho, r_th
 
 
 def mask_end_cuts(vol: Volume, planes: list[TrackedPlane]) -> np.ndarray:
