@@ -56,6 +56,16 @@ def test_root_end_cut_across_the_path_not_only_by_a_tilted_end_plane():
     got = _mask_points(aff, image, planes)
     assert len(got) > 0.8 * np.pi * R_TUBE**2 * 48
     assert got[:, 2].min() >= 20.0 - 0.5  # (before: the wedge reached ~5 mm into the chamber)
+    # the end is square to the path: the tube's whole last slab is in, up to the cut, on both
+    # sides of the tilted plane (cut by it, the mask left the root's wall out on one side)
+    slab = got[(got[:, 2] >= 20.0) & (got[:, 2] <= 21.0)]
+    assert len(slab) > 0.8 * np.pi * R_TUBE**2 * 2
+    assert slab[:, 0].min() < -0.8 * R_TUBE and slab[:, 0].max() > 0.8 * R_TUBE
+    from aortaiga.imaging._track_mask import mask_end_cuts
+
+    cuts = mask_end_cuts(Volume(image, aff), planes)
+    assert cuts.shape == (2, 1, 3)
+    np.testing.assert_allclose(cuts[:, 0], [[0, 0, -1.0], [0, 0, 1.0]], atol=1e-9)
 
 
 def test_branch_base_kept_by_a_section_stays_out_of_the_mask():

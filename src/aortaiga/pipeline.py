@@ -740,10 +740,9 @@ class _EndPlanes(NamedTuple):
 def _end_planes(axial, track: TrackingResult, centerline: CenterlineStage, n_sections: int) -> _EndPlanes:
     """Where the end sections go so that they are whole, and how they are tilted.
 
-    The mask ends where tracking stopped, cut at each end by the tracker's end plane and across
-    the path's direction (``track.mask_end_cuts``; the end plane alone where the tracker does
-    not say), and these need not be perpendicular to the fitted centerline's ends (at the root
-    the end plane is tilted towards the ventricle's opening). A section whose plane makes the
+    The mask ends where tracking stopped, cut at each end by the planes of
+    ``track.mask_end_cuts`` (the tracker's end planes where it does not say), which need not be
+    perpendicular to the fitted centerline's ends. A section whose plane makes the
     angle ``a`` with a cut must sit the radius times ``tan(a)`` inside it. The end section
     turns towards the bisector of its end's cuts (the plane that keeps clear of both soonest)
     as far as keeps its far edge ``_UNTANGLE_MARGIN`` of the station spacing clear of its

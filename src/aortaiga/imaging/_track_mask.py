@@ -1,6 +1,6 @@
 """The tracked aorta's voxel mask: the voxels brighter than the local lumen level that lie inside
 the measured polar radius profile of the nearest tracked plane (its branch-base bumps clipped),
-between the two ends, each cut by its plane and across the path's direction (see
+between the two ends, each cut square to the path's direction there (see
 :mod:`aortaiga.imaging.track`)."""
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     from scipy.spatial import cKDTree
 
     C = np.array([p.centre for p in planes])
-    T = np.array([p.normal for p in planes])
     U = np.array([p.sec.u for p in planes])
     R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.max(vol.spacing)))  # (P, A)
+    T = _square_ends(C, np.array([p.normal for p in planes]), R)
     L = np.array([0.5 * (p.sec.lumen + p.sec.band_background) for p in planes])
     # Densify along the path (nearest-point lookups then see a near-continuous centreline).
     seg = np.linalg.norm(np.diff(C, axis=0), axis=1)
@@ -71,10 +71,10 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     # centre is nearest: at the root the ventricle lies beyond the first plane's side too).
     end = len(Cd) - 1
     keep &= ~((j == 0) & (along < -0.5 * fine)) & ~((j == end) & (along > 0.5 * fine))
-    # An end plane's own normal can be tilted far from the path (at the root the last centres
-    # are pulled towards the ventricle's opening, the re-cut plane follows their chord): the
-    # wedge between it and the plane across the path's direction lies beyond the tracked tube,
-    # so the end is cut by both.
+    # The end planes are squared to the path (_square_ends): a last plane's own normal can be
+    # tilted far from it (at the root the last centres are pulled towards the ventricle's
+    # opening, and the re-cut plane follows their chord); cut by it, the mask reached into the
+    # ventricle on one side and left the root's wall out on the other.
     for c_end, r_end, cuts in ((C[0], R[0].max(), _end_cuts(C, T, R, 0)), (C[-1], R[-1].max(), _end_cuts(C, T, R, 1))):
         d_end = pts - c_end
         near_end = np.einsum("ij,ij->i", d_end, d_end) <= (2.5 * r_end + margin_mm) ** 2
@@ -110,21 +110,30 @@ def tube_position(pts: np.ndarray, frames: tuple, j: np.ndarray):
 
 def mask_end_cuts(vol: Volume, planes: list[TrackedPlane]) -> np.ndarray:
     """The outward unit normals of the planes through the end centres that cut :func:`build_mask`'s
-    mask at its two ends: ``(2, 2, 3)``, ``[end][cut]`` with end 0 the first plane's, 1 the
-    last's, and the cuts the end plane itself and the plane across the path's direction there
-    (they coincide where the end plane is square to the path)."""
+    mask at its two ends: ``(2, 1, 3)``, ``[end][cut]`` with end 0 the first plane's, 1 the
+    last's; each end is cut square to the path's direction there (:func:`_square_ends`)."""
     C = np.array([p.centre for p in planes])
-    T = np.array([p.normal for p in planes])
     R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.max(vol.spacing)))
+    T = _square_ends(C, np.array([p.normal for p in planes]), R)
     return np.stack([_end_cuts(C, T, R, 0), _end_cuts(C, T, R, 1)])
 
 
 def _end_cuts(C: np.ndarray, T: np.ndarray, R: np.ndarray, end: int) -> np.ndarray:
-    """``(2, 3)``: the outward normals of end ``end``'s two cuts (its plane's, and the path's
-    direction over the end section's largest radius)."""
+    """``(1, 3)``: the outward normal of end ``end``'s cut (its squared plane's, ``T`` from
+    :func:`_square_ends`)."""
     sign = -1.0 if end == 0 else 1.0
-    k = 0 if end == 0 else -1
-    return np.stack([sign * T[k], _end_direction(C, float(R[k].max()), sign)])
+    return (sign * T[0 if end == 0 else -1])[None, :]
+
+
+def _square_ends(C: np.ndarray, T: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The plane normals ``T`` ``(P, 3)`` with the two end planes' turned square to the path's
+    direction there (:func:`_end_direction` over the end section's largest radius, oriented as
+    the planes were), where the mask ends."""
+    T = T.copy()
+    for k, sign in ((0, -1.0), (-1, 1.0)):
+        t = _end_direction(C, float(R[k].max()), sign)
+        T[k] = t if t @ T[k] >= 0 else -t
+    return T
 
 
 def _end_direction(C: np.ndarray, reach_mm: float, sign: float) -> np.ndarray:

@@ -31,8 +31,8 @@ Two stages:
 The 3D mask is then the set of voxels that are brighter than the local lumen level *and* lie
 inside the measured polar radius profile ``r_j(theta)`` (+ a margin of a third of a voxel; each
 profile clipped to its running median around and along the path plus one voxel, so a branch
-base a section kept stays out) of the nearest tracked plane, between the two ends (each cut by
-its plane and across the path's direction): supra-aortic branches, the pulmonary artery and the
+base a section kept stays out) of the nearest tracked plane, between the two ends (each cut
+square to the path's direction there): supra-aortic branches, the pulmonary artery and the
 heart stay out however they touch the aorta.
 
 Coordinates: LPS mm throughout (see :mod:`aortaiga.imaging.volume`); the tracking runs on the

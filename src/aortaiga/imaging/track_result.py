@@ -113,9 +113,9 @@ class TrackingResult:
             leave the tracked aorta (kept out of the mask), ordered along the path. With the
             three supra-aortic ones found, the records' segments are anatomical: ascending up to
             the brachiocephalic ostium, arch to 1.5 left-subclavian diameters past its ostium.
-        mask_end_cuts: ``(2, 2, 3)`` outward unit normals (LPS) of the two planes through each end
-            centre (proximal, distal) that cut the mask there: the end plane and the plane across
-            the path's direction (``None`` where the tracker did not say).
+        mask_end_cuts: ``(2, K, 3)`` outward unit normals (LPS) of the ``K`` planes through each
+            end centre (proximal, distal) that cut the mask there (today one, square to the
+            path's direction; ``None`` where the tracker did not say).
         dissection: ``((s_start, s_end), ...)`` arclength ranges (mm along ``path_lps``) where
             the path runs in a dissection's brighter (true) lumen (:mod:`aortaiga.imaging.dissection`).
     """
@@ -135,7 +135,7 @@ class TrackingResult:
     stops: tuple = ()
     branch_ostia: tuple = ()
     dissection: tuple = ()
-    mask_end_cuts: Optional[Float[np.ndarray, "2 2 3"]] = None
+    mask_end_cuts: Optional[Float[np.ndarray, "2 K 3"]] = None
 
     @property
     def complete(self) -> bool:
