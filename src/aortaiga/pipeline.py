@@ -758,7 +758,7 @@ def _end_planes(axial, track: TrackingResult, centerline: CenterlineStage, n_sec
         n = cuts[end] * (1.0 if end else -1.0)  # along the centerline, like t
         bisector = n.sum(axis=0)
         normals[end] = bisector / np.linalg.norm(bisector)
-        m = _turned(t, normals[end], max_tilt) @ t
+        m = _rotation_towards(t, normals[end], max_tilt) @ t
         left = np.arccos(np.clip(n @ m, -1.0, 1.0)).max()
         margin[end] = min(0.25 * cl.length_mm,
                           radius * np.tan(min(left, np.radians(60.0))) + float(axial.spacing.max()))
@@ -768,7 +768,7 @@ def _end_planes(axial, track: TrackingResult, centerline: CenterlineStage, n_sec
 def _mask_end_cuts(track: TrackingResult) -> np.ndarray:
     """``(2, K, 3)`` outward normals of the planes that cut the mask at its ends: the tracker's
     (:attr:`TrackingResult.mask_end_cuts`), or its end sections' planes."""
-    if getattr(track, "mask_end_cuts", None) is not None:
+    if track.mask_end_cuts is not None:
         return np.asarray(track.mask_end_cuts, dtype=np.float64)
     first, last = (np.asarray(r.normal_lps, dtype=np.float64) for r in (track.records[0], track.records[-1]))
     path = np.asarray(track.path_lps, dtype=np.float64) if len(track.path_lps) > 1 else None
@@ -779,7 +779,7 @@ def _mask_end_cuts(track: TrackingResult) -> np.ndarray:
     return np.stack(out)[:, None, :]
 
 
-def _turned(t: np.ndarray, n: np.ndarray, max_angle: float) -> np.ndarray:
+def _rotation_towards(t: np.ndarray, n: np.ndarray, max_angle: float) -> np.ndarray:
     """The rotation ``(3, 3)`` that turns the unit vector ``t`` towards ``n`` by their angle, at
     most ``max_angle``, about ``t x n`` (Rodrigues; the identity where they are parallel)."""
     axis = np.cross(t, n)
@@ -798,7 +798,7 @@ def _end_tilted_frames(cl: Centerline, stations, ends: _EndPlanes) -> np.ndarray
     move as little as they can): ``(S, 3, 3)``."""
     frames = cl.frames(stations)
     for i, k in ((0, 0), (1, len(frames) - 1)):
-        frames[k] = _turned(frames[k, :, 2], ends.normals[i], ends.max_tilt_rad[i]) @ frames[k]
+        frames[k] = _rotation_towards(frames[k, :, 2], ends.normals[i], ends.max_tilt_rad[i]) @ frames[k]
     return frames
 
 

@@ -75,7 +75,7 @@ def build_mask(vol: Volume, image: np.ndarray, planes: list[TrackedPlane], margi
     # tilted far from it (at the root the last centres are pulled towards the ventricle's
     # opening, and the re-cut plane follows their chord); cut by it, the mask reached into the
     # ventricle on one side and left the root's wall out on the other.
-    for c_end, r_end, cuts in ((C[0], R[0].max(), _end_cuts(C, T, R, 0)), (C[-1], R[-1].max(), _end_cuts(C, T, R, 1))):
+    for c_end, r_end, cuts in ((C[0], R[0].max(), _end_cuts(T, 0)), (C[-1], R[-1].max(), _end_cuts(T, 1))):
         d_end = pts - c_end
         near_end = np.einsum("ij,ij->i", d_end, d_end) <= (2.5 * r_end + margin_mm) ** 2
         keep &= ~(near_end & np.any(d_end @ cuts.T > 0.5 * fine, axis=1))
@@ -115,10 +115,10 @@ def mask_end_cuts(vol: Volume, planes: list[TrackedPlane]) -> np.ndarray:
     C = np.array([p.centre for p in planes])
     R = _without_bumps(np.array([p.sec.profile for p in planes]), C, float(np.max(vol.spacing)))
     T = _square_ends(C, np.array([p.normal for p in planes]), R)
-    return np.stack([_end_cuts(C, T, R, 0), _end_cuts(C, T, R, 1)])
+    return np.stack([_end_cuts(T, 0), _end_cuts(T, 1)])
 
 
-def _end_cuts(C: np.ndarray, T: np.ndarray, R: np.ndarray, end: int) -> np.ndarray:
+def _end_cuts(T: np.ndarray, end: int) -> np.ndarray:
     """``(1, 3)``: the outward normal of end ``end``'s cut (its squared plane's, ``T`` from
     :func:`_square_ends`)."""
     sign = -1.0 if end == 0 else 1.0
