@@ -94,6 +94,31 @@ def test_image_physics_and_truth(ct_case):
     assert contact.max() - contact.min() >= 15.0
 
 
+
+def test_leak_metric_counts_branches_not_the_distal_aorta(ct_case):
+    """The label's lumen past its centerline's last (distal) station is the descending aorta,
+    cut by the label's volume: not a leak (it was counted as a branch, up to 640 mm3 a run);
+    the supra-aortic branches' lumen beyond 2 mm of the aorta proper is, and the ventricle."""
+    vol, truth = ct_case
+    idx = np.argwhere(np.isin(truth.labels, (8, 9)))
+    pts = idx @ truth.affine[:3, :3].T + truth.affine[:3, 3]
+    _, s, _ = truth.closest(pts)
+    end = truth.aorta.arclength[-1]
+    vox = abs(float(np.linalg.det(truth.affine[:3, :3])))
+
+    def leaks(sel):
+        m = np.zeros(truth.labels.shape, bool)
+        m[tuple(idx[sel].T)] = True
+        return truth.leaks(m, truth.affine), np.count_nonzero(sel) * vox
+
+    distal, volume = leaks(s > end - 30.0)
+    assert volume > 500.0 and distal["branch"] <= 0.05 * volume, (distal, volume)
+    arch = (s > truth.segment_ranges["arch"][0]) & (s < truth.segment_ranges["arch"][1])
+    branches, _ = leaks(arch & (truth.labels[tuple(idx.T)] == 8))
+    assert branches["branch"] > 200.0, branches
+    # the label's own distal lumen is coded aorta, its branches' lumen branch
+    assert np.mean(truth.labels[tuple(idx[s > end - 30.0].T)] == 9) > 0.95
+
 def _targets(report, truth, track):
     t = report["truth"]
     wall = t["wall_within_1_5mm"]

@@ -348,7 +348,12 @@ class ProperTube:
     def _frames(self):
         return np.array([_frame(v) for v in self.normals])  # (S, 2, 3)
 
-    def excess(self, points) -> np.ndarray:
+    def excess(self, points, open_end: bool = False) -> np.ndarray:
+        """``(N,)`` excess (mm) of ``(N, 3)`` points (label frame). ``open_end``: past the
+        last (distal) station only the radial excess counts -- the label's lumen runs on there
+        to where the label volume was cut, a radius or so beyond the centerline's last
+        station (:func:`_root_to_end_path` ends it at the deepest point), and that lumen is the
+        aorta, not a branch. The root's end stays closed: the ventricle lies beyond it."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         _, j = self._tree.query(p)
         d = p - self.centres[j]
@@ -366,7 +371,8 @@ class ProperTube:
         ex = rho - R
         end = len(self.centres) - 1
         ex = np.where(j == 0, np.maximum(ex, -along), ex)
-        ex = np.where(j == end, np.maximum(ex, along), ex)
+        if not open_end:
+            ex = np.where(j == end, np.maximum(ex, along), ex)
         return ex
 
 

@@ -689,7 +689,7 @@ def _paint_aorta(sl: _Slab, anat: LabelAnatomy, sc: Scene, band: float) -> None:
     sl.paint(rows, f, blood)
     inside = cand[phi >= 0.5]
     if len(inside):
-        branch = anat.proper.excess(sl.X[inside]) > 1.5
+        branch = anat.proper.excess(sl.X[inside], open_end=True) > 1.5  # (see ProperTube.excess)
         sl.lab[inside] = np.where(branch, LABELS["branch"], LABELS["aorta"])
     # the ventricle (blood of its own brightness; the aortic root opens into it: no wall)
     rows, d, n, deep, cand, phi = _phi_layer(sl, anat.phi_ventricle, anat.sigma_mm)
@@ -924,7 +924,9 @@ class LabelTruth:
         ``"pulmonary_artery"``, ``"heart"`` -- else ``""``."""
         X = self.warp(points)
         out = np.full(len(X), "", dtype=object)
-        far = self.anatomy.proper.excess(X) > beyond_mm
+        # (the aorta's distal end is open: the label's lumen past its centerline's last
+        # station is the descending aorta, cut by the label's volume, not a branch)
+        far = self.anatomy.proper.excess(X, open_end=True) > beyond_mm
         far &= _aorta_distance(self.anatomy, X) > -1e9
         a = self.anatomy
         in_label = a.phi(X) >= 0.5
