@@ -45,8 +45,13 @@ def run_case(shape: int, modality: str, resolution: str, seeds: list[str], work:
     orientation = ORIENTATIONS[modality][shape % 3]
     folder = work / f"{modality}-{resolution}-{shape}"
     t0 = time.perf_counter()
-    _, truth = write_label_phantom_series(folder / "dicom", anatomy=anatomy, modality=modality,
-                                          spacing=RESOLUTIONS[resolution], orientation=orientation, seed=shape)
+    try:
+        _, truth = write_label_phantom_series(folder / "dicom", anatomy=anatomy, modality=modality,
+                                              spacing=RESOLUTIONS[resolution], orientation=orientation, seed=shape)
+    except Exception as exc:  # noqa: BLE001 - a case the generator cannot draw is a row, not the end
+        shutil.rmtree(folder, ignore_errors=True)
+        return [{"shape": shape, "modality": modality, "resolution": resolution, "orientation": orientation,
+                 "seed": how, "status": "not drawn", "error": f"{type(exc).__name__}: {exc}"} for how in seeds]
     t_render = time.perf_counter() - t0
     rows = []
     for how in seeds:
@@ -92,12 +97,19 @@ def _metrics(res, truth) -> dict:
     }
 
 
+def _not_drawn(rows: list[dict]) -> str:
+    cases = sorted({(r["shape"], r["modality"], r["resolution"], r.get("error", "")) for r in rows
+                    if r.get("status") == "not drawn"})
+    return "; ".join(f"shape {s} {m} {res} ({err[:80]})" for s, m, res, err in cases)
+
+
 def _fmt(v, nd=3):
     return "—" if v is None else f"{v:.{nd}f}"
 
 
 def markdown(rows: list[dict], command: str) -> str:
     ok = [r for r in rows if r.get("status") == "ok"]
+    drawn = [r for r in rows if r.get("status") != "not drawn"]
     lines = [
         "# Accuracy on label-driven CTA/MRA cases",
         "",
@@ -109,7 +121,8 @@ def markdown(rows: list[dict], command: str) -> str:
         "",
         f"    {command}",
         "",
-        f"{len(ok)} of {len(rows)} runs reconstructed.",
+        f"{len(ok)} of {len(drawn)} runs reconstructed"
+        + (f" ({len(rows) - len(drawn)} cases the generator could not draw: {_not_drawn(rows)})." if len(drawn) < len(rows) else "."),
         "",
         "Targets: wall within 1.5 mm of the surface >= 95 % per segment; surface median <= 0.25 mm, p95 <= 0.8 mm; "
         "no branch, ventricle or pulmonary artery in the mask beyond 2 mm of the aortic wall. The aortic root "
@@ -119,7 +132,7 @@ def markdown(rows: list[dict], command: str) -> str:
         "| shape | mod | res | orient. | seed | wall<=1.5 mm root / asc / arch / desc | median mm | p95 mm | cl in lumen | leak mm3 (br/ven/PA) | stops |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
+    for r in drawn:
         head = f"| {r['shape']} | {r['modality']} | {r['resolution']} | {r['orientation']} | {r['seed']} |"
         if r.get("status") != "ok":
             lines.append(f"{head} failed: {r.get('error', '')[:90]} | | | | | |")
