@@ -306,3 +306,20 @@ def test_sections_too_close_to_a_neighbour_are_tilted_to_the_neighbours_mean_nor
     for j in (0, 1, 2, 5, 6):
         np.testing.assert_allclose(frames[j], np.eye(3), atol=1e-12)
     np.testing.assert_allclose(frames[4].T @ frames[4], np.eye(3), atol=1e-12)
+
+
+def test_a_long_run_of_left_out_sections_is_refused():
+    """The loft bridges a few left-out sections, not a vessel's length of them (a label-driven
+    CT once lost its whole descending aorta's sections and the net reached a metre off)."""
+    from aortaiga.errors import GeometryError
+    from aortaiga.pipeline import _MAX_BRIDGED, _check_bridged
+
+    stations = np.arange(40) * 7.5
+    few = np.zeros(40, bool)
+    few[[3, 4, 5, 20]] = True
+    few[10 : 10 + _MAX_BRIDGED] = True
+    _check_bridged(few, stations)  # bridged
+    many = np.zeros(40, bool)
+    many[12 : 13 + _MAX_BRIDGED] = True
+    with pytest.raises(GeometryError, match=r"s = 90.0 to 150.0 mm \(9 in a row\)"):
+        _check_bridged(many, stations)

@@ -854,10 +854,46 @@ def _leave_out_failed(sections: Sections, degree: int) -> _KeptSections:
     sections = sections.without_bumps()
     flagged |= _crossing_sections(np.asarray(sections.points), np.asarray(sections.centres),
                                   np.asarray(sections.frames)[:, :, 2], ~flagged)
+    _check_bridged(flagged, np.asarray(sections.stations_mm))
     dropped = [float(x) for x in np.asarray(sections.stations_mm)[flagged]]
     if np.count_nonzero(~flagged) >= degree + 2 and dropped:
         return _KeptSections(sections.select(~flagged), dropped)
     return _KeptSections(sections, [])
+
+
+#: The most sections in a row the loft may bridge where they are left out (failed, or crossing
+#: their neighbours): four radii of vessel at the default spacing of half a radius. Past that
+#: the surface has nothing to follow (a label-driven CT once lost all 38 sections of its
+#: descending aorta this way, and the loft's net reached a metre off).
+_MAX_BRIDGED = 8
+
+
+def _check_bridged(left_out: np.ndarray, stations_mm: np.ndarray) -> None:
+    """Refuse to loft over a run of more than :data:`_MAX_BRIDGED` left-out sections.
+
+    Args:
+        left_out: ``(S,)`` bool, the sections left out.
+        stations_mm: ``(S,)`` their stations along the centerline, mm.
+
+    Raises:
+        GeometryError: such a run, named by its stations.
+    """
+    runs, start = [], None
+    for i, out in enumerate(np.append(np.asarray(left_out, bool), False)):
+        if out and start is None:
+            start = i
+        elif not out and start is not None:
+            runs.append((start, i - 1))
+            start = None
+    long = [(a, b) for a, b in runs if b - a + 1 > _MAX_BRIDGED]
+    if long:
+        a, b = max(long, key=lambda r: r[1] - r[0])
+        raise GeometryError(
+            f"the sections from s = {stations_mm[a]:.1f} to {stations_mm[b]:.1f} mm ({b - a + 1} in a row) failed or "
+            "cross their neighbours, and a surface lofted over them would follow nothing there; the lumen could "
+            "not be cut across there: check the series there (a neighbour touching the aorta, the slice spacing) "
+            "or give --first-slice/--last-slice to leave that part out"
+        )
 
 
 def _announce_sections(stage: SectionsStage, options: ReconstructOptions, say: Progress) -> None:
