@@ -94,7 +94,6 @@ def test_image_physics_and_truth(ct_case):
     assert contact.max() - contact.min() >= 15.0
 
 
-
 def test_leak_metric_counts_branches_not_the_distal_aorta(ct_case):
     """The label's lumen past its centerline's last (distal) station is the descending aorta,
     cut by the label's volume: not a leak (it was counted as a branch, up to 640 mm3 a run);
@@ -118,6 +117,11 @@ def test_leak_metric_counts_branches_not_the_distal_aorta(ct_case):
     assert branches["branch"] > 200.0, branches
     # the label's own distal lumen is coded aorta, its branches' lumen branch
     assert np.mean(truth.labels[tuple(idx[s > end - 30.0].T)] == 9) > 0.95
+    # the ventricle's blood beyond 2 mm of the root counts as the ventricle
+    heart = np.zeros(truth.labels.shape, bool)
+    heart[truth.labels == 6] = True
+    assert truth.leaks(heart, truth.affine)["ventricle"] > 1000.0
+
 
 def _targets(report, truth, track):
     t = report["truth"]

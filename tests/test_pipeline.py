@@ -310,16 +310,21 @@ def test_sections_too_close_to_a_neighbour_are_tilted_to_the_neighbours_mean_nor
 
 def test_a_long_run_of_left_out_sections_is_refused():
     """The loft bridges a few left-out sections, not a vessel's length of them (a label-driven
-    CT once lost its whole descending aorta's sections and the net reached a metre off)."""
+    CT once lost its whole descending aorta's sections and the net reached a metre off). The
+    gap is measured in radii, so denser sections (--sections) may leave more out in a row."""
     from aortaiga.errors import GeometryError
-    from aortaiga.pipeline import _MAX_BRIDGED, _check_bridged
+    from aortaiga.pipeline import _MAX_BRIDGED_RADII, _check_bridged
 
-    stations = np.arange(40) * 7.5
+    radius = 15.0
+    stations = np.arange(40) * 0.5 * radius  # the default spacing, half a radius
     few = np.zeros(40, bool)
     few[[3, 4, 5, 20]] = True
-    few[10 : 10 + _MAX_BRIDGED] = True
-    _check_bridged(few, stations)  # bridged
+    few[10:18] = True  # eight in a row: 4.5 radii between the kept neighbours
+    _check_bridged(few, stations, radius)
     many = np.zeros(40, bool)
-    many[12 : 13 + _MAX_BRIDGED] = True
+    many[12:21] = True  # nine in a row: 5 radii
     with pytest.raises(GeometryError, match=r"s = 90.0 to 150.0 mm \(9 in a row\)"):
-        _check_bridged(many, stations)
+        _check_bridged(many, stations, radius)
+    # the same nine at a quarter-radius spacing bridge 2.5 radii
+    _check_bridged(many, np.arange(40) * 0.25 * radius, radius)
+    assert _MAX_BRIDGED_RADII == pytest.approx(4.5)

@@ -712,7 +712,7 @@ def _sections(loaded: Loaded, track: TrackingResult, centerline: CenterlineStage
     stations = centerline.centerline.stations(count=n_sections, margin_mm=ends.margin_mm)
     frames = _end_tilted_frames(centerline.centerline, stations, ends)
     sections = _sample_untangled(loaded.axial, track, centerline, stations, options, frames)
-    sections, left_out = _leave_out_failed(sections, options.degree)
+    sections, left_out = _leave_out_failed(sections, options.degree, centerline.radius_mm or 10.0)
     return SectionsStage(sections, n_sections, ends.margin_mm, left_out)
 
 
@@ -836,7 +836,7 @@ class _KeptSections(NamedTuple):
     left_out_s_mm: list[float]
 
 
-def _leave_out_failed(sections: Sections, degree: int) -> _KeptSections:
+def _leave_out_failed(sections: Sections, degree: int, radius_mm: float) -> _KeptSections:
     """The sections to loft, and the stations (mm) of those left out.
 
     Failed interior sections (:data:`_HARD_FLAGS`) are left out; the surface bridges them
@@ -847,52 +847,52 @@ def _leave_out_failed(sections: Sections, degree: int) -> _KeptSections:
     them out would open gaps the loft bridges wrongly; what bump a branch base still makes is
     cut back to the neighbouring sections (``without_bumps``). Of two sections that cut each
     other the interior one goes (a loft would fold). Nothing is left out where fewer than
-    ``degree + 2`` sections would remain.
+    ``degree + 2`` sections would remain, and a gap longer than :data:`_MAX_BRIDGED_RADII`
+    ``radius_mm`` (the median tracked radius, mm) is refused (:func:`_check_bridged`).
     """
     flagged = (np.asarray(sections.flags) & _HARD_FLAGS) != 0
     flagged[[0, -1]] = False
     sections = sections.without_bumps()
     flagged |= _crossing_sections(np.asarray(sections.points), np.asarray(sections.centres),
                                   np.asarray(sections.frames)[:, :, 2], ~flagged)
-    _check_bridged(flagged, np.asarray(sections.stations_mm))
+    _check_bridged(flagged, np.asarray(sections.stations_mm), radius_mm)
     dropped = [float(x) for x in np.asarray(sections.stations_mm)[flagged]]
     if np.count_nonzero(~flagged) >= degree + 2 and dropped:
         return _KeptSections(sections.select(~flagged), dropped)
     return _KeptSections(sections, [])
 
 
-#: The most sections in a row the loft may bridge where they are left out (failed, or crossing
-#: their neighbours): four radii of vessel at the default spacing of half a radius. Past that
-#: the surface has nothing to follow (a label-driven CT once lost all 38 sections of its
-#: descending aorta this way, and the loft's net reached a metre off).
-_MAX_BRIDGED = 8
+#: The longest gap, in radii of the vessel, the loft may bridge where sections are left out
+#: (failed, or crossing their neighbours) between two kept ones: eight sections in a row at the
+#: default spacing of half a radius. Past that the surface has nothing to follow (a label-driven
+#: CT once lost all 38 sections of its descending aorta, and the loft's net reached a metre off).
+_MAX_BRIDGED_RADII = 4.5
 
 
-def _check_bridged(left_out: np.ndarray, stations_mm: np.ndarray) -> None:
-    """Refuse to loft over a run of more than :data:`_MAX_BRIDGED` left-out sections.
+def _check_bridged(left_out: np.ndarray, stations_mm: np.ndarray, radius_mm: float) -> None:
+    """Refuse to loft over a gap longer than :data:`_MAX_BRIDGED_RADII` ``radius_mm``.
 
     Args:
-        left_out: ``(S,)`` bool, the sections left out.
-        stations_mm: ``(S,)`` their stations along the centerline, mm.
+        left_out: ``(S,)`` bool, the sections left out (the two end sections never are).
+        stations_mm: ``(S,)`` their stations along the centerline, mm, increasing.
+        radius_mm: the vessel's radius, mm.
 
     Raises:
-        GeometryError: such a run, named by its stations.
+        GeometryError: such a gap, named by the stations left out in it.
     """
-    runs, start = [], None
-    for i, out in enumerate(np.append(np.asarray(left_out, bool), False)):
-        if out and start is None:
-            start = i
-        elif not out and start is not None:
-            runs.append((start, i - 1))
-            start = None
-    long = [(a, b) for a, b in runs if b - a + 1 > _MAX_BRIDGED]
-    if long:
-        a, b = max(long, key=lambda r: r[1] - r[0])
+    out = np.concatenate([[False], np.asarray(left_out, bool), [False]]).astype(np.int8)
+    first = np.flatnonzero(np.diff(out) == 1)  # the runs of left-out sections: [first, last]
+    last = np.flatnonzero(np.diff(out) == -1) - 1
+    st = np.asarray(stations_mm, dtype=np.float64)
+    gap = st[np.minimum(last + 1, len(st) - 1)] - st[np.maximum(first - 1, 0)]
+    if len(gap) and gap.max() > _MAX_BRIDGED_RADII * radius_mm:
+        k = int(np.argmax(gap))
+        a, b = int(first[k]), int(last[k])
         raise GeometryError(
-            f"the sections from s = {stations_mm[a]:.1f} to {stations_mm[b]:.1f} mm ({b - a + 1} in a row) failed or "
-            "cross their neighbours, and a surface lofted over them would follow nothing there; the lumen could "
-            "not be cut across there: check the series there (a neighbour touching the aorta, the slice spacing) "
-            "or give --first-slice/--last-slice to leave that part out"
+            f"the sections from s = {st[a]:.1f} to {st[b]:.1f} mm ({b - a + 1} in a row) failed or cross their "
+            f"neighbours, and a surface lofted over the {gap[k]:.0f} mm between their kept neighbours would follow "
+            "nothing there: the lumen could not be cut across there; check the series there (a neighbour "
+            "touching the aorta, the slice spacing) or give --first-slice/--last-slice to leave that part out"
         )
 
 

@@ -349,7 +349,8 @@ class ProperTube:
         return np.array([_frame(v) for v in self.normals])  # (S, 2, 3)
 
     def excess(self, points, open_end: bool = False) -> np.ndarray:
-        """``(N,)`` excess (mm) of ``(N, 3)`` points (label frame). ``open_end``: past the
+        """``(N,)`` excess (mm) of ``(N, 3)`` points (mm, in the label's own frame, before the
+        phantom's warp). ``open_end``: past the
         last (distal) station only the radial excess counts -- the label's lumen runs on there
         to where the label volume was cut, a radius or so beyond the centerline's last
         station (:func:`_root_to_end_path` ends it at the deepest point), and that lumen is the
