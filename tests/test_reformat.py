@@ -110,7 +110,8 @@ def test_oblique_resampling_is_exact_for_linear_images_and_covers_the_volume(ang
     corners = vol.index_to_lps(np.array(list(itertools.product(*[(0, n - 1) for n in shape]))))
     ci = ax.lps_to_index(corners)
     assert np.all(ci >= -1e-9) and np.all(ci <= np.array(ax.shape) - 1 + 1.0)
-    assert sorted(np.round(ax.spacing, 12)) == sorted(np.round(spacing, 12))
+    # (compared to round-off: rounding to 12 digits split two equal spacings at a rounding edge)
+    np.testing.assert_allclose(np.sort(ax.spacing), np.sort(spacing), rtol=1e-12, atol=0)
 
 
 def test_resample_to_grid_cubic_and_slabs_agree_with_one_shot():
