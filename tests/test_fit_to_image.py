@@ -191,6 +191,42 @@ def test_refined_tube_lies_on_the_edge_and_is_deterministic(tube, start_radius):
     assert np.array_equal(np.asarray(again.surface.control_points), np.asarray(out.surface.control_points))
 
 
+def test_subdivided_fit_keeps_the_finer_knots_and_lies_on_the_edge(tube):
+    """``subdivide=2``: the fit runs on the lofted surface with every knot span split in two
+    (exact, so the start is the same surface) and returns that finer surface, on the edge."""
+    from aortaiga.splines.refine import refine
+
+    vol, axis, centre = tube
+    surface = _tube_surface(axis, centre, 9.4, wobble=0.15, seed=94)
+    img = lumen_image(vol, np.asarray(evaluate_host(surface, *np.meshgrid([0.0, 0.5], [0.0, 1.0]))).reshape(-1, 3), margin_mm=12.0)
+    out = refine_to_image(surface, img, RefineOptions(subdivide=2))
+    finer = refine(surface, h=2)
+    for k0, k1 in zip(finer.knots, out.surface.knots):
+        assert np.array_equal(np.asarray(k0), np.asarray(k1))
+    assert out.report.subdivide == 2
+    assert np.asarray(out.surface.control_points).shape == np.asarray(finer.control_points).shape
+    after = np.abs(_radial_error(out.surface, axis, centre, 9.0))
+    before = np.abs(_radial_error(surface, axis, centre, 9.0))
+    assert np.median(after) < 0.1 and np.median(after) < 0.3 * np.median(before)
+    assert out.report.min_jacobian_relative >= 0.3
+
+
+def test_subdivide_options_are_checked_and_reach_reconstruct():
+    from aortaiga import cli
+    from aortaiga.reconstruct_options import ReconstructOptions
+
+    with pytest.raises(FittingError, match="subdivide"):
+        RefineOptions(subdivide=5)
+    assert RefineOptions().bending_weight == 0.05 and RefineOptions(subdivide=2).bending_weight == 0.002
+    assert RefineOptions(subdivide=2, bending=0.1).bending_weight == 0.1
+    with pytest.raises(InputError, match="--refine-to-image"):
+        ReconstructOptions(refine_subdivide=2)
+    with pytest.raises(InputError, match="between 1 and 4"):
+        ReconstructOptions(refine_image=True, refine_subdivide=0)
+    args = cli.build_parser().parse_args(["reconstruct", "x", "-o", "y", "--refine-to-image", "--refine-subdivide", "2"])
+    assert cli._reconstruct_options(args)["refine_subdivide"] == 2
+
+
 def test_refine_refuses_what_it_cannot_fit(tube):
     vol, axis, centre = tube
     img = lumen_image(vol, centre[None] + np.zeros((1, 3)), margin_mm=12.0)

@@ -179,6 +179,10 @@ def _add_reconstruct_options(p) -> None:
     p.add_argument("--refine-to-image", action="store_true",
                    help="after the loft, fit the surface's control points to the image's lumen edge "
                         "(sub-voxel; aortaiga.fitting.refine_to_image; its solve goes to report.json)")
+    p.add_argument("--refine-subdivide", type=int, default=1, metavar="N",
+                   help="with --refine-to-image: split every knot span of the lofted surface into N (1-4) "
+                        "before the fit, so it can follow the wall's detail (N^2 times the control points; "
+                        "default 1)")
     p.add_argument("--volumes", action="store_true",
                    help="also write the lumen as a solid NURBS O-grid (lumen_volume.json) and the wall as a "
                         "2 mm solid (wall.json), with their Jacobian checks in report.json")
@@ -202,6 +206,7 @@ def _reconstruct_options(args) -> dict:
         trust_orientation=args.trust_orientation,
         figures=not args.no_figures,
         refine_image=args.refine_to_image,
+        refine_subdivide=args.refine_subdivide,
         volumes=args.volumes,
     )
 
@@ -221,6 +226,10 @@ def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="write the synthetic thoracic phantom as DICOM and reconstruct it")
     p.add_argument("-o", "--output", default="demo-out", help="output folder (default: demo-out)")
     p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--refine-subdivide", type=int, default=1, metavar="N",
+                   help="with --refine-to-image: split every knot span of the lofted surface into N (1-4) "
+                        "before the fit, so it can follow the wall's detail (N^2 times the control points; "
+                        "default 1)")
     p.add_argument("--volumes", action="store_true",
                    help="also write the solid lumen (lumen_volume.json) and wall (wall.json)")
 

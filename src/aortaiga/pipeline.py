@@ -37,7 +37,7 @@ from .errors import (AortaigaError, FittingError, GeometryError, InputError, Ori
                      OutputFolderError, SeedError, TrackingError)
 from .file_commands import patch_elements
 from .fitting import FitOptions, LoftOptions, interpolate_closed, loft
-from .fitting.image import refine_to_image
+from .fitting.image import RefineOptions, refine_to_image
 from .geometry import (FLAG_BORDER, FLAG_NOT_STAR, FLAG_OUTSIDE, Centerline, SectionOptions, Sections,
                        fit_centerline, label_segments, sagittal_check, sample_sections)
 from .iga.files import write_bezier, write_nurbs
@@ -910,7 +910,7 @@ def _surface(volume, sections: Sections, options: ReconstructOptions, clock: _St
     surface, refinement = lofted, None
     if options.refine_image:
         with clock("refine_to_image"):
-            surface, refinement = _refine_to_image(lofted, volume)
+            surface, refinement = _refine_to_image(lofted, volume, RefineOptions(subdivide=options.refine_subdivide))
         if refinement["applied"]:
             clock.say(f"refined to the image: edge offset {refinement['edge_offset_before_mm']:.3f} -> "
                       f"{refinement['edge_offset_after_mm']:.3f} mm, {sum(refinement['steps'])} steps")
@@ -939,13 +939,13 @@ class _Refinement(NamedTuple):
     report: dict
 
 
-def _refine_to_image(surface, volume) -> _Refinement:
+def _refine_to_image(surface, volume, options: RefineOptions) -> _Refinement:
     """The lofted ``surface`` fitted to the lumen edge of ``volume`` (the series as acquired:
     its own voxels, whose box the edge model assumes). Where the fit cannot be made the lofted
     surface stands and the report says why."""
     try:
         image = lumen_image(volume, sample_surface(surface, n_u=48, per_element_v=2).points)
-        result = refine_to_image(surface, image)
+        result = refine_to_image(surface, image, options)
     except (FittingError, InputError) as exc:
         warnings.warn(f"refine-to-image left out: {exc}", UserWarning, stacklevel=4)
         return _Refinement(surface, {"applied": False, "reason": str(exc)})

@@ -43,10 +43,13 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
+import scipy.sparse as sp
 
 from ..errors import FittingError
 from ..splines.host import derivatives_host, design_matrix_host
+from ..splines.refine import refine
 from ..splines.spline import NURBS
+from ._block_cholesky import WhiteningMap, block_cholesky
 from ._bucket import bucket_size
 
 __all__ = ["RefineOptions", "RefineReport", "RefineResult", "RefineProblem", "refine_to_image", "refine_problem"]
@@ -58,7 +61,15 @@ class RefineOptions:
 
     Attributes:
         samples_per_element: Gauss points per element and direction (``n_g``; ``n_g^2`` per element).
-        bending: weight of the displacement's thin-plate energy, relative to the data's stiffness.
+        subdivide: split every knot span of the surface into this many (exact knot insertion,
+            :func:`aortaiga.splines.refine`) before the fit: ``subdivide**2`` times the control
+            points, so the fit can follow a real wall's detail between the lofted sections and
+            around them. The result keeps the finer knots.
+        bending: weight of the displacement's thin-plate energy, relative to the data's
+            stiffness; ``None``: 0.05 on the lofted net, 0.002 on a subdivided one (a second
+            difference on a net ``s`` times finer is ``s^2`` times smaller, and the finer net is
+            there to follow detail; measured on label-driven and analytic cases,
+            docs/accuracy.md).
         anchoring: weight of the displacement itself, relative to the data's stiffness.
         min_jacobian: ``min |S_u x S_v| / median`` is kept above this (or above half the
             start surface's, where that is lower).
@@ -74,7 +85,8 @@ class RefineOptions:
     """
 
     samples_per_element: int = 3
-    bending: float = 0.05
+    subdivide: int = 1
+    bending: float | None = None
     anchoring: float = 1e-3
     min_jacobian: float = 0.3
     passes: int = 2
@@ -88,7 +100,10 @@ class RefineOptions:
     def __post_init__(self):
         checks = [
             (self.samples_per_element >= 1, "samples_per_element must be at least 1"),
-            (self.bending >= 0 and np.isfinite(self.bending), "bending must be a non-negative number"),
+            (isinstance(self.subdivide, (int, np.integer)) and 1 <= self.subdivide <= 4,
+             "subdivide must be a whole number from 1 to 4"),
+            (self.bending is None or (self.bending >= 0 and np.isfinite(self.bending)),
+             "bending must be a non-negative number (or None for the default)"),
             (self.anchoring > 0 and np.isfinite(self.anchoring), "anchoring must be a positive number"),
             (0 <= self.min_jacobian < 1, "min_jacobian must lie in [0, 1)"),
             (self.passes >= 1 and self.max_steps >= 1 and self.cg_steps >= 1,
@@ -100,6 +115,13 @@ class RefineOptions:
         for ok, message in checks:
             if not ok:
                 raise FittingError(f"RefineOptions: {message}")
+
+    @property
+    def bending_weight(self) -> float:
+        """``bending``, or its default for ``subdivide``."""
+        if self.bending is not None:
+            return float(self.bending)
+        return 0.05 if self.subdivide == 1 else 0.002
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +139,7 @@ class RefineReport:
         displacement_median_mm, displacement_max_mm: of the surface samples, start to end.
         min_jacobian_relative: ``min |S_u x S_v| / median`` of the result at the samples.
         samples, unknowns: sizes of the problem.
+        subdivide: how many parts each knot span of the input was split into before the fit.
         seconds: wall time (the first call on a new bucket of sizes includes compiling).
     """
 
@@ -133,6 +156,7 @@ class RefineReport:
     min_jacobian_relative: float
     samples: int
     unknowns: int
+    subdivide: int
     seconds: float
 
     def as_dict(self) -> dict:
@@ -141,7 +165,8 @@ class RefineReport:
 
 @dataclasses.dataclass(frozen=True)
 class RefineResult:
-    """:func:`refine_to_image`'s output: the refined ``surface`` (same knots, degrees and
+    """:func:`refine_to_image`'s output: the refined ``surface`` (same knots, split
+    ``RefineOptions.subdivide`` times, degrees and
     weights as the input; LPS mm) and its :class:`RefineReport`."""
 
     surface: NURBS
@@ -171,7 +196,9 @@ class RefineProblem(eqx.Module):
     bend: jax.Array       # () sqrt(bending * stiffness)
     anchor: jax.Array     # () sqrt(anchoring * stiffness)
     v_mask: jax.Array     # (n_v,) 1 for real control columns
-    scale: jax.Array      # (n_u, n_v) offsets per unit of the solver's variable (Jacobi scaling, mm)
+    whiten: WhiteningMap  # offsets (mm) from the solver's variable: a = L^{-T} b, L L^T = the start's
+    #                       Gauss-Newton matrix (so conjugate gradients need few steps)
+    unit_mm: jax.Array    # () median offset per unit of the solver's variable (the tolerances' scale)
 
     def points(self, a):
         """The surface points at the samples, ``(n_su, n_sv, 3)`` mm (what the data term reads)."""
@@ -185,6 +212,10 @@ class RefineProblem(eqx.Module):
     def residuals(self, a, args=None):
         """The residual pytree ``(data, bending, anchoring)`` at offsets ``a`` ``(n_u, n_v)`` mm."""
         data = self.data_weight * (self.field(self.points(a) + self.inset) - self.level)
+        return (data, *self.regularisation(a))
+
+    def regularisation(self, a):
+        """The residuals' linear terms ``(bending, anchoring)`` at offsets ``a`` ``(n_u, n_v)`` mm."""
         m = self.v_mask[None, :]
         Dm = a * m
         duu = jnp.roll(Dm, -1, 0) - 2.0 * Dm + jnp.roll(Dm, 1, 0)
@@ -193,7 +224,7 @@ class RefineProblem(eqx.Module):
         pair = (self.v_mask[:-1] * self.v_mask[1:])[None, :]
         duv = (jnp.roll(Dm, -1, 0)[:, 1:] - jnp.roll(Dm, -1, 0)[:, :-1] - Dm[:, 1:] + Dm[:, :-1]) * pair
         bending = (self.bend * duu, self.bend * dvv, self.bend * np.sqrt(2.0) * duv)
-        return data, bending, self.anchor * Dm
+        return bending, self.anchor * Dm
 
     def loss(self, a):
         """``0.5 * sum of squared residuals`` (what the solve minimises)."""
@@ -337,15 +368,31 @@ def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = R
     # ramp slope of a box-blurred step: contrast over its full width
     slope = np.maximum(est.contrast, 0.0) / (2.0 * est.half_width_mm)
     stiffness = _data_stiffness(lay, weight, slope, sigma)
+    v_mask = (np.arange(lay.n_v_pad) < lay.n_v).astype(np.float64)
+    gain = weight * (_normal_slope(image, flat(S + inset[:, : lay.n_sv]), flat(normal), est.half_width_mm) / sigma) ** 2
+    H = _normal_matrix(lay, gain, v_mask, options.bending_weight * stiffness, options.anchoring * stiffness)
+    # column-major blocks of p_v + 1 control columns: the matrix is block tridiagonal
+    order = np.arange(lay.n_u * lay.n_v_pad).reshape(lay.n_v_pad, lay.n_u).T.reshape(-1)
+    order = np.argsort(order)  # the flattened (n_u, n_v_pad) variable's entry at each matrix row
+    whiten = block_cholesky(H, (lay.knots[3] + 1) * lay.n_u, order)
+    unit_mm = np.median(1.0 / np.sqrt(H.diagonal().reshape(lay.n_v_pad, lay.n_u)[: lay.n_v]))
     problem = RefineProblem(
         image.field(), jnp.asarray(base), jnp.asarray(_control_normals(surface, lay)), jnp.asarray(lay.weights),
         jnp.asarray(lay.Bu), *_sparse_rows(lay.Bv, lay.knots[3]), jnp.asarray(inset),
         jnp.asarray(level), jnp.asarray(dw),
-        jnp.asarray(np.sqrt(options.bending * stiffness)), jnp.asarray(np.sqrt(options.anchoring * stiffness)),
-        jnp.asarray((np.arange(lay.n_v_pad) < lay.n_v).astype(np.float64)),
-        jnp.asarray(_jacobi_scale(lay, weight, slope, sigma, options, stiffness)))
+        jnp.asarray(np.sqrt(options.bending_weight * stiffness)), jnp.asarray(np.sqrt(options.anchoring * stiffness)),
+        jnp.asarray(v_mask), whiten, jnp.asarray(unit_mm))
     facts = {"samples": flat(S), "slope": slope, "weight": weight, "sigma": sigma, "layout": lay}
     return problem, facts
+
+
+def _normal_slope(image, points, normals, half_width) -> np.ndarray:
+    """The image's derivative along ``normals`` at ``points`` ``(M, 3)`` mm, by central
+    differences over a quarter of the edge ramp's half width (intensity per mm, ``(M,)``): the
+    data term's Jacobian per unit offset, for the preconditioner (where noise steepens the
+    trilinear image's slope, the ramp model's contrast / width is off by up to 2x)."""
+    h = (0.25 * half_width)[:, None]
+    return (image.sample(points + h * normals) - image.sample(points - h * normals)) / (2.0 * h[:, 0])
 
 
 def _smoothed_level(level: np.ndarray, weight: np.ndarray, n_g: int) -> np.ndarray:
@@ -405,16 +452,61 @@ def _control_normals(surface: NURBS, lay: _Layout) -> np.ndarray:
     return out
 
 
-def _jacobi_scale(lay: _Layout, weight, slope, sigma, options: RefineOptions, stiffness: float) -> np.ndarray:
-    """``1 / sqrt(diag(J^T J))`` per unknown (data, bending and anchoring), ``(n_u, n_v_pad)``:
-    the solver works in these units, so that conjugate gradients converge in a few tens of
-    steps although the data's weight varies from sample to sample (Marquardt's scaling)."""
-    Bu2 = lay.Bu**2
-    Bv2 = lay.Bv[: lay.n_sv] ** 2
-    g = (weight * (slope / sigma) ** 2).reshape(Bu2.shape[0], lay.n_sv)
-    diag = np.einsum("ai,ab,bj->ij", Bu2, g, Bv2, optimize=True)  # (n_u, n_v_pad)
-    diag = diag + stiffness * (options.bending * 20.0 + options.anchoring)
-    return 1.0 / np.sqrt(diag)
+def _normal_matrix(lay: _Layout, data_gain, v_mask, bending: float, anchoring: float):
+    """The Gauss-Newton matrix ``J^T J`` of the problem at its start, ``(N, N)`` sparse with
+    ``N = n_u n_v_pad`` in column-major order (row ``j n_u + i`` for control point ``(i, j)``).
+
+    The data term's Jacobian is modelled as each sample's ramp slope along the normal
+    (``d r_k / d a_ij ~ sqrt(gain_k) R_ij(u_k, v_k)``, ``gain_k = w_k (slope_k / sigma)^2``,
+    ``data_gain`` ``(n_su * n_sv,)``); bending and anchoring are :meth:`RefineProblem.residuals`'
+    linear maps, exactly; padded columns get the identity. It serves as the solve's
+    preconditioner (:mod:`._block_cholesky`), so a model of the data term is enough.
+    """
+    U, V, p_u, p_v = lay.knots
+    n_u, n_v = lay.n_u, lay.n_v_pad
+    Bu, Bv = lay.Bu, lay.Bv[: lay.n_sv]
+    wts = lay.weights  # (n_u, n_v_pad)
+    W = np.einsum("ai,ij,bj->ab", Bu, wts, Bv, optimize=True)  # rational denominators (1 for B-splines)
+    c = data_gain.reshape(Bu.shape[0], lay.n_sv) / np.maximum(W, 1e-300) ** 2
+    T = np.einsum("ab,ai,ak->ikb", c, Bu, Bu, optimize=True)  # (n_u, n_u, n_sv)
+    rows, cols, vals = [], [], []
+    ii, kk = np.meshgrid(np.arange(n_u), np.arange(n_u), indexing="ij")
+    for dj in range(p_v + 1):
+        Hd = np.einsum("ikb,bj->ikj", T, Bv[:, : n_v - dj] * Bv[:, dj:], optimize=True)  # (n_u, n_u, n_v - dj)
+        Hd = Hd * wts[:, None, : n_v - dj] * wts[None, :, dj:]
+        j = np.arange(n_v - dj)
+        r = (j[None, None, :] * n_u + ii[..., None]).ravel()
+        q = ((j[None, None, :] + dj) * n_u + kk[..., None]).ravel()
+        v = Hd.ravel()
+        keep = v != 0
+        rows += [r[keep]] + ([q[keep]] if dj else [])
+        cols += [q[keep]] + ([r[keep]] if dj else [])
+        vals += [v[keep]] * (2 if dj else 1)
+    N = n_u * n_v
+    data = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N))
+    return data + _regularisation_matrix(n_u, v_mask, bending, anchoring)
+
+
+def _regularisation_matrix(n_u: int, v_mask, bending: float, anchoring: float):
+    """``bending (Duu^T Duu + Dvv^T Dvv + 2 Duv^T Duv) + anchoring M`` of
+    :meth:`RefineProblem.residuals` (column-major, ``n_u`` rows per control column), plus the
+    identity on the padded columns."""
+    n_v = v_mask.size
+    I_u = sp.identity(n_u, format="csr")
+    shift = sp.csr_matrix(np.roll(np.eye(n_u), 1, axis=1))  # (shift a)[i] = a[i + 1], periodic
+    Cu = shift - 2.0 * I_u + shift.T
+    Fu = shift - I_u
+    M = sp.diags(v_mask)
+    D1 = sp.diags([-np.ones(n_v - 1), np.ones(n_v - 1)], [0, 1], shape=(n_v - 1, n_v))
+    D2 = sp.diags([np.ones(n_v - 2), -2.0 * np.ones(n_v - 2), np.ones(n_v - 2)], [0, 1, 2], shape=(n_v - 2, n_v))
+    inner = sp.diags(v_mask[:-2] * v_mask[1:-1] * v_mask[2:])
+    pair = sp.diags(v_mask[:-1] * v_mask[1:])
+    Mk = sp.kron(M, I_u)
+    Duu = sp.kron(sp.identity(n_v), Cu) @ Mk
+    Dvv = sp.kron(inner @ D2, I_u) @ Mk
+    Duv = sp.kron(pair @ D1, Fu) @ Mk
+    reg = bending * (Duu.T @ Duu + Dvv.T @ Dvv + 2.0 * (Duv.T @ Duv)) + anchoring * Mk
+    return (reg + sp.kron(sp.diags(1.0 - v_mask), I_u)).tocsr()
 
 
 def _data_stiffness(lay: _Layout, weight, slope, sigma) -> float:
@@ -435,10 +527,10 @@ def _solve(problem: RefineProblem, D0, max_steps: int, cg_steps: int, rtol: floa
         solver = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=linear)
     else:
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=linear)
-    # the tolerances are given in mm; the solver's variable is the offset over its scale
-    sol = optx.least_squares(lambda b, _: problem.residuals(b * problem.scale), solver, D0 / problem.scale,
+    # the solver's variable is the whitened offset b (a = L^{-T} b); the tolerances are in its units
+    sol = optx.least_squares(lambda b, _: problem.residuals(problem.whiten(b)), solver, problem.whiten.forward(D0),
                              max_steps=max_steps, throw=False)
-    return sol.value * problem.scale, sol.stats["num_steps"], sol.result
+    return problem.whiten(sol.value), sol.stats["num_steps"], sol.result
 
 
 def _solve_stored(problem: RefineProblem, a0, atol, options: RefineOptions):
@@ -490,7 +582,7 @@ def _solve_regular(surface: NURBS, problem: RefineProblem, a0, options: RefineOp
     ``min |S_u x S_v| / median`` is below ``floor``; ``(a, steps, message)``, ``a`` = ``a0``
     when no try kept the surface regular."""
     # (an array: a Python float would be a static argument, one compilation per value)
-    atol = jnp.asarray(options.atol / float(np.median(np.asarray(problem.scale)[:, : lay.n_v])))
+    atol = jnp.asarray(options.atol / float(problem.unit_mm))
     for _ in range(3):
         a, n, code = _solve_stored(problem, a0, atol, options)
         if _min_jacobian(_candidate(surface, problem, a, lay), lay) >= floor:
@@ -510,7 +602,8 @@ def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOption
         options: :class:`RefineOptions`.
 
     Returns:
-        :class:`RefineResult`: the refined surface (same knots, degrees, weights) and the
+        :class:`RefineResult`: the refined surface (same knots, each span split
+        ``options.subdivide`` times, degrees, weights) and the
         report of the solve. Deterministic: the same input gives the same surface.
 
     Raises:
@@ -519,6 +612,8 @@ def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOption
     t0 = time.perf_counter()
     _check_surface(surface)
     _check_image(image)
+    if options.subdivide > 1:
+        surface = refine(surface, h=options.subdivide)
     lay = _layout(surface, options.samples_per_element)
     current, a = surface, None
     steps, converged, results = [], [], []
@@ -546,7 +641,7 @@ def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOption
         weighted_fraction=float(np.mean(first_facts["weight"] > 0.5)),
         displacement_median_mm=float(np.median(move)), displacement_max_mm=float(move.max()),
         min_jacobian_relative=_min_jacobian(current, lay),
-        samples=int(S1.shape[0]), unknowns=int(lay.n_u * lay.n_v),
+        samples=int(S1.shape[0]), unknowns=int(lay.n_u * lay.n_v), subdivide=int(options.subdivide),
         seconds=time.perf_counter() - t0)
     return RefineResult(current, report)
 
