@@ -91,6 +91,50 @@ def test_field_matches_scipy_trilinear_and_its_gradient_finite_differences():
     assert np.allclose(g, np.asarray(plain), rtol=1e-12, atol=1e-12 * np.abs(fd).max())
 
 
+def test_interpolation_bias_against_a_rendered_edge_and_the_1d_formula():
+    """:meth:`LumenImage.interpolation_bias_mm` against (a) the closed form along a voxel axis,
+    ``h t (1/2 - t) / (t + 1/2)`` for an edge at ``t h`` past a voxel centre, and (b) a
+    planar edge rendered into voxels by supersampling each box (independent of the box-spline
+    formula), read back by scipy's trilinear interpolation and bisected along the normal, on an
+    oblique anisotropic grid."""
+    from aortaiga.imaging.image_field import LumenImage
+
+    h = 1.6
+    img = LumenImage(np.zeros((2, 2, 2)), np.diag([2.0, h, h, 1.0]), 1.0, 1.0, 0.0)
+    t = np.linspace(0.02, 0.48, 12)
+    p = np.stack([np.zeros_like(t), np.zeros_like(t), t * h], axis=-1) + 5 * h
+    got = img.interpolation_bias_mm(p, np.tile([0.0, 0.0, 1.0], (t.size, 1)))
+    assert np.allclose(got, h * t * (0.5 - t) / (t + 0.5), rtol=0, atol=1e-7)
+
+    rng = np.random.default_rng(5)
+    affine = np.eye(4)
+    affine[:3, :3] = _rotation(4) @ np.diag([2.5, 0.9, 1.2])
+    shape, sub = (9, 15, 13), 6
+    centre_idx = (np.asarray(shape) - 1) / 2.0
+    grid = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, 3)
+    offs = (np.stack(np.meshgrid(*[(np.arange(sub) + 0.5) / sub - 0.5] * 3, indexing="ij"), -1).reshape(-1, 3))
+    biases = []
+    for _ in range(6):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        p0 = affine[:3, :3] @ (centre_idx + rng.uniform(-0.5, 0.5, 3)) + affine[:3, 3]
+        # each voxel: the fraction of its box's sub-samples on the inside of the plane
+        pts = (grid[:, None, :] + offs[None]) @ affine[:3, :3].T + affine[:3, 3]
+        frac = ((pts - p0) @ n <= 0).mean(axis=1).reshape(shape)
+        pic = LumenImage(frac, affine, 1.0, 1.0, 0.0)
+        lo, hi = -1.5, 1.5
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            inside = pic.sample(p0 + mid * n) > 0.5
+            lo, hi = (mid, hi) if inside else (lo, mid)
+        expect = 0.5 * (lo + hi)
+        assert pic.interpolation_bias_mm(p0[None], n[None])[0] == pytest.approx(expect, abs=0.01)
+        biases.append(expect)
+    # the rendering's own sub-sampling error is ~1/sub^3 of a voxel's fraction; the biases
+    # themselves are several times that (a zero prediction fails)
+    assert np.max(np.abs(biases)) > 0.04, biases
+
+
 def _plain_trilinear(field, p):
     idx = jnp.clip(field.index_of_lps[:, :3] @ p + field.index_of_lps[:, 3], 0.0, field.upper)
     base = jnp.clip(jnp.floor(idx), 0.0, field.upper - 1.0)

@@ -327,7 +327,8 @@ def _inner_reach(S: np.ndarray) -> np.ndarray:
 
 
 def _check_image(image) -> None:
-    missing = [m for m in ("field", "sample", "boundary", "blur_variance_mm2", "smoothed_noise_sigma")
+    missing = [m for m in ("field", "sample", "boundary", "blur_variance_mm2", "interpolation_bias_mm",
+                           "smoothed_noise_sigma")
                if not hasattr(image, m)]
     if missing:
         raise FittingError(
@@ -358,13 +359,16 @@ def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = R
     est = image.boundary(flat(S), flat(normal), flat(_inner_reach(S)), wall_mm=options.wall_mm)
     sigma = max(float(image.smoothed_noise_sigma), 1e-6 * float(np.max(np.abs(est.contrast)) or 1.0))
     shape = S.shape[:2]
-    weight = est.weight * _relative_contrast_weight(est.contrast.reshape(shape)).reshape(-1)
+    # the windows below span the same length of vessel however finely the net is split
+    weight = est.weight * _relative_contrast_weight(est.contrast.reshape(shape), rings=2 * options.subdivide).reshape(-1)
     level = np.zeros((S.shape[0], lay.n_sv_pad))
-    level[:, : lay.n_sv] = _smoothed_level(est.level.reshape(shape), weight.reshape(shape), options.samples_per_element)
+    level[:, : lay.n_sv] = _smoothed_level(est.level.reshape(shape), weight.reshape(shape),
+                                           options.samples_per_element * options.subdivide)
     dw = np.zeros_like(level)
     dw[:, : lay.n_sv] = (np.sqrt(weight) / sigma).reshape(shape)
     inset = np.zeros((S.shape[0], lay.n_sv_pad, 3))
-    inset[:, : lay.n_sv] = _curvature_inset(d, normal, image, est.half_width_mm.reshape(shape))
+    bias = image.interpolation_bias_mm(flat(S), flat(normal)).reshape(shape)
+    inset[:, : lay.n_sv] = _curvature_inset(d, normal, image, est.half_width_mm.reshape(shape)) + bias[..., None] * normal
     # ramp slope of a box-blurred step: contrast over its full width
     slope = np.maximum(est.contrast, 0.0) / (2.0 * est.half_width_mm)
     stiffness = _data_stiffness(lay, weight, slope, sigma)

@@ -249,6 +249,55 @@ class LumenImage:
         """The edge ramp's half width along unit ``normals`` (2.5 blur sigmas: 99 % of the step)."""
         return 2.5 * np.maximum(self.blur_sigma_mm(normals), 1e-3)
 
+    def interpolation_bias_mm(
+        self,
+        points: Float[npt.ArrayLike, "M 3"],
+        normals: Float[npt.ArrayLike, "M 3"],
+        steps: int = 4,
+    ) -> Float[np.ndarray, " M"]:
+        """Where the trilinear image's 50 % level lies along unit outward ``normals`` ``(M, 3)``
+        from a planar lumen edge through ``points`` ``(M, 3)`` LPS mm (mm, positive outward).
+
+        A box point-spread function samples the step's ramp at the voxel centres only; the
+        trilinear interpolant between them bends the ramp, and its midpoint moves with the
+        edge's position within the voxel: up to 0.086 voxel along an axis (1D: ``h t (1/2 - t)
+        / (t + 1/2)`` at offset ``t h``), 0.04 voxel median over random normals, repeating
+        voxel by voxel. This is that offset for each point: the crossing of the trilinear
+        interpolant of the exact box fractions (:func:`~aortaiga.imaging.phantom.box_fraction`)
+        of the eight voxels around it, by Newton's method from the edge (``steps`` steps; three
+        reach 1e-8 mm).
+        Zero where the image was smoothed (the Gaussian removes most of it; not modelled).
+        """
+        from .phantom import box_fraction
+
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        if self.smoothing_mm > 0 or p.shape[0] == 0:
+            return np.zeros(p.shape[0])
+        A, b = self.affine[:3, :3], self.affine[:3, 3]
+        A_inv = np.linalg.inv(A)
+        width = np.abs(n @ A).sum(axis=-1)  # the box-blurred ramp's full width along n
+        dn = n @ A_inv.T  # d(index) / dt
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.float64)
+        t = np.zeros(p.shape[0])
+        for _ in range(steps):
+            idx = (p + t[:, None] * n - b) @ A_inv.T
+            base = np.floor(idx)
+            fr = idx - base
+            g = np.zeros_like(t)
+            dg = np.zeros_like(t)
+            for c in corners:
+                centre = (base + c) @ A.T + b
+                f = box_fraction(np.einsum("ij,ij->i", centre - p, n), n, A)
+                w = np.where(c > 0, fr, 1.0 - fr)  # (M, 3) trilinear factors
+                dw = np.where(c > 0, 1.0, -1.0)
+                g += f * w.prod(axis=-1)
+                grad = np.stack([dw[0] * w[:, 1] * w[:, 2], w[:, 0] * dw[1] * w[:, 2], w[:, 0] * w[:, 1] * dw[2]], axis=-1)
+                dg += f * np.einsum("ij,ij->i", grad, dn)
+            step = np.where(dg < -1e-9, (g - 0.5) / np.where(dg < -1e-9, dg, -1.0), 0.0)
+            t = np.clip(t - step, -0.5 * width, 0.5 * width)
+        return t
+
     def blur_variance_mm2(
         self,
         directions: Float[npt.ArrayLike, "*points 3"],
