@@ -1,6 +1,6 @@
 """Cost and effect of ``reconstruct --refine-to-image`` (issue 16), measured in one run.
 
-    python benchmarks/bench_refine_to_image.py [--shape 96 416 512] [--modality MR] [--json out.json]
+    python benchmarks/bench_refine_to_image.py [--shape 96 416 512] [--modality MR] [--subdivide 1] [--json out.json]
 
 Writes the analytic phantom as a DICOM series, then runs the CLI as fresh processes (imports
 and JIT compilation included), alternating without and with ``--refine-to-image``, each
@@ -23,11 +23,12 @@ import time
 from pathlib import Path
 
 
-def run_cli(dicom: Path, out: Path, cache: Path, refine: bool) -> dict:
+def run_cli(dicom: Path, out: Path, cache: Path, refine: bool, subdivide: int = 1) -> dict:
     env = dict(os.environ, AORTAIGA_JAX_CACHE=str(cache))
     cmd = [sys.executable, "-m", "aortaiga.cli", "reconstruct", str(dicom), "-o", str(out), "--quiet", "--no-figures"]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd + (["--refine-to-image"] if refine else []), env=env, capture_output=True, text=True)
+    flags = ["--refine-to-image", "--refine-subdivide", str(subdivide)] if refine else []
+    proc = subprocess.run(cmd + flags, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"reconstruct failed ({proc.returncode}): {proc.stderr[-2000:]}")
@@ -37,10 +38,10 @@ def run_cli(dicom: Path, out: Path, cache: Path, refine: bool) -> dict:
             "steps": (report.get("refine_to_image") or {}).get("steps")}
 
 
-def accuracy(dicom: Path, out: Path, truth) -> dict:
+def accuracy(dicom: Path, out: Path, truth, subdivide: int = 1) -> dict:
     from aortaiga.pipeline import reconstruct
 
-    res = reconstruct(dicom, out, truth=truth, refine_image=True, figures=False)
+    res = reconstruct(dicom, out, truth=truth, refine_image=True, refine_subdivide=subdivide, figures=False)
     t = res.report["truth"]
     seg = {name: {"lofted_median": t["lofted"]["surface_by_segment_mm"][name]["median"],
                   "refined_median": v["median"],
@@ -54,6 +55,7 @@ def main() -> None:
     ap.add_argument("--shape", type=int, nargs=3, default=[96, 416, 512])
     ap.add_argument("--spacing", type=float, nargs=3, default=[2.5, 0.8, 0.8])
     ap.add_argument("--modality", default="MR")
+    ap.add_argument("--subdivide", type=int, default=1, help="--refine-subdivide of the runs with the fit")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series
@@ -67,17 +69,17 @@ def main() -> None:
         cache = tmp / "cache"
         for rep in range(2):
             for refine in (False, True):
-                r = run_cli(tmp / "dicom", tmp / f"out-{rep}-{int(refine)}", cache, refine)
+                r = run_cli(tmp / "dicom", tmp / f"out-{rep}-{int(refine)}", cache, refine, args.subdivide)
                 r.update(repeat=rep, refine=refine)
                 rows.append(r)
                 print(json.dumps(r))
-        acc = accuracy(tmp / "dicom", tmp / "acc", truth)
+        acc = accuracy(tmp / "dicom", tmp / "acc", truth, args.subdivide)
     warm = [r for r in rows if r["repeat"] == 1]
     base = next(r for r in warm if not r["refine"])
     with_refine = next(r for r in warm if r["refine"])
     rest = with_refine["total_s"] - with_refine["refine_s"]
     summary = {
-        "shape": args.shape, "modality": args.modality,
+        "shape": args.shape, "modality": args.modality, "subdivide": args.subdivide,
         "refine_s": with_refine["refine_s"], "rest_of_reconstruct_s": round(rest, 2),
         "refine_share_of_rest": round(with_refine["refine_s"] / rest, 3),
         "baseline_total_s": base["total_s"], "runs": rows, "accuracy": acc,

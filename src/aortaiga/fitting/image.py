@@ -66,7 +66,7 @@ class RefineOptions:
             points, so the fit can follow a real wall's detail between the lofted sections and
             around them. The result keeps the finer knots.
         bending: weight of the displacement's thin-plate energy, relative to the data's
-            stiffness; ``None``: 0.05 on the lofted net, 0.002 on a subdivided one (a second
+            stiffness; ``None``: 0.05 on the lofted net, 0.01 on a subdivided one (a second
             difference on a net ``s`` times finer is ``s^2`` times smaller, and the finer net is
             there to follow detail; measured on label-driven and analytic cases,
             docs/accuracy.md).
@@ -121,7 +121,7 @@ class RefineOptions:
         """``bending``, or its default for ``subdivide``."""
         if self.bending is not None:
             return float(self.bending)
-        return 0.05 if self.subdivide == 1 else 0.002
+        return 0.05 if self.subdivide == 1 else 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -327,7 +327,7 @@ def _inner_reach(S: np.ndarray) -> np.ndarray:
 
 
 def _check_image(image) -> None:
-    missing = [m for m in ("field", "sample", "boundary", "blur_variance_mm2", "interpolation_bias_mm",
+    missing = [m for m in ("field", "sample", "boundary", "blur_sigma_mm", "interpolation_bias_mm",
                            "smoothed_noise_sigma")
                if not hasattr(image, m)]
     if missing:
@@ -428,8 +428,12 @@ def _curvature_inset(d, normal, image, half_width) -> np.ndarray:
     """Where to read the image relative to each sample ``(n_su, n_sv, 3)`` mm: a blurred
     curved edge's 50 % level lies inside the edge by ``(s_1^2 k_1 + s_2^2 k_2) / 2`` (``k`` the
     normal curvatures along the surface's u and v, positive where the lumen is convex; ``s^2``
-    the blur's variance along them: the voxel box's and the smoothing's), so the level is read
-    that far inside. ``d``: the surface's derivatives to order 2 at the samples."""
+    the blur's variance along them as the trilinear image shows it, ``image.blur_sigma_mm``
+    squared: the voxel box's ``h^2 / 12``, the interpolation's ``h^2 / 6`` (linear
+    interpolation between voxel centres averages a curved level over the cell: on the analytic
+    phantom, noise free, leaving it out left the fitted surface 0.030 mm inside the truth, its
+    median distance 0.031 mm; with it, 0.001 mm and 0.012 mm) and the smoothing's), so the
+    level is read that far inside. ``d``: the surface's derivatives to order 2 at the samples."""
     Su, Sv, Suu, Svv = d[..., 1, 0, :], d[..., 0, 1, :], d[..., 2, 0, :], d[..., 0, 2, :]
     nu2 = np.sum(Su**2, axis=-1)
     nv2 = np.sum(Sv**2, axis=-1)
@@ -437,7 +441,7 @@ def _curvature_inset(d, normal, image, half_width) -> np.ndarray:
     k_v = -np.einsum("abk,abk->ab", Svv, normal) / nv2
     t_u = Su / np.sqrt(nu2)[..., None]
     t_v = Sv / np.sqrt(nv2)[..., None]
-    delta = 0.5 * (image.blur_variance_mm2(t_u) * k_u + image.blur_variance_mm2(t_v) * k_v)
+    delta = 0.5 * (image.blur_sigma_mm(t_u) ** 2 * k_u + image.blur_sigma_mm(t_v) ** 2 * k_v)
     delta = np.clip(delta, -0.5 * half_width, 0.5 * half_width)
     return -delta[..., None] * normal
 
@@ -601,7 +605,7 @@ def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOption
     Args:
         surface: a NURBS surface periodic in u, open in v (:func:`aortaiga.fitting.loft`), LPS mm.
         image: the image around it (:class:`aortaiga.imaging.image_field.LumenImage`, or
-            anything with its ``field``, ``sample``, ``boundary``, ``blur_variance_mm2`` and
+            anything with its ``field``, ``sample``, ``boundary``, ``blur_sigma_mm``, ``interpolation_bias_mm`` and
             ``smoothed_noise_sigma``), LPS mm.
         options: :class:`RefineOptions`.
 
