@@ -464,9 +464,10 @@ def _normal_matrix(lay: _Layout, data_gain, v_mask, bending: float, anchoring: f
     """The Gauss-Newton matrix ``J^T J`` of the problem at its start, ``(N, N)`` sparse with
     ``N = n_u n_v_pad`` in column-major order (row ``j n_u + i`` for control point ``(i, j)``).
 
-    The data term's Jacobian is modelled as each sample's ramp slope along the normal
-    (``d r_k / d a_ij ~ sqrt(gain_k) R_ij(u_k, v_k)``, ``gain_k = w_k (slope_k / sigma)^2``,
-    ``data_gain`` ``(n_su * n_sv,)``); bending and anchoring are :meth:`RefineProblem.residuals`'
+    The data term's Jacobian is modelled by each sample's slope along its own normal, as if
+    every control point moved along it (``d r_k / d a_ij ~ sqrt(gain_k) R_ij(u_k, v_k)``,
+    ``gain_k = w_k (slope_k / sigma)^2``, ``data_gain`` ``(n_su * n_sv,)``, from
+    :func:`_normal_slope`); bending and anchoring are :meth:`RefineProblem.regularisation`'s
     linear maps, exactly; padded columns get the identity. It serves as the solve's
     preconditioner (:mod:`._block_cholesky`), so a model of the data term is enough.
     """
