@@ -6,8 +6,13 @@ boundary of the image: the partial-volume 50 % level halfway between the lumen's
 its wall's, both read locally along the surface normal (``image.boundary``). The fit is one
 nonlinear least-squares problem in the control points' offsets ``a`` ``(n_u, n_v)`` (mm) along
 the surface's outward normals at their Greville points (LPS), solved by Levenberg-Marquardt
-(optimistix) with a matrix-free normal-equations CG (lineax), jitted, with the Jacobian through
-the image sampling and the spline evaluation.
+(optimistix) with a matrix-free normal-equations CG (lineax) in variables whitened by the
+block Cholesky factor of the start's Gauss-Newton matrix (:mod:`._block_cholesky`), jitted,
+with the Jacobian through the image sampling and the spline evaluation. The image is read
+where its trilinear interpolant's 50 % level lies for an edge at the sample: past the
+interpolation's own bias (``image.interpolation_bias_mm``) and a curved edge's blur
+(``image.blur_sigma_mm``). ``RefineOptions.subdivide`` first splits the surface's knot spans
+(exact), for a net fine enough to follow a real wall.
 Residuals (all dimensionless):
 
 * **data**: ``sqrt(w_k) (I(S(u_k, v_k)) - L_k) / sigma`` at ``n_g x n_g`` Gauss points per
@@ -343,7 +348,9 @@ def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = R
     of ``start`` (a surface with ``surface``'s knots; default ``surface``), anchored at
     ``surface``. Returns the problem and host facts (``samples`` ``(M, 3)`` mm, ``slope``
     ``(M,)`` intensity per mm, ``weight`` ``(M,)``, ``sigma``, ``layout``); ``layout`` reuses
-    a previous pass's sample grid and basis matrices."""
+    a previous pass's sample grid and basis matrices. ``options.subdivide`` widens the level
+    and contrast windows to the same length of vessel; the surface given is the subdivided one
+    (as :func:`refine_to_image` passes it)."""
     _check_surface(surface)
     _check_image(image)
     lay = layout or _layout(surface, options.samples_per_element)
