@@ -1,6 +1,6 @@
 """Cost and effect of ``reconstruct --refine-to-image`` (issue 16), measured in one run.
 
-    python benchmarks/bench_refine_to_image.py [--shape 96 416 512] [--modality MR] [--subdivide 1] [--json out.json]
+    python benchmarks/bench_refine_to_image.py [--shape 96 416 512] [--modality MR] [--subdivide auto] [--json out.json]
 
 Writes the analytic phantom as a DICOM series, then runs the CLI as fresh processes (imports
 and JIT compilation included), alternating without and with ``--refine-to-image``, each
@@ -23,11 +23,11 @@ import time
 from pathlib import Path
 
 
-def run_cli(dicom: Path, out: Path, cache: Path, refine: bool, subdivide: int = 1) -> dict:
+def run_cli(dicom: Path, out: Path, cache: Path, refine: bool, subdivide: str = "auto") -> dict:
     env = dict(os.environ, AORTAIGA_JAX_CACHE=str(cache))
     cmd = [sys.executable, "-m", "aortaiga.cli", "reconstruct", str(dicom), "-o", str(out), "--quiet", "--no-figures"]
     t0 = time.perf_counter()
-    flags = ["--refine-to-image", "--refine-subdivide", str(subdivide)] if refine else []
+    flags = ["--refine-to-image", "--refine-subdivide", subdivide] if refine else []
     proc = subprocess.run(cmd + flags, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -38,10 +38,11 @@ def run_cli(dicom: Path, out: Path, cache: Path, refine: bool, subdivide: int = 
             "steps": (report.get("refine_to_image") or {}).get("steps")}
 
 
-def accuracy(dicom: Path, out: Path, truth, subdivide: int = 1) -> dict:
+def accuracy(dicom: Path, out: Path, truth, subdivide: str = "auto") -> dict:
     from aortaiga.pipeline import reconstruct
 
-    res = reconstruct(dicom, out, truth=truth, refine_image=True, refine_subdivide=subdivide, figures=False)
+    split = None if subdivide == "auto" else int(subdivide)
+    res = reconstruct(dicom, out, truth=truth, refine_image=True, refine_subdivide=split, figures=False)
     t = res.report["truth"]
     seg = {name: {"lofted_median": t["lofted"]["surface_by_segment_mm"][name]["median"],
                   "refined_median": v["median"],
@@ -55,7 +56,7 @@ def main() -> None:
     ap.add_argument("--shape", type=int, nargs=3, default=[96, 416, 512])
     ap.add_argument("--spacing", type=float, nargs=3, default=[2.5, 0.8, 0.8])
     ap.add_argument("--modality", default="MR")
-    ap.add_argument("--subdivide", type=int, default=1, help="--refine-subdivide of the runs with the fit")
+    ap.add_argument("--subdivide", default="auto", help="--refine-subdivide of the runs with the fit (auto or 1-4)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     from aortaiga.imaging.dicom_write import DicomWriteOptions, write_dicom_series

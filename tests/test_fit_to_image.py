@@ -26,10 +26,11 @@ def _rotation(seed: int) -> np.ndarray:
     return q * np.sign(np.linalg.det(q))
 
 
-def _tube_volume(radius=9.0, spacing=(1.2, 0.9, 0.9), noise=20.0, seed=0, tilt_seed=3, sub=4):
+def _tube_volume(radius=9.0, spacing=(1.2, 0.9, 0.9), noise=20.0, seed=0, tilt_seed=3, sub=4, ripple=0.0):
     """A straight tube along the LPS direction ``axis`` drawn on an oblique grid: blood 400
-    inside ``radius``, a 2 mm wall of 40, fat -100 beyond, each voxel the mean over ``sub^3``
-    points of its box, plus Gaussian noise. Returns ``(volume, axis, centre)``."""
+    inside ``radius`` (plus ``ripple * cos(2 pi z / 5 mm)`` along the axis), a 2 mm wall of 40,
+    fat -100 beyond, each voxel the mean over ``sub^3`` points of its box, plus Gaussian
+    noise. Returns ``(volume, axis, centre)``."""
     R = _rotation(tilt_seed)
     shape = (44, 44, 44)
     spacing = np.asarray(spacing)
@@ -45,7 +46,8 @@ def _tube_volume(radius=9.0, spacing=(1.2, 0.9, 0.9), noise=20.0, seed=0, tilt_s
     for o in np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"), -1).reshape(-1, 3):
         p = (idx + o) @ affine[:3, :3].T + affine[:3, 3] - centre
         r = np.linalg.norm(p - np.outer(p @ axis, axis), axis=1)
-        acc += np.where(r < radius, 400.0, np.where(r < radius + 2.0, 40.0, -100.0))
+        wall = radius + ripple * np.cos(2.0 * np.pi * (p @ axis) / 5.0)
+        acc += np.where(r < wall, 400.0, np.where(r < wall + 2.0, 40.0, -100.0))
     img = acc / sub**3 + np.random.default_rng(seed).normal(0.0, noise, len(idx)) if noise else acc / sub**3
     return Volume(img.reshape(shape), affine, modality="CT"), axis, centre
 
@@ -271,6 +273,32 @@ def test_subdivide_options_are_checked_and_reach_reconstruct():
         ReconstructOptions(refine_image=True, refine_subdivide=0)
     args = cli.build_parser().parse_args(["reconstruct", "x", "-o", "y", "--refine-to-image", "--refine-subdivide", "2"])
     assert cli._reconstruct_options(args)["refine_subdivide"] == 2
+    for given in ([], ["--refine-subdivide", "auto"]):
+        args = cli.build_parser().parse_args(["reconstruct", "x", "-o", "y", "--refine-to-image", *given])
+        assert cli._reconstruct_options(args)["refine_subdivide"] is None
+    assert ReconstructOptions().refine_subdivide is None  # automatic, harmless without the fit
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["reconstruct", "x", "-o", "y", "--refine-subdivide", "two"])
+
+
+def test_automatic_subdivision_follows_the_residual_against_the_noise(tube):
+    """``subdivide=None``: the smooth tube is followed by the lofted net to within its noise
+    (residual about the noise floor: no split); a tube with a ripple along it that the lofted
+    net's 9 sections cannot follow leaves residuals well above the noise, and is split."""
+    from aortaiga.fitting.image import SUBDIVIDE_ABOVE
+
+    vol, axis, centre = tube
+    surface = _tube_surface(axis, centre, 9.2, wobble=0.1, seed=5)
+    img = lumen_image(vol, np.asarray(evaluate_host(surface, *np.meshgrid([0.0, 0.5], [0.0, 1.0]))).reshape(-1, 3), margin_mm=12.0)
+    plain = refine_to_image(surface, img, RefineOptions(subdivide=1))
+    auto = refine_to_image(surface, img, RefineOptions(subdivide=None))
+    assert plain.report.residual_to_noise < SUBDIVIDE_ABOVE
+    assert auto.report.subdivide == 1
+    assert np.array_equal(np.asarray(auto.surface.control_points), np.asarray(plain.surface.control_points))
+    rippled, _, _ = _tube_volume(ripple=0.5)
+    img = lumen_image(rippled, np.asarray(evaluate_host(surface, *np.meshgrid([0.0, 0.5], [0.0, 1.0]))).reshape(-1, 3), margin_mm=12.0)
+    auto = refine_to_image(surface, img, RefineOptions(subdivide=None))
+    assert auto.report.residual_to_noise > SUBDIVIDE_ABOVE and auto.report.subdivide == 2
 
 
 def test_refine_refuses_what_it_cannot_fit(tube):

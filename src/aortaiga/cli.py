@@ -179,13 +179,24 @@ def _add_reconstruct_options(p) -> None:
     p.add_argument("--refine-to-image", action="store_true",
                    help="after the loft, fit the surface's control points to the image's lumen edge "
                         "(sub-voxel; aortaiga.fitting.refine_to_image; its solve goes to report.json)")
-    p.add_argument("--refine-subdivide", type=int, default=1, metavar="N",
+    p.add_argument("--refine-subdivide", type=_subdivide_arg, default=None, metavar="N",
                    help="with --refine-to-image: split every knot span of the lofted surface into N (1-4) "
-                        "before the fit, so it can follow the wall's detail (N^2 times the control points; "
-                        "default 1)")
+                        "before the fit, so it can follow the wall's detail (N^2 times the control points); "
+                        "default auto: 2 where the fit on the lofted net leaves residuals well above the "
+                        "image's noise, else 1")
     p.add_argument("--volumes", action="store_true",
                    help="also write the lumen as a solid NURBS O-grid (lumen_volume.json) and the wall as a "
                         "2 mm solid (wall.json), with their Jacobian checks in report.json")
+
+
+def _subdivide_arg(text: str) -> int | None:
+    """``--refine-subdivide``: ``auto`` (None) or a whole number (checked by ReconstructOptions)."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"give auto or a whole number from 1 to 4, not {text!r}") from None
 
 
 def _reconstruct_options(args) -> dict:
@@ -226,10 +237,11 @@ def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="write the synthetic thoracic phantom as DICOM and reconstruct it")
     p.add_argument("-o", "--output", default="demo-out", help="output folder (default: demo-out)")
     p.add_argument("-q", "--quiet", action="store_true")
-    p.add_argument("--refine-subdivide", type=int, default=1, metavar="N",
+    p.add_argument("--refine-subdivide", type=_subdivide_arg, default=None, metavar="N",
                    help="with --refine-to-image: split every knot span of the lofted surface into N (1-4) "
-                        "before the fit, so it can follow the wall's detail (N^2 times the control points; "
-                        "default 1)")
+                        "before the fit, so it can follow the wall's detail (N^2 times the control points); "
+                        "default auto: 2 where the fit on the lofted net leaves residuals well above the "
+                        "image's noise, else 1")
     p.add_argument("--volumes", action="store_true",
                    help="also write the solid lumen (lumen_volume.json) and wall (wall.json)")
 

@@ -60,7 +60,9 @@ class ReconstructOptions:
             (:func:`aortaiga.fitting.refine_to_image`) before anything is measured or written.
         refine_subdivide: with ``refine_image``, split each knot span of the lofted surface
             into this many (1-4) before the fit (``RefineOptions.subdivide``): the written
-            surface has ``refine_subdivide**2`` times the control points.
+            surface has ``refine_subdivide**2`` times the control points. ``None`` (the
+            default): 2 where the fit on the lofted net leaves residuals well above the
+            image's noise (a real wall's detail the net cannot follow), else 1.
         volumes: also write the lumen as a five-patch solid O-grid (``lumen_volume.json``,
             :func:`aortaiga.iga.solid_lumen`) and the wall as a solid of 2 mm (``wall.json``,
             :func:`aortaiga.iga.solid_wall`), with their Jacobian and volume checks in
@@ -87,7 +89,7 @@ class ReconstructOptions:
     partial: bool = False
     trust_orientation: bool = False
     refine_image: bool = False
-    refine_subdivide: int = 1
+    refine_subdivide: int | None = None
     volumes: bool = False
 
     def __post_init__(self) -> None:
@@ -130,9 +132,9 @@ class ReconstructOptions:
             raise InputError(f"--points-per-section must be at least {max(8, degree + 2)}, got {points}")
         if self.n_sections is not None and self.n_sections < degree + 2:
             raise InputError(f"--sections must be at least {degree + 2}, got {self.n_sections}")
-        if not 1 <= self.refine_subdivide <= 4:
-            raise InputError(f"--refine-subdivide must be between 1 and 4, got {self.refine_subdivide}")
-        if self.refine_subdivide > 1 and not self.refine_image:
+        if self.refine_subdivide is not None and not 1 <= self.refine_subdivide <= 4:
+            raise InputError(f"--refine-subdivide must be auto or between 1 and 4, got {self.refine_subdivide}")
+        if self.refine_subdivide not in (None, 1) and not self.refine_image:
             raise InputError("--refine-subdivide splits the surface for the fit to the image: give --refine-to-image too")
         if not math.isfinite(self.start_angle_deg):
             raise InputError(f"--start-angle must be a finite number of degrees, got {self.start_angle_deg}")

@@ -57,7 +57,19 @@ from ..splines.spline import NURBS
 from ._block_cholesky import WhiteningMap, block_cholesky
 from ._bucket import bucket_size
 
-__all__ = ["RefineOptions", "RefineReport", "RefineResult", "RefineProblem", "refine_to_image", "refine_problem"]
+__all__ = ["RefineOptions", "RefineReport", "RefineResult", "RefineProblem", "refine_to_image", "refine_problem",
+           "NOISE_FLOOR", "SUBDIVIDE_ABOVE"]
+
+#: Mean squared residual (in noise variances) that white noise alone leaves in an image read by
+#: trilinear interpolation at points spread over the voxels: each axis keeps
+#: ``E[(1 - s)^2 + s^2] = 2/3`` of the variance. Measured after the fit on the lofted net: the
+#: analytic phantoms 0.75-1.22 of it (the net follows the wall to within the noise), the
+#: label-driven real shapes 2.6-11.4 (it cannot), docs/accuracy.md.
+NOISE_FLOOR = (2.0 / 3.0) ** 3
+#: ``RefineOptions(subdivide=None)`` splits the net where the residual is above this many
+#: :data:`NOISE_FLOOR` (between the smooth phantoms' 0.75-1.43, the test tube's the highest,
+#: and the real shapes' 2.6 and up).
+SUBDIVIDE_ABOVE = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +81,10 @@ class RefineOptions:
         subdivide: split every knot span of the surface into this many (exact knot insertion,
             :func:`aortaiga.splines.refine`) before the fit: ``subdivide**2`` times the control
             points, so the fit can follow a real wall's detail between the lofted sections and
-            around them. The result keeps the finer knots.
+            around them. The result keeps the finer knots. ``None``: 1, or 2 where the fit on
+            the given net leaves data residuals above twice what the image's noise alone
+            leaves (:data:`NOISE_FLOOR`, :data:`SUBDIVIDE_ABOVE`; the net cannot follow the
+            wall there).
         bending: weight of the displacement's thin-plate energy, relative to the data's
             stiffness; ``None``: 0.05 on the lofted net, 0.01 on a subdivided one (a second
             difference on a net ``s`` times finer is ``s^2`` times smaller, and the finer net is
@@ -90,7 +105,7 @@ class RefineOptions:
     """
 
     samples_per_element: int = 3
-    subdivide: int = 1
+    subdivide: int | None = 1
     bending: float | None = None
     anchoring: float = 1e-3
     min_jacobian: float = 0.3
@@ -105,8 +120,8 @@ class RefineOptions:
     def __post_init__(self):
         checks = [
             (self.samples_per_element >= 1, "samples_per_element must be at least 1"),
-            (isinstance(self.subdivide, (int, np.integer)) and 1 <= self.subdivide <= 4,
-             "subdivide must be a whole number from 1 to 4"),
+            (self.subdivide is None or (isinstance(self.subdivide, (int, np.integer)) and 1 <= self.subdivide <= 4),
+             "subdivide must be a whole number from 1 to 4, or None (automatic)"),
             (self.bending is None or (self.bending >= 0 and np.isfinite(self.bending)),
              "bending must be a non-negative number (or None for the default)"),
             (self.anchoring > 0 and np.isfinite(self.anchoring), "anchoring must be a positive number"),
@@ -126,7 +141,7 @@ class RefineOptions:
         """``bending``, or its default for ``subdivide``."""
         if self.bending is not None:
             return float(self.bending)
-        return 0.05 if self.subdivide == 1 else 0.01
+        return 0.05 if (self.subdivide or 1) == 1 else 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +160,10 @@ class RefineReport:
         min_jacobian_relative: ``min |S_u x S_v| / median`` of the result at the samples.
         samples, unknowns: sizes of the problem.
         subdivide: how many parts each knot span of the input was split into before the fit.
+        residual_to_noise: mean squared weighted data residual after the fit, in noise
+            variances, over what trilinear sampling of the noise alone gives
+            (:data:`NOISE_FLOOR`): about 1 where the net follows the wall to within the noise;
+            with ``subdivide=None``, that of the fit on the given net, which decided.
         seconds: wall time (the first call on a new bucket of sizes includes compiling).
     """
 
@@ -162,6 +181,7 @@ class RefineReport:
     samples: int
     unknowns: int
     subdivide: int
+    residual_to_noise: float
     seconds: float
 
     def as_dict(self) -> dict:
@@ -367,10 +387,11 @@ def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = R
     sigma = max(float(image.smoothed_noise_sigma), 1e-6 * float(np.max(np.abs(est.contrast)) or 1.0))
     shape = S.shape[:2]
     # the windows below span the same length of vessel however finely the net is split
-    weight = est.weight * _relative_contrast_weight(est.contrast.reshape(shape), rings=2 * options.subdivide).reshape(-1)
+    split = options.subdivide or 1
+    weight = est.weight * _relative_contrast_weight(est.contrast.reshape(shape), rings=2 * split).reshape(-1)
     level = np.zeros((S.shape[0], lay.n_sv_pad))
     level[:, : lay.n_sv] = _smoothed_level(est.level.reshape(shape), weight.reshape(shape),
-                                           options.samples_per_element * options.subdivide)
+                                           options.samples_per_element * split)
     dw = np.zeros_like(level)
     dw[:, : lay.n_sv] = (np.sqrt(weight) / sigma).reshape(shape)
     inset = np.zeros((S.shape[0], lay.n_sv_pad, 3))
@@ -572,9 +593,10 @@ def _candidate(surface: NURBS, problem: RefineProblem, a, lay: _Layout) -> NURBS
     return _with_net(surface, net, lay)
 
 
-def _edge_offset(problem: RefineProblem, surface: NURBS, image, facts) -> tuple[float, float]:
+def _edge_offset(problem: RefineProblem, surface: NURBS, image, facts) -> tuple[float, float, float]:
     """(RMS weighted data residual in sigmas, median |I - L| / slope in mm over weighted
-    samples) of ``surface`` on the problem's samples, on the host."""
+    samples, mean ((I - L) / sigma)^2 over them in units of :data:`NOISE_FLOOR`) of
+    ``surface`` on the problem's samples, on the host."""
     lay = facts["layout"]
     S = _derivatives(surface, lay.u, lay.v, 0)[..., 0, 0, :]
     I = image.sample(S + np.asarray(problem.inset)[:, : lay.n_sv])
@@ -582,7 +604,10 @@ def _edge_offset(problem: RefineProblem, surface: NURBS, image, facts) -> tuple[
     r = np.asarray(problem.data_weight)[:, : lay.n_sv] * (I - level)
     off = np.abs(I - level).reshape(-1) / np.maximum(facts["slope"], 1e-12)
     sel = facts["weight"] > 0.5
-    return float(np.sqrt(np.mean(r**2))), float(np.median(off[sel])) if np.any(sel) else float("nan")
+    if not np.any(sel):
+        return float(np.sqrt(np.mean(r**2))), float("nan"), float("nan")
+    chi2 = float(np.mean(((I - level).reshape(-1)[sel] / facts["sigma"]) ** 2))
+    return float(np.sqrt(np.mean(r**2))), float(np.median(off[sel])), chi2 / NOISE_FLOOR
 
 
 def _min_jacobian(surface: NURBS, lay: _Layout) -> float:
@@ -628,6 +653,19 @@ def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOption
     t0 = time.perf_counter()
     _check_surface(surface)
     _check_image(image)
+    if options.subdivide is not None:
+        return _fit(surface, image, options, t0)
+    plain = _fit(surface, image, dataclasses.replace(options, subdivide=1), t0)
+    if not plain.report.residual_to_noise > SUBDIVIDE_ABOVE:  # (nan: no weighted sample: keep it)
+        return plain
+    finer = _fit(surface, image, dataclasses.replace(options, subdivide=2), t0)
+    report = dataclasses.replace(finer.report, residual_to_noise=plain.report.residual_to_noise)
+    return RefineResult(finer.surface, report)
+
+
+def _fit(surface: NURBS, image, options: RefineOptions, t0: float) -> RefineResult:
+    """:func:`refine_to_image` with ``options.subdivide`` a number: the passes on the
+    subdivided ``surface`` (``t0``: when the call began, for the report's seconds)."""
     if options.subdivide > 1:
         surface = refine(surface, h=options.subdivide)
     lay = _layout(surface, options.samples_per_element)
@@ -658,7 +696,7 @@ def refine_to_image(surface: NURBS, image, options: RefineOptions = RefineOption
         displacement_median_mm=float(np.median(move)), displacement_max_mm=float(move.max()),
         min_jacobian_relative=_min_jacobian(current, lay),
         samples=int(S1.shape[0]), unknowns=int(lay.n_u * lay.n_v), subdivide=int(options.subdivide),
-        seconds=time.perf_counter() - t0)
+        residual_to_noise=after[2], seconds=time.perf_counter() - t0)
     return RefineResult(current, report)
 
 
