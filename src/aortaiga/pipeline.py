@@ -268,8 +268,9 @@ class ReconstructionResult:
             )
         ref = self.report.get("refine_to_image")
         if ref and ref.get("applied"):
+            split = f", on the net split {ref['subdivide']}x" if ref.get("subdivide", 1) > 1 else ""
             lines.append(f"  refined to the image: edge offset {ref['edge_offset_before_mm']:.3f} -> "
-                         f"{ref['edge_offset_after_mm']:.3f} mm (median), {ref['seconds']:.1f} s")
+                         f"{ref['edge_offset_after_mm']:.3f} mm (median){split}, {ref['seconds']:.1f} s")
         return lines
 
     def _warning_lines(self) -> list[str]:
@@ -912,8 +913,9 @@ def _surface(volume, sections: Sections, options: ReconstructOptions, clock: _St
         with clock("refine_to_image"):
             surface, refinement = _refine_to_image(lofted, volume, RefineOptions(subdivide=options.refine_subdivide))
         if refinement["applied"]:
+            split = f", net split {refinement['subdivide']}x" if refinement["subdivide"] > 1 else ""
             clock.say(f"refined to the image: edge offset {refinement['edge_offset_before_mm']:.3f} -> "
-                      f"{refinement['edge_offset_after_mm']:.3f} mm, {sum(refinement['steps'])} steps")
+                      f"{refinement['edge_offset_after_mm']:.3f} mm, {sum(refinement['steps'])} steps{split}")
     return Surface(surface, lofted, refinement, bezier_extraction(surface))
 
 
