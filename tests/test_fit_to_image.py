@@ -265,6 +265,8 @@ def test_subdivide_options_are_checked_and_reach_reconstruct():
 
     with pytest.raises(FittingError, match="subdivide"):
         RefineOptions(subdivide=5)
+    with pytest.raises(FittingError, match="subdivide"):
+        RefineOptions(subdivide=True)  # a flag is not a count
     assert RefineOptions().bending_weight == 0.05 and RefineOptions(subdivide=2).bending_weight == 0.01
     assert RefineOptions(subdivide=2, bending=0.1).bending_weight == 0.1
     with pytest.raises(InputError, match="--refine-to-image"):

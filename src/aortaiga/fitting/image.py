@@ -120,7 +120,8 @@ class RefineOptions:
     def __post_init__(self):
         checks = [
             (self.samples_per_element >= 1, "samples_per_element must be at least 1"),
-            (self.subdivide is None or (isinstance(self.subdivide, (int, np.integer)) and 1 <= self.subdivide <= 4),
+            (self.subdivide is None or (isinstance(self.subdivide, (int, np.integer))
+                                        and not isinstance(self.subdivide, bool) and 1 <= self.subdivide <= 4),
              "subdivide must be a whole number from 1 to 4, or None (automatic)"),
             (self.bending is None or (self.bending >= 0 and np.isfinite(self.bending)),
              "bending must be a non-negative number (or None for the default)"),
@@ -406,7 +407,10 @@ def refine_problem(surface: NURBS, image, start=None, options: RefineOptions = R
     # column-major blocks of p_v + 1 control columns: the matrix is block tridiagonal
     order = np.arange(lay.n_u * lay.n_v_pad).reshape(lay.n_v_pad, lay.n_u).T.reshape(-1)
     order = np.argsort(order)  # the flattened (n_u, n_v_pad) variable's entry at each matrix row
-    whiten = block_cholesky(H, (lay.knots[3] + 1) * lay.n_u, order)
+    try:
+        whiten = block_cholesky(H, (lay.knots[3] + 1) * lay.n_u, order)
+    except ValueError as exc:  # (anchoring > 0 keeps H positive definite; this is round-off)
+        raise FittingError(f"refine_to_image: the fit's Gauss-Newton matrix cannot be factored ({exc})") from exc
     unit_mm = np.median(1.0 / np.sqrt(H.diagonal().reshape(lay.n_v_pad, lay.n_u)[: lay.n_v]))
     problem = RefineProblem(
         image.field(), jnp.asarray(base), jnp.asarray(_control_normals(surface, lay)), jnp.asarray(lay.weights),

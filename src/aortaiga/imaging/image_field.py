@@ -31,6 +31,7 @@ from scipy import ndimage
 
 from .. import _config  # noqa: F401  (float64 JAX before this module's first array)
 from ..errors import InputError
+from .partial_volume import box_fraction
 from .volume import Volume
 
 __all__ = ["ImageField", "LumenImage", "BoundaryEstimate", "lumen_image", "noise_sigma"]
@@ -263,13 +264,11 @@ class LumenImage:
         edge's position within the voxel: up to 0.086 voxel along an axis (1D: ``h t (1/2 - t)
         / (t + 1/2)`` at offset ``t h``), 0.04 voxel median over random normals, repeating
         voxel by voxel. This is that offset for each point: the crossing of the trilinear
-        interpolant of the exact box fractions (:func:`~aortaiga.imaging.phantom.box_fraction`)
+        interpolant of the exact box fractions (:func:`~aortaiga.imaging.partial_volume.box_fraction`)
         of the eight voxels around it, by Newton's method from the edge (``steps`` steps; three
         reach 1e-8 mm).
         Zero where the image was smoothed (the Gaussian removes most of it; not modelled).
         """
-        from .phantom import box_fraction
-
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         if self.smoothing_mm > 0 or p.shape[0] == 0:

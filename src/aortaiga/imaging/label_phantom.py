@@ -20,7 +20,7 @@ random smooth deformation, so that tests see many shapes, not one:
   diaphragm; optional **calcifications** in the aortic wall and a **dissection flap** in the
   descending aorta (a false lumen of lower contrast).
 * **Image physics**: partial volume of the aorta, ventricle, pulmonary arteries, heart chambers
-  and spine by the box point-spread model (:func:`~aortaiga.imaging.phantom.box_fraction`, the
+  and spine by the box point-spread model (:func:`~aortaiga.imaging.partial_volume.box_fraction`, the
   label-space distance mapped through the local Jacobian), the other tissues through a 1.5 mm
   grid; CT noise Gaussian (sigma 25-60 HU by default), MR noise Rician (SNR = blood / sigma,
   8-20) under a smooth coil-sensitivity (bias) field; any orientation (axial, coronal, oblique)
